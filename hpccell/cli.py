@@ -1,0 +1,203 @@
+"""The ``hpccell`` command.
+
+    hpccell run SCENE [--out DIR] [--set section.key=value ...] [PETSc options]
+    hpccell calibrate --target CURVE.csv [SCENE] [--set ...] [--out DIR]
+    hpccell scenes                      list the built-in scenes
+    hpccell mesh --set mesh.surface_level=3 --set mesh.layers=4   mesh size and quality
+
+PETSc options (one dash: ``-snes_monitor``, ``-ksp_type cg``, ``-log_view``) go to PETSc
+unchanged. Exit status: 0 done, 2 bad input (scene, file, option), 3 the run stopped
+because a step could not be taken (what was done is kept).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXIT_INPUT = 2
+EXIT_STEP = 3
+
+
+def split_argv(argv: list[str]) -> tuple[list[str], list[str]]:
+    """Separate hpccell's own arguments from PETSc options (``-name [value]``)."""
+    ours, petsc = [], []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a.startswith("-") and not a.startswith("--") and len(a) > 2 and a[1].isalpha():
+            petsc.append(a)
+            nxt = argv[i + 1] if i + 1 < len(argv) else None
+            if nxt is not None and (not nxt.startswith("-") or _is_number(nxt)):
+                petsc.append(nxt)
+                i += 1
+        else:
+            ours.append(a)
+        i += 1
+    return ours, petsc
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hpccell", description="Parallel FE simulator of growing cell clusters.",
+                                epilog="PETSc options (-snes_monitor, -ksp_type ..., -log_view) pass through.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run a scene (built-in name or TOML file)")
+    r.add_argument("scene", help="built-in scene name (see 'hpccell scenes') or path to a TOML file")
+    r.add_argument("--out", help="output folder (default: out/<scene name>)")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a scene value (validated like the file)")
+    r.add_argument("--quiet", action="store_true", help="no progress lines")
+    c = sub.add_parser("calibrate", help="fit (λ, μ) so the compression curve matches a target curve")
+    c.add_argument("scene", nargs="?", default="compression")
+    c.add_argument("--target", required=True, help="CSV with relative_diameter_change,force_nN")
+    c.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    c.add_argument("--out", help="folder for calibration.json and calibration.png")
+    c.add_argument("--quiet", action="store_true")
+    sub.add_parser("scenes", help="list the built-in scenes")
+    m = sub.add_parser("mesh", help="mesh size and quality of a scene's cell mesh")
+    m.add_argument("scene", nargs="?", default="compression")
+    m.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    ours, petsc_args = split_argv(argv)
+    args = _parser().parse_args(ours)
+    if args.command == "scenes":
+        from hpccell.scene import builtin_names, load_scene
+        for name in builtin_names():
+            print(f"{name:16s} {load_scene(name).scene.description}")
+        return 0
+
+    import petsc4py
+    petsc4py.init([sys.argv[0]] + petsc_args)
+    from hpccell.parallel import Log, on_root, world
+    from hpccell.scene import SceneError, load_scene
+
+    comm = world()
+    log = Log(comm, quiet=getattr(args, "quiet", False))
+    try:
+        scene = on_root(comm, load_scene, args.scene, args.overrides)
+    except SceneError as exc:
+        if comm.rank == 0:
+            print(f"hpccell: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    if args.command == "mesh":
+        return _mesh(scene)
+    if args.command == "run":
+        return _run(scene, args, comm, log)
+    if args.command == "calibrate":
+        return _calibrate(scene, args, comm, log)
+    return EXIT_INPUT  # pragma: no cover
+
+
+def _make_out(comm, out: str | None, default: str) -> Path:
+    from hpccell.parallel import on_root
+
+    path = Path(out) if out else Path("out") / default
+
+    def mk():
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".hpccell-write-test"
+        probe.write_text("")
+        probe.unlink()
+        return path
+
+    return on_root(comm, mk)
+
+
+def _mesh(scene) -> int:
+    from hpccell import mesh as M
+    m = M.ellipsoid_mesh(scene.semi_axes(), scene.mesh.surface_level, scene.mesh.layers)
+    q = M.quality(m.nodes, m.tets)
+    print(f"surface level {scene.mesh.surface_level}, {scene.mesh.layers} layer(s), shell levels "
+          f"{M.shell_levels(scene.mesh.surface_level, scene.mesh.layers)}: {q}; "
+          f"{len(m.surface_nodes)} surface nodes, mean surface edge {M.mean_surface_edge(m.nodes, m.tris):.3f} µm, "
+          f"volume {M.mesh_volume(m.nodes, m.tets):.2f} µm³ (sphere {scene.cell.volume:.2f})")
+    return 0
+
+
+def _run(scene, args, comm, log) -> int:
+    from hpccell.parallel import on_root
+    from hpccell.simulation import CompressionRun, StepFailure
+
+    try:
+        out = _make_out(comm, args.out, scene.scene.name)
+    except OSError as exc:
+        if comm.rank == 0:
+            print(f"hpccell: error: --out {args.out}: cannot create or write the output folder: "
+                  f"{exc.strerror or exc}", file=sys.stderr)
+        return EXIT_INPUT
+    on_root(comm, lambda: (out / "scene.toml").write_text(scene.to_toml(), encoding="utf-8"))
+    run = CompressionRun(scene, comm, out, log=log)
+    status = 0
+    try:
+        run.run()
+    except StepFailure as exc:
+        log(f"hpccell: run stopped: {exc}")
+        on_root(comm, lambda: (out / "FAILED").write_text(str(exc) + "\n", encoding="utf-8"))
+        status = EXIT_STEP
+    run.write_summary()
+    if scene.output.plot and run.records:
+        on_root(comm, _plot_compression, run, out)
+    run.destroy()
+    log(f"results in {out}/ (compression.csv, steps.csv, summary.json"
+        f"{', compression.png' if scene.output.plot else ''}, scene.toml)")
+    return status
+
+
+def reference_curve():
+    """The FEBio reference curve shipped with the package (strain, force)."""
+    from importlib import resources
+
+    import numpy as np
+    text = resources.files("hpccell.data").joinpath("compression_febio_tet10.csv").read_text()
+    data = np.loadtxt(text.splitlines(), delimiter=",", skiprows=1)
+    return data[:, 0], data[:, 1]
+
+
+def _plot_compression(run, out: Path) -> None:
+    from hpccell.io.plots import compression_plot
+    sc = run.scene
+    ref = reference_curve() if sc.cell.aspect == (1.0, 1.0, 1.0) else None
+    compression_plot(out / "compression.png", [0.0] + [r.strain for r in run.records],
+                     [0.0] + [r.force for r in run.records], run.R, sc.material.lam, sc.material.mu,
+                     f"{sc.scene.name}: s={sc.mesh.surface_level}, r={sc.mesh.layers} "
+                     f"({run.quality.n_nodes} nodes), λ={sc.material.lam:g}, μ={sc.material.mu:g} kPa",
+                     reference=ref if abs(sc.cell.volume - 2520.0) < 1e-9 else None)
+
+
+def _calibrate(scene, args, comm, log) -> int:
+    from hpccell.calibrate import calibrate
+    from hpccell.io.series import read_csv
+    from hpccell.parallel import on_root
+
+    try:
+        cols = on_root(comm, read_csv, args.target)
+        strain, force = cols["relative_diameter_change"], cols["force_nN"]
+    except (OSError, KeyError, ValueError, IndexError) as exc:
+        if comm.rank == 0:
+            what = f"missing column {exc}" if isinstance(exc, KeyError) else str(exc)
+            print(f"hpccell: error: --target {args.target}: expected a CSV with columns "
+                  f"relative_diameter_change,force_nN ({what})", file=sys.stderr)
+        return EXIT_INPUT
+    out = _make_out(comm, args.out, f"calibrate-{scene.scene.name}-s{scene.mesh.surface_level}"
+                                    f"-r{scene.mesh.layers}")
+    result = calibrate(scene, comm, strain, force, log=log, out=out)
+    log(f"fitted λ = {result['lambda']:.4f} kPa, μ = {result['mu']:.4f} kPa "
+        f"(E = {result['E']:.3f} kPa, ν = {result['nu']:.4f}); rms relative misfit {result['rms_rel']:.4f} "
+        f"after {result['evaluations']} runs; written to {out}/calibration.json")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Output writers: time series (CSV), plots, and (later) ParaView files and checkpoints."""

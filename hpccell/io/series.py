@@ -1,0 +1,58 @@
+"""Time series as CSV, written by rank 0 one flushed row at a time (nothing is lost
+when a run dies: every finished step is on disk)."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+
+class CSVSeries:
+    """Collective construction (rank 0 opens the file); ``append`` is called on all ranks
+    with the same (already reduced) row and writes on rank 0 only."""
+
+    def __init__(self, comm, path: str | Path, columns, float_format: str = "{:.10g}"):
+        self.comm = comm
+        self.path = Path(path)
+        self.columns = tuple(columns)
+        self.fmt = float_format
+        self.fh = None
+        if comm.rank == 0:
+            self.fh = open(self.path, "w", encoding="utf-8", newline="")
+            self.fh.write(",".join(self.columns) + "\n")
+            self.fh.flush()
+
+    def _cell(self, v) -> str:
+        if isinstance(v, bool):
+            return str(int(v))
+        if isinstance(v, int):
+            return str(v)
+        if isinstance(v, float):
+            if not math.isfinite(v):
+                raise ValueError(f"{self.path.name}: refusing to write a non-finite value {v!r}")
+            return self.fmt.format(v)
+        return str(v)
+
+    def append(self, row) -> None:
+        if len(row) != len(self.columns):
+            raise ValueError(f"{self.path.name}: row of {len(row)} values for {len(self.columns)} columns")
+        if self.fh is not None:
+            self.fh.write(",".join(self._cell(v) for v in row) + "\n")
+            self.fh.flush()
+
+    def close(self) -> None:
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
+
+
+def read_csv(path: str | Path) -> dict[str, list[float]]:
+    """Columns of a numeric CSV with a header line."""
+    lines = Path(path).read_text(encoding="utf-8").strip().splitlines()
+    header = [h.strip() for h in lines[0].split(",")]
+    cols = {h: [] for h in header}
+    for ln in lines[1:]:
+        if not ln.strip():
+            continue
+        for h, v in zip(header, ln.split(",")):
+            cols[h].append(float(v))
+    return cols

@@ -1,0 +1,125 @@
+"""PETSc plumbing: DOF layout, vectors and matrices with block size 3, log events.
+
+The only module besides :mod:`hpccell.solver` that imports petsc4py. Every cell's nodes
+are contiguous and owned by one rank, so a rank's DOFs are one contiguous range of the
+global vector (an MPI layout even on one rank; a rank that owns nothing has an empty
+range and still takes part in every collective).
+"""
+from __future__ import annotations
+
+import ctypes
+from functools import lru_cache
+
+import numpy as np
+
+from petsc4py import PETSc  # the CLI calls petsc4py.init(argv) before this import
+
+IntType = PETSc.IntType
+ScalarType = PETSc.ScalarType
+
+STAGES = ("Setup", "Step", "IO")
+EVENTS = ("Assembly", "Residual", "Energy", "ContactSearch", "HaloExchange", "SNESSolve", "Lifecycle",
+          "Migration", "IO")
+
+
+@lru_cache(maxsize=None)
+def event(name: str) -> PETSc.Log.Event:
+    """The PETSc log event of a phase (shown by -log_view)."""
+    return PETSc.Log.Event(name)
+
+
+@lru_cache(maxsize=None)
+def stage(name: str) -> PETSc.Log.Stage:
+    return PETSc.Log.Stage(name)
+
+
+def options() -> PETSc.Options:
+    return PETSc.Options()
+
+
+class Layout:
+    """Ownership of nodes by rank: rank p owns global nodes [start, start + n_local).
+
+    Collective (construction).
+    """
+
+    def __init__(self, comm, n_local_nodes: int):
+        self.comm = comm
+        self.n_local = int(n_local_nodes)
+        mpi = comm.tompi4py() if hasattr(comm, "tompi4py") else comm
+        self.mpi = mpi
+        counts = mpi.allgather(self.n_local)
+        self.counts = np.array(counts, dtype=np.int64)
+        self.start = int(self.counts[: mpi.rank].sum())
+        self.n_global = int(self.counts.sum())
+
+    @property
+    def petsc_comm(self):
+        return PETSc.Comm(self.mpi)
+
+    def create_vec(self) -> PETSc.Vec:
+        """Collective. A global vector of 3 DOFs per node, block size 3."""
+        v = PETSc.Vec().create(comm=self.petsc_comm)
+        v.setSizes((3 * self.n_local, 3 * self.n_global), bsize=3)
+        v.setType(PETSc.Vec.Type.STANDARD)
+        v.setUp()
+        return v
+
+    def create_matrix(self, pattern, values: np.ndarray | None = None) -> PETSc.Mat:
+        """Collective. An AIJ matrix with block size 3 on ``pattern``'s rows (owned DOFs)."""
+        n = 3 * self.n_local
+        N = 3 * self.n_global
+        vals = np.zeros(pattern.nnz) if values is None else values
+        A = PETSc.Mat().createAIJ(size=((n, N), (n, N)), bsize=3,
+                                  csr=(pattern.indptr.astype(IntType), pattern.indices.astype(IntType), vals),
+                                  comm=self.petsc_comm)
+        A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        A.assemble()
+        return A
+
+    def set_matrix_values(self, A: PETSc.Mat, pattern, vals: np.ndarray) -> None:
+        """Collective. Overwrite the matrix values on the fixed pattern and assemble."""
+        A.setValuesCSR(pattern.indptr_petsc, pattern.indices_petsc, vals)
+        A.assemble()
+
+    def rigid_body_modes(self, x_local: np.ndarray) -> PETSc.NullSpace:
+        """Collective. The six rigid-body modes at positions x (for GAMG's near-null space)."""
+        c = self.create_vec()
+        c.array[:] = np.asarray(x_local).ravel()
+        return PETSc.NullSpace().createRigidBody(c)
+
+
+def ensure_petsc_arrays(pattern) -> None:
+    """Cache PETSc-integer copies of a pattern's CSR arrays."""
+    if not hasattr(pattern, "indptr_petsc"):
+        pattern.indptr_petsc = pattern.indptr.astype(IntType)
+        pattern.indices_petsc = pattern.indices.astype(IntType)
+
+
+@lru_cache(maxsize=1)
+def _libpetsc():
+    return ctypes.CDLL(PETSc.__file__)
+
+
+def set_function_domain_error(snes: PETSc.SNES) -> None:
+    """Tell SNES the last function evaluation left the domain (feature-detected).
+
+    petsc4py >= 3.20 wraps SNESSetFunctionDomainError; older ones (Debian's 3.18) do not,
+    so call the C function of the already loaded PETSc library directly.
+    """
+    if hasattr(snes, "setFunctionDomainError"):
+        snes.setFunctionDomainError()
+        return
+    fn = _libpetsc().SNESSetFunctionDomainError
+    fn.argtypes = [ctypes.c_void_p]
+    fn.restype = ctypes.c_int
+    err = fn(ctypes.c_void_p(snes.handle))
+    if err:
+        raise RuntimeError(f"SNESSetFunctionDomainError returned {err}")
+
+
+def has_package(name: str) -> bool:
+    try:
+        return bool(PETSc.Sys.hasExternalPackage(name))
+    except Exception:  # pragma: no cover - very old petsc4py
+        return False

@@ -1,0 +1,50 @@
+"""Drag against the surrounding medium (MODEL.md §4), backward-Euler overdamped motion.
+
+    E = η/(2Δt) Σ_a w_a |x_a − x_aⁿ|²
+
+w_a is the node's tributary volume (µm³), xⁿ the positions at the start of the step,
+η in nN·h/µm⁴ (= kPa·h/µm²), Δt in hours. It removes the six rigid-body modes of a
+free cell and keeps a step with tangent plates well posed.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from hpccell.physics.base import Term
+from hpccell.sparsity import scatter_add
+
+
+class Drag(Term):
+    name = "drag"
+
+    def __init__(self, weights: np.ndarray, eta: float):
+        if eta < 0:
+            raise ValueError("drag.eta must be >= 0")
+        self.w = np.asarray(weights, dtype=float)
+        self.eta = float(eta)
+        self.dt = 1.0
+        self.x_prev = None
+        self.diag = None
+
+    def update(self, ctx):
+        self.dt = ctx.dt
+        self.x_prev = ctx.x_prev
+
+    def bind(self, pattern):
+        self.pattern = pattern
+        d = pattern.diagonal_map(np.arange(len(self.w))).reshape(-1, 3, 3)
+        self.diag = np.stack([d[:, 0, 0], d[:, 1, 1], d[:, 2, 2]], axis=1)
+
+    def _c(self):
+        return self.eta / self.dt * self.w
+
+    def energy(self, x):
+        d = x - self.x_prev
+        return 0.5 * float(np.dot(self._c(), np.einsum("ij,ij->i", d, d)))
+
+    def add_residual(self, x, r):
+        r += self._c()[:, None] * (x - self.x_prev)
+        return True
+
+    def add_tangent(self, x, vals):
+        scatter_add(vals, self.diag, np.repeat(self._c(), 3).reshape(-1, 3))

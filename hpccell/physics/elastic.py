@@ -1,0 +1,224 @@
+"""Compressible neo-Hookean elasticity with multiplicative isotropic growth.
+
+F = F_d F_g with F_g = g I (g per cell). The stored energy (MODEL.md §1) is
+    Π_el = Σ_e V0_e g³ W(F_d),  W = λ/2 (ln J)² + μ/2 (I₁ − 3) − μ ln J,  F_d = F/g,
+on linear tets. With G_a = ∇₀N_a (reference shape-function gradients) and Gd_a = G_a/g,
+F_d = Σ_a x_a ⊗ Gd_a, so growth is a rescaled reference configuration:
+    r_a  = V_g P(F_d) Gd_a,                       V_g = V0 g³,
+    K_ab = V_g [ μ (Gd_a·Gd_b) I + (μ − λ ln J) B_b ⊗ B_a + λ B_a ⊗ B_b ],  B_a = F_d⁻ᵀ Gd_a,
+where P = μ (F_d − F_d⁻ᵀ) + λ ln J F_d⁻ᵀ. J ≤ 0 in any tet is outside the domain: the
+energy is +inf and the residual reports failure (never a NaN).
+
+Units: λ, μ in kPa (nN/µm²), lengths µm, energy nN·µm.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from hpccell.physics.base import Term
+
+
+def reference_gradients(X: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shape-function gradients (m, 4, 3) and volumes (m,) of linear tets."""
+    p = X[tets]
+    D = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)  # columns
+    vol = np.linalg.det(D) / 6.0
+    if (vol <= 0).any():
+        raise ValueError("reference mesh has a tet with non-positive volume")
+    Dinv = np.linalg.inv(D)  # rows: gradients of N1, N2, N3
+    G = np.empty((len(tets), 4, 3))
+    G[:, 1:, :] = Dinv
+    G[:, 0, :] = -Dinv.sum(axis=1)
+    return G, vol
+
+
+@njit(cache=True, inline="always")
+def _deformation(x, tet, G, e, ginv, F):
+    for i in range(3):
+        for K in range(3):
+            s = 0.0
+            for a in range(4):
+                s += x[tet[e, a], i] * G[e, a, K]
+            F[i, K] = s * ginv
+
+
+@njit(cache=True, inline="always")
+def _det_inv(F, Finv):
+    c00 = F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]
+    c01 = F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2]
+    c02 = F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]
+    J = F[0, 0] * c00 + F[0, 1] * c01 + F[0, 2] * c02
+    if J <= 0.0:
+        return J
+    inv = 1.0 / J
+    Finv[0, 0] = c00 * inv
+    Finv[1, 0] = c01 * inv
+    Finv[2, 0] = c02 * inv
+    Finv[0, 1] = (F[0, 2] * F[2, 1] - F[0, 1] * F[2, 2]) * inv
+    Finv[1, 1] = (F[0, 0] * F[2, 2] - F[0, 2] * F[2, 0]) * inv
+    Finv[2, 1] = (F[0, 1] * F[2, 0] - F[0, 0] * F[2, 1]) * inv
+    Finv[0, 2] = (F[0, 1] * F[1, 2] - F[0, 2] * F[1, 1]) * inv
+    Finv[1, 2] = (F[0, 2] * F[1, 0] - F[0, 0] * F[1, 2]) * inv
+    Finv[2, 2] = (F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]) * inv
+    return J
+
+
+@njit(cache=True)
+def energy_kernel(x, tet, G, vol, g, lam, mu):
+    """Total elastic energy; +inf if any J <= 0. g, lam, mu are per tet."""
+    F = np.empty((3, 3))
+    Finv = np.empty((3, 3))
+    total = 0.0
+    for e in range(tet.shape[0]):
+        ge = g[e]
+        _deformation(x, tet, G, e, 1.0 / ge, F)
+        J = _det_inv(F, Finv)
+        if J <= 0.0:
+            return np.inf
+        lnJ = math.log(J)
+        I1 = 0.0
+        for i in range(3):
+            for K in range(3):
+                I1 += F[i, K] * F[i, K]
+        W = 0.5 * lam[e] * lnJ * lnJ + 0.5 * mu[e] * (I1 - 3.0) - mu[e] * lnJ
+        total += vol[e] * ge * ge * ge * W
+    return total
+
+
+@njit(cache=True)
+def residual_tangent_kernel(x, tet, G, vol, g, lam, mu, r, vals, kmap, want_tangent):
+    """Add residual into r (n, 3) and, if want_tangent, the tangent into vals[kmap].
+
+    Returns the number of tets with J <= 0 (0 = inside the domain); on a domain error
+    r and vals are left partly filled and must not be used.
+    """
+    F = np.empty((3, 3))
+    Finv = np.empty((3, 3))
+    Gd = np.empty((4, 3))
+    B = np.empty((4, 3))
+    P = np.empty((3, 3))
+    bad = 0
+    for e in range(tet.shape[0]):
+        ge = g[e]
+        ginv = 1.0 / ge
+        _deformation(x, tet, G, e, ginv, F)
+        J = _det_inv(F, Finv)
+        if J <= 0.0:
+            bad += 1
+            continue
+        lnJ = math.log(J)
+        m = mu[e]
+        l = lam[e]
+        Vg = vol[e] * ge * ge * ge
+        c = l * lnJ - m
+        for i in range(3):
+            for K in range(3):
+                P[i, K] = m * F[i, K] + c * Finv[K, i]
+        for a in range(4):
+            for K in range(3):
+                Gd[a, K] = G[e, a, K] * ginv
+            for i in range(3):
+                s = 0.0
+                b = 0.0
+                for K in range(3):
+                    s += P[i, K] * Gd[a, K]
+                    b += Finv[K, i] * Gd[a, K]
+                r[tet[e, a], i] += Vg * s
+                B[a, i] = b
+        if want_tangent:
+            c1 = Vg * m
+            c2 = Vg * (m - l * lnJ)
+            c3 = Vg * l
+            for a in range(4):
+                for b in range(4):
+                    gg = Gd[a, 0] * Gd[b, 0] + Gd[a, 1] * Gd[b, 1] + Gd[a, 2] * Gd[b, 2]
+                    for i in range(3):
+                        row = (3 * a + i) * 12 + 3 * b
+                        for j in range(3):
+                            v = c2 * B[a, j] * B[b, i] + c3 * B[a, i] * B[b, j]
+                            if i == j:
+                                v += c1 * gg
+                            vals[kmap[e, row + j]] += v
+    return bad
+
+
+@njit(cache=True)
+def min_jacobian(x, tet, G, g):
+    """Smallest det F_d over the tets (how close a state is to inversion)."""
+    F = np.empty((3, 3))
+    Finv = np.empty((3, 3))
+    out = np.inf
+    for e in range(tet.shape[0]):
+        _deformation(x, tet, G, e, 1.0 / g[e], F)
+        J = F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]) - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0]) \
+            + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0])
+        if J < out:
+            out = J
+    return out
+
+
+class NeoHookeanGrowth(Term):
+    """Neo-Hookean elasticity with isotropic growth F_g = g I, on the local tets.
+
+    ``tets`` (m, 4) local node indices, ``X`` reference positions of the local nodes,
+    ``lam``/``mu`` (kPa) per tet, ``g`` per tet (set with :meth:`set_growth`).
+    """
+
+    name = "elastic"
+
+    def __init__(self, X: np.ndarray, tets: np.ndarray, lam, mu):
+        self.tets = np.ascontiguousarray(tets, dtype=np.int64)
+        self.G, self.vol = reference_gradients(X, self.tets)
+        m = len(self.tets)
+        self.lam = np.broadcast_to(np.asarray(lam, dtype=float), (m,)).copy()
+        self.mu = np.broadcast_to(np.asarray(mu, dtype=float), (m,)).copy()
+        if (self.lam <= 0).any() or (self.mu <= 0).any():
+            raise ValueError("neo-Hookean constants must be positive")
+        self.g = np.ones(m)
+        self.kmap = None
+
+    def set_growth(self, g_per_tet: np.ndarray) -> None:
+        self.g[:] = g_per_tet
+
+    def node_pairs(self):
+        t = self.tets
+        i, j = np.triu_indices(4, 1)
+        return np.column_stack([t[:, i].ravel(), t[:, j].ravel()])
+
+    def bind(self, pattern):
+        self.pattern = pattern
+        self.kmap = pattern.element_map(self.tets)
+
+    def energy(self, x):
+        return energy_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu)
+
+    def add_residual(self, x, r):
+        dummy = np.empty(0)
+        kmap = self.kmap if self.kmap is not None else np.empty((0, 144), dtype=np.int64)
+        return residual_tangent_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu,
+                                       r, dummy, kmap, False) == 0
+
+    def add_tangent(self, x, vals):
+        r = np.zeros_like(x)
+        bad = residual_tangent_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu,
+                                      r, vals, self.kmap, True)
+        if bad:
+            raise FloatingPointError("tangent requested outside the domain (J <= 0)")
+
+    def add_residual_tangent(self, x, r, vals) -> bool:
+        """Both at once (one pass over the tets); False on a domain error."""
+        return residual_tangent_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu,
+                                       r, vals, self.kmap, True) == 0
+
+    def cauchy_stress(self, x) -> np.ndarray:
+        """(m, 3, 3) Cauchy stress σ = J⁻¹ P Fᵀ of the elastic part F_d (kPa), per tet."""
+        p = x[self.tets]
+        F = np.einsum("eai,eaK->eiK", p, self.G) / self.g[:, None, None]
+        J = np.linalg.det(F)
+        Finv = np.linalg.inv(F)
+        lnJ = np.log(J)
+        P = self.mu[:, None, None] * F + (self.lam * lnJ - self.mu)[:, None, None] * np.transpose(Finv, (0, 2, 1))
+        return np.einsum("eiK,ejK->eij", P, F) / J[:, None, None]

@@ -1,0 +1,351 @@
+"""Scenes: TOML files parsed into frozen dataclasses, validated once (no PETSc, no MPI).
+
+A scene has sections (``[material]``, ``[mesh]``, ...) of typed keys, each with a default,
+a unit and a range. Loading rejects, with one line naming the file, the key and what was
+expected: TOML syntax errors, unknown sections or keys, wrong types, NaN/inf, values out
+of range (including a mesh too large for this machine's memory), missing or unreadable
+files. Command-line overrides ``section.key=value`` go through the same checks.
+
+Units everywhere: µm, kPa (= nN/µm²), nN, hours.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+from hpccell import mesh as meshmod
+from hpccell.physics.growth import LAWS
+
+NODE_SETS = ("centre", "surface", "top", "bottom")
+KINDS = ("compression",)
+
+
+class SceneError(ValueError):
+    """A scene that cannot be run: says which file, which key, what was expected."""
+
+    def __init__(self, source: str, key: str | None, message: str):
+        self.source, self.key, self.message = source, key, message
+        where = f"{source}: {key}: " if key else f"{source}: "
+        super().__init__(where + message)
+
+
+def param(default, *, unit: str = "", doc: str = "", gt=None, ge=None, lt=None, le=None,
+          choices=None, length=None, item_choices=None):
+    meta = dict(unit=unit, doc=doc, gt=gt, ge=ge, lt=lt, le=le, choices=choices, length=length,
+                item_choices=item_choices)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class SceneInfo:
+    name: str = param("unnamed", doc="scene name, used in output headers")
+    kind: str = param("compression", choices=KINDS, doc="which experiment drives the run")
+    description: str = param("", doc="free text")
+
+
+@dataclass(frozen=True)
+class CellSpec:
+    volume: float = param(2520.0, unit="µm³", gt=0.0, doc="volume of the reference ellipsoid")
+    aspect: tuple[float, float, float] = param((1.0, 1.0, 1.0), gt=0.0, length=3,
+                                               doc="relative semi-axes (a:b:c), volume kept")
+
+
+@dataclass(frozen=True)
+class Material:
+    lam: float = param(40.3, unit="kPa", gt=0.0, doc="Lamé λ (key 'lambda')")
+    mu: float = param(4.48, unit="kPa", gt=0.0, doc="shear modulus μ")
+
+    @property
+    def young(self) -> float:
+        return self.mu * (3 * self.lam + 2 * self.mu) / (self.lam + self.mu)
+
+    @property
+    def poisson(self) -> float:
+        return self.lam / (2 * (self.lam + self.mu))
+
+
+@dataclass(frozen=True)
+class MeshSpec:
+    surface_level: int = param(1, ge=0, doc="icosphere level: 12, 42, 162, 642, ... surface nodes")
+    layers: int = param(1, ge=1, le=64, doc="radial layers (1 = one centre node)")
+
+
+@dataclass(frozen=True)
+class Growth:
+    law: str = param("none", choices=LAWS, doc="g(age): none, linear ramp or smooth ramp to G")
+    final: float = param(1.0, ge=1.0, le=10.0, doc="G, the final growth stretch (volume × G³)")
+    duration: float = param(1.0, unit="h", gt=0.0, doc="age at which g reaches G")
+
+
+@dataclass(frozen=True)
+class DragSpec:
+    eta: float = param(1e-5, unit="nN·h/µm⁴", ge=0.0,
+                       doc="drag coefficient; default changes the compression curve < 0.1 %")
+
+
+@dataclass(frozen=True)
+class PlatesSpec:
+    penalty: float = param(0.0, unit="kPa/µm", ge=0.0, doc="κ; 0 = penalty_factor · E / h")
+    penalty_factor: float = param(100.0, gt=0.0, doc="κ = factor · E / h when penalty = 0")
+
+
+@dataclass(frozen=True)
+class Loading:
+    max_strain: float = param(0.5, ge=0.0, lt=0.95, doc="final relative diameter change")
+    steps: int = param(50, ge=1, le=1_000_000, doc="load steps from 0 to max_strain")
+    duration: float = param(1.0, unit="h", gt=0.0, doc="time the loading takes")
+    max_cuts: int = param(8, ge=0, le=30, doc="step halvings allowed before the run stops")
+
+
+@dataclass(frozen=True)
+class Constraints:
+    fixed: tuple[str, ...] = param((), item_choices=NODE_SETS, doc="node sets held in place")
+    fixed_xy: tuple[str, ...] = param((), item_choices=NODE_SETS,
+                                      doc="node sets held laterally (x, y fixed, z free)")
+
+
+@dataclass(frozen=True)
+class Output:
+    plot: bool = param(True, doc="write PNG plots")
+
+
+@dataclass(frozen=True)
+class Scene:
+    scene: SceneInfo = field(default_factory=SceneInfo)
+    cell: CellSpec = field(default_factory=CellSpec)
+    material: Material = field(default_factory=Material)
+    mesh: MeshSpec = field(default_factory=MeshSpec)
+    growth: Growth = field(default_factory=Growth)
+    drag: DragSpec = field(default_factory=DragSpec)
+    plates: PlatesSpec = field(default_factory=PlatesSpec)
+    loading: Loading = field(default_factory=Loading)
+    constraints: Constraints = field(default_factory=Constraints)
+    output: Output = field(default_factory=Output)
+
+    source: str = field(default="<defaults>", compare=False)
+
+    @property
+    def radius(self) -> float:
+        return meshmod.sphere_radius(self.cell.volume)
+
+    def semi_axes(self) -> tuple[float, float, float]:
+        a = self.cell.aspect
+        s = (a[0] * a[1] * a[2]) ** (1.0 / 3.0)
+        r = self.radius
+        return (r * a[0] / s, r * a[1] / s, r * a[2] / s)
+
+    def to_toml(self) -> str:
+        """The effective scene as TOML (round-trips through :func:`load_scene`)."""
+        lines = [f"# effective scene (from {self.source}); units: µm, kPa, nN, h"]
+        for sec in _sections():
+            obj = getattr(self, sec.name)
+            lines.append(f"\n[{sec.name}]")
+            for f in dataclasses.fields(obj):
+                lines.append(f"{_toml_key(f.name)} = {_toml_value(getattr(obj, f.name))}")
+        return "\n".join(lines) + "\n"
+
+
+# key spelled in TOML -> field name (λ is a Python keyword)
+_ALIASES = {"lambda": "lam"}
+_REVERSE = {v: k for k, v in _ALIASES.items()}
+
+
+def _toml_key(name: str) -> str:
+    return _REVERSE.get(name, name)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def _sections():
+    return [f for f in dataclasses.fields(Scene) if f.name != "source"]
+
+
+def builtin_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("hpccell.scenes").iterdir() if p.name.endswith(".toml"))
+
+
+def resolve(name_or_path: str) -> tuple[str, str]:
+    """(label, TOML text) of a built-in scene name or a file path."""
+    p = Path(name_or_path)
+    looks_like_path = p.suffix == ".toml" or os.sep in name_or_path or p.exists()
+    if not looks_like_path:
+        if name_or_path in builtin_names():
+            text = resources.files("hpccell.scenes").joinpath(name_or_path + ".toml").read_text(encoding="utf-8")
+            return f"built-in scene '{name_or_path}'", text
+        raise SceneError(name_or_path, None, "no such scene file and no built-in scene of that name "
+                                             f"(built-ins: {', '.join(builtin_names())})")
+    try:
+        return str(p), p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SceneError(str(p), None, "file not found") from None
+    except IsADirectoryError:
+        raise SceneError(str(p), None, "is a directory, expected a TOML scene file") from None
+    except PermissionError:
+        raise SceneError(str(p), None, "file not readable (permission denied)") from None
+    except UnicodeDecodeError as exc:
+        raise SceneError(str(p), None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise SceneError(str(p), None, f"cannot read: {exc.strerror}") from None
+
+
+def load_scene(name_or_path: str, overrides: list[str] = ()) -> Scene:
+    """Parse, apply ``section.key=value`` overrides, validate; raise SceneError."""
+    label, text = resolve(name_or_path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(label, None, f"invalid TOML: {exc}") from None
+    for item in overrides:
+        sec, key, value = parse_override(item)
+        data.setdefault(sec, {})
+        if not isinstance(data[sec], dict):
+            raise SceneError("--set", sec, "is not a section")
+        data[sec][key] = value
+    return from_dict(data, label)
+
+
+def parse_override(item: str) -> tuple[str, str, Any]:
+    """'section.key=value' -> (section, key, value); value is TOML, bare words are strings."""
+    if "=" not in item:
+        raise SceneError("--set", item, "expected section.key=value")
+    lhs, rhs = item.split("=", 1)
+    if lhs.count(".") != 1 or not all(lhs.split(".")):
+        raise SceneError("--set", lhs, "expected section.key=value (one dot)")
+    sec, key = lhs.strip().split(".")
+    rhs = rhs.strip()
+    try:
+        value = tomllib.loads(f"v = {rhs}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = rhs  # a bare word such as smooth
+    return sec, key, value
+
+
+def from_dict(data: dict, label: str = "<dict>") -> Scene:
+    sections = {f.name: f for f in _sections()}
+    kwargs = {}
+    for sec_name, content in data.items():
+        if sec_name not in sections:
+            raise SceneError(label, sec_name, f"unknown section (expected one of: {', '.join(sections)})")
+        if not isinstance(content, dict):
+            raise SceneError(label, sec_name, "expected a [section] table")
+        cls = sections[sec_name].default_factory
+        kwargs[sec_name] = _build_section(cls, content, label, sec_name)
+    scene = Scene(**kwargs, source=label)
+    _check_scene(scene, label)
+    return scene
+
+
+def _build_section(cls, content: dict, label: str, sec: str):
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values = {}
+    for key, raw in content.items():
+        name = _ALIASES.get(key, key)
+        if name not in fields or key in _REVERSE:
+            known = ", ".join(_toml_key(n) for n in fields)
+            raise SceneError(label, f"{sec}.{key}", f"unknown key (expected one of: {known})")
+        values[name] = _coerce(raw, hints[name], fields[name].metadata, label, f"{sec}.{key}")
+    return cls(**values)
+
+
+def _type_name(tp) -> str:
+    if get_origin(tp) is tuple:
+        args = get_args(tp)
+        inner = _type_name(args[0])
+        return f"a list of {len(args)} {inner}s" if args[-1] is not Ellipsis else f"a list of {inner}s"
+    return {float: "number", int: "integer", str: "string", bool: "boolean"}[tp]
+
+
+def _coerce(raw, tp, meta, label, key):
+    if get_origin(tp) is tuple:
+        args = get_args(tp)
+        if not isinstance(raw, list):
+            raise SceneError(label, key, f"expected {_type_name(tp)}, got {type(raw).__name__} {raw!r}")
+        item_tp = args[0]
+        if meta.get("length") is not None and len(raw) != meta["length"]:
+            raise SceneError(label, key, f"expected {_type_name(tp)}, got {len(raw)} items")
+        items = tuple(_coerce_scalar(v, item_tp, meta, label, f"{key}[{i}]") for i, v in enumerate(raw))
+        if meta.get("item_choices"):
+            for i, v in enumerate(items):
+                if v not in meta["item_choices"]:
+                    raise SceneError(label, f"{key}[{i}]",
+                                     f"expected one of {', '.join(meta['item_choices'])}, got {v!r}")
+        return items
+    return _coerce_scalar(raw, tp, meta, label, key)
+
+
+def _coerce_scalar(raw, tp, meta, label, key):
+    if tp is bool:
+        if not isinstance(raw, bool):
+            raise SceneError(label, key, f"expected true or false, got {raw!r}")
+        return raw
+    if tp is int:
+        if isinstance(raw, bool) or not isinstance(raw, int):
+            raise SceneError(label, key, f"expected an integer, got {type(raw).__name__} {raw!r}")
+        value = raw
+    elif tp is float:
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+            raise SceneError(label, key, f"expected a number, got {type(raw).__name__} {raw!r}")
+        value = float(raw)
+        if not math.isfinite(value):
+            raise SceneError(label, key, f"expected a finite number, got {raw!r}")
+    elif tp is str:
+        if not isinstance(raw, str):
+            raise SceneError(label, key, f"expected a string, got {type(raw).__name__} {raw!r}")
+        value = raw
+        if meta.get("choices") and value not in meta["choices"]:
+            raise SceneError(label, key, f"expected one of {', '.join(meta['choices'])}, got {value!r}")
+        return value
+    else:  # pragma: no cover - schema error
+        raise TypeError(tp)
+    unit = f" {meta['unit']}" if meta.get("unit") else ""
+    for op, bound, ok in (("gt", meta.get("gt"), lambda v, b: v > b), ("ge", meta.get("ge"), lambda v, b: v >= b),
+                          ("lt", meta.get("lt"), lambda v, b: v < b), ("le", meta.get("le"), lambda v, b: v <= b)):
+        if bound is not None and not ok(value, bound):
+            sym = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}[op]
+            raise SceneError(label, key, f"expected a value {sym} {bound}{unit}, got {raw!r}")
+    return value
+
+
+#: bytes per mesh node a run needs (matrix, its LU factors, element maps), measured on
+#: the compression scene with MUMPS (docs/solvers.md); used to refuse meshes that cannot fit
+BYTES_PER_NODE = 120_000
+
+
+def machine_memory_bytes() -> int:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover
+        return 16 * 2**30
+
+
+def _check_scene(scene: Scene, label: str) -> None:
+    s, r = scene.mesh.surface_level, scene.mesh.layers
+    if s > 12:
+        raise SceneError(label, "mesh.surface_level", f"expected at most 12, got {s}")
+    nodes, _ = meshmod.estimate_counts(s, r)
+    need = nodes * BYTES_PER_NODE
+    have = machine_memory_bytes()
+    if need > 0.8 * have:
+        top = max((lvl for lvl in range(0, 13) if meshmod.estimate_counts(lvl, r)[0] * BYTES_PER_NODE <= 0.8 * have),
+                  default=0)
+        raise SceneError(label, "mesh.surface_level",
+                         f"a mesh of level {s} with {r} layers ({nodes:,} nodes) needs about "
+                         f"{need / 2**30:.0f} GiB, more than this machine's {have / 2**30:.0f} GiB can hold; "
+                         f"expected at most {top} with mesh.layers = {r}")

@@ -1,0 +1,248 @@
+"""A run: cells on ranks, the scene's terms, the solver, the step loop and its outputs.
+
+Scene kind ``compression`` (the chapter's test and any plate-loading run): one cell
+between two rigid plates whose gap closes linearly in time from the cell's diameter to
+(1 − loading.max_strain) of it, while the cell grows by its growth law (none in the
+compression test). Each step solves the quasi-static equilibrium with drag; a step the
+solver cannot take is halved and retried (loading.max_cuts times) and leaves no trace.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from decomposition import contiguous_partition
+from hpccell import mesh as meshmod
+from hpccell.analytic import young_poisson
+from hpccell.cells import CellStore
+from hpccell.io.series import CSVSeries
+from hpccell.parallel import Log, on_root
+from hpccell.petsc import Layout
+from hpccell.physics.base import TermContext
+from hpccell.physics.dirichlet import Dirichlet
+from hpccell.physics.drag import Drag
+from hpccell.physics.elastic import NeoHookeanGrowth, min_jacobian
+from hpccell.physics.growth import growth_factor
+from hpccell.physics.plates import Plates
+from hpccell.problem import Problem
+from hpccell.scene import Scene
+from hpccell.solver import NonlinearSolver
+
+COMPRESSION_COLUMNS = ("relative_diameter_change", "force_nN", "newton_its")
+STEP_COLUMNS = ("step", "time_h", "relative_diameter_change", "force_nN", "force_bottom_nN",
+                "max_penetration_um", "g", "volume_um3", "min_J", "newton_its", "linear_its",
+                "step_cuts", "shifted_directions", "wall_s")
+
+
+class StepFailure(RuntimeError):
+    """The step control ran out of cuts: names the step, the time and the reason."""
+
+
+@dataclass
+class StepRecord:
+    step: int
+    time: float
+    strain: float
+    force: float
+    force_bottom: float
+    penetration: float
+    g: float
+    volume: float
+    min_J: float
+    newton_its: int
+    linear_its: int
+    cuts: int
+    shifted: int
+    wall: float
+
+
+class CompressionRun:
+    """Collective. One cell between two rigid plates (scene kind ``compression``)."""
+
+    def __init__(self, scene: Scene, comm, out_dir: str | Path | None = None, prefix: str = "",
+                 log: Log | None = None):
+        self.scene = scene
+        self.comm = comm
+        self.out = Path(out_dir) if out_dir is not None else None
+        self.log = log or Log(comm, quiet=True)
+        sc = scene
+        self.R = sc.radius
+        axes = sc.semi_axes()
+        self.half_height = axes[2]
+        self.mesh = meshmod.ellipsoid_mesh(axes, sc.mesh.surface_level, sc.mesh.layers)
+        part = contiguous_partition([3 * self.mesh.n_nodes], comm.size)
+        mine = [c for c in range(1) if part[c] == comm.rank]
+        self.store = CellStore.from_meshes(mine, [self.mesh for _ in mine], sc.material.lam, sc.material.mu)
+        st = self.store
+        self.layout = Layout(comm, st.n_nodes)
+        E, _ = young_poisson(sc.material.lam, sc.material.mu)
+        self.h = meshmod.mean_surface_edge(self.mesh.nodes, self.mesh.tris)
+        self.kappa = sc.plates.penalty if sc.plates.penalty > 0 else sc.plates.penalty_factor * E / self.h
+        self.elastic = NeoHookeanGrowth(st.X, st.tets, st.per_tet(st.lam), st.per_tet(st.mu))
+        terms = [self.elastic]
+        if sc.drag.eta > 0:
+            terms.append(Drag(st.reference_nodal_volumes(), sc.drag.eta))
+        surf = st.node_sets["surface"]
+        areas = st.reference_nodal_areas()[surf]
+        self.plates = Plates(surf, areas, [(0, 0, -1), (0, 0, 1)], self._plate_points(0.0), self.kappa)
+        terms.append(self.plates)
+        cons = []
+        for name in sc.constraints.fixed:
+            nodes = st.node_sets[name]
+            cons.append(Dirichlet(nodes, st.X[nodes]))
+        for name in sc.constraints.fixed_xy:
+            nodes = st.node_sets[name]
+            cons.append(Dirichlet(nodes, st.X[nodes], components=(0, 1)))
+        self.problem = Problem(st.n_nodes, terms, cons, node_offset=self.layout.start)
+        self.solver = NonlinearSolver(self.problem, self.layout, prefix=prefix)
+        self.records: list[StepRecord] = []
+        self.quality = meshmod.quality(self.mesh.nodes, self.mesh.tets)
+
+    def reset(self, lam: float | None = None, mu: float | None = None) -> None:
+        """Back to the undeformed start, optionally with new material constants."""
+        self.store.x[:] = self.store.X
+        self.records = []
+        if lam is not None:
+            self.store.lam[:] = lam
+            self.elastic.lam[:] = lam
+        if mu is not None:
+            self.store.mu[:] = mu
+            self.elastic.mu[:] = mu
+
+    # -- loading protocol ---------------------------------------------------------------
+    def strain_at(self, t: float) -> float:
+        L = self.scene.loading
+        return L.max_strain * min(t / L.duration, 1.0)
+
+    def _plate_points(self, t: float):
+        z = self.half_height * (1.0 - self.strain_at(t))
+        return [(0.0, 0.0, z), (0.0, 0.0, -z)]
+
+    def _set_state(self, t: float, dt: float, x_prev: np.ndarray) -> None:
+        sc = self.scene
+        self.plates.set_points(self._plate_points(t))
+        g = growth_factor(sc.growth.law, np.full(self.store.n_cells, t), sc.growth.final, sc.growth.duration)
+        self.store.age[:] = t
+        self.store.g[:] = g
+        self.elastic.set_growth(self.store.per_tet(g))
+        self.problem.update(TermContext(time=t, dt=dt, x_prev=x_prev))
+
+    # -- the step loop ---------------------------------------------------------------------
+    def try_step(self, t0: float, t1: float):
+        """Collective. Attempt one step; on failure nothing changes (returns None)."""
+        x0 = self.store.x
+        self._set_state(t1, t1 - t0, x0)
+        guess = x0.copy()
+        res = self.solver.solve(guess)
+        if not res.converged:
+            return res, None
+        return res, guess
+
+    def run(self, writers: bool = True) -> list[StepRecord]:
+        """Collective. The whole loading; raises StepFailure when a step cannot be taken."""
+        sc = self.scene
+        L = sc.loading
+        series = steps = None
+        if writers and self.out is not None:
+            series = CSVSeries(self.comm, self.out / "compression.csv", COMPRESSION_COLUMNS)
+            steps = CSVSeries(self.comm, self.out / "steps.csv", STEP_COLUMNS)
+        self.log(f"{sc.scene.name}: {self.quality}; κ = {self.kappa:.4g} kPa/µm, "
+                 f"{self.comm.size} rank(s), {L.steps} steps")
+        wall0 = time.perf_counter()
+        t = 0.0
+        dt_nominal = L.duration / L.steps
+        try:
+            for k in range(1, L.steps + 1):
+                t_target = k * dt_nominal
+                cuts = its = lits = shifted = 0
+                dt = t_target - t
+                n_shift0 = self.solver.n_shifted
+                while t < t_target - 1e-12 * L.duration:
+                    t1 = min(t + dt, t_target)
+                    res, x_new = self.try_step(t, t1)
+                    its += res.newton_its
+                    lits += res.linear_its
+                    if x_new is None:
+                        cuts += 1
+                        if cuts > L.max_cuts:
+                            raise StepFailure(
+                                f"step {k} (t = {t1:.6g} h, relative diameter change {self.strain_at(t1):.4f}): "
+                                f"the solver failed {cuts} times ({res.reason}"
+                                f"{', a tet inverted (J <= 0)' if res.domain_error else ''}), "
+                                f"down to Δt = {dt:.3g} h; loading.max_cuts = {L.max_cuts} reached, "
+                                f"cell {self.scene.scene.name}#0")
+                        dt *= 0.5
+                        continue
+                    if not np.isfinite(x_new).all():  # pragma: no cover - guarded by the solver
+                        raise StepFailure(f"step {k}: non-finite positions after a converged solve")
+                    self.store.x[:] = x_new
+                    t = t1
+                shifted = self.solver.n_shifted - n_shift0
+                rec = self._record(k, t, its, lits, cuts, shifted, time.perf_counter() - wall0)
+                self.records.append(rec)
+                if series is not None:
+                    series.append((rec.strain, rec.force, rec.newton_its))
+                    steps.append((rec.step, rec.time, rec.strain, rec.force, rec.force_bottom, rec.penetration,
+                                   rec.g, rec.volume, rec.min_J, rec.newton_its, rec.linear_its, rec.cuts,
+                                   rec.shifted, rec.wall))
+                if k == 1 or k == L.steps or k % max(1, L.steps // 10) == 0:
+                    eta = rec.wall / k * (L.steps - k)
+                    self.log(f"step {k:4d}/{L.steps}  ε = {rec.strain:.3f}  F = {rec.force:10.4f} nN  "
+                             f"its = {rec.newton_its:2d}  cuts = {cuts}  min J = {rec.min_J:.3f}  "
+                             f"wall {rec.wall:7.1f} s  ETA {eta:6.1f} s")
+        finally:
+            if series is not None:
+                series.close()
+                steps.close()
+        return self.records
+
+    def _record(self, k, t, its, lits, cuts, shifted, wall) -> StepRecord:
+        x = self.store.x
+        have = self.store.n_cells > 0
+        f = self.plates.forces(x) if have else np.zeros(2)
+        pen = float(self.plates.penetration(x).max()) if have and len(self.plates.nodes) else 0.0
+        vol = meshmod.mesh_volume(x, self.store.tets) if have else 0.0
+        mj = min_jacobian(x, self.elastic.tets, self.elastic.G, self.elastic.g) if have else math.inf
+        mpi = self.comm
+        f = np.array(mpi.allreduce(f))
+        pen = mpi.allreduce(pen, op=MPI.MAX)
+        vol = mpi.allreduce(vol)
+        mj = mpi.allreduce(mj, op=MPI.MIN)
+        g = float(self.store.g[0]) if have else 0.0
+        g = mpi.allreduce(g, op=MPI.MAX)
+        return StepRecord(k, t, self.strain_at(t), float(f[0]), float(f[1]), pen, g, vol, mj, its, lits, cuts,
+                          shifted, wall)
+
+    def summary(self) -> dict:
+        return {
+            "scene": self.scene.scene.name,
+            "ranks": self.comm.size,
+            "mesh": {"surface_level": self.scene.mesh.surface_level, "layers": self.scene.mesh.layers,
+                     "nodes": self.quality.n_nodes, "tets": self.quality.n_tets,
+                     "min_dihedral_deg": self.quality.min_dihedral_deg,
+                     "max_dihedral_deg": self.quality.max_dihedral_deg,
+                     "volume_ratio": self.quality.volume_ratio},
+            "penalty_kPa_per_um": self.kappa,
+            "surface_edge_um": self.h,
+            "steps": len(self.records),
+            "newton_its": int(sum(r.newton_its for r in self.records)),
+            "step_cuts": int(sum(r.cuts for r in self.records)),
+            "max_penetration_um": max((r.penetration for r in self.records), default=0.0),
+            "wall_s": self.records[-1].wall if self.records else 0.0,
+        }
+
+    def write_summary(self) -> None:
+        if self.out is None:
+            return
+        s = self.summary()
+        on_root(self.comm, lambda: (self.out / "summary.json").write_text(json.dumps(s, indent=2) + "\n"))
+
+    def destroy(self) -> None:
+        self.solver.destroy()
+

@@ -1,0 +1,217 @@
+"""The nonlinear solver: one global PETSc SNES on the node positions.
+
+Newton with a backtracking line search on the *energy* (SNESSetObjective): a trial step
+that raises the total potential, or leaves the domain (J <= 0 gives energy +inf), is cut
+back. A residual evaluated outside the domain is reported with SNESSetFunctionDomainError
+on every rank (the flag is reduced first, so all ranks stop together).
+
+All knobs come from the PETSc options database under the solver's options prefix
+(``prefix`` argument, empty for the CLI's solver): ``-snes_*``, ``-ksp_*``, ``-pc_*``.
+Defaults (set before ``setFromOptions``, so options override them) are those chosen by
+``scripts/bench_solvers.py`` and documented in docs/solvers.md.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hpccell.petsc import PETSc, Layout, ensure_petsc_arrays, event, has_package, set_function_domain_error
+from hpccell.problem import Problem
+
+
+@dataclass
+class SolveResult:
+    converged: bool
+    reason: str
+    newton_its: int
+    linear_its: int
+    domain_error: bool
+    residual_norm: float
+
+
+#: default absolute residual tolerance (nN). The energy of a cell is resolved to about
+#: 1e-16 relative; below a residual of ~1e-6 nN the line search cannot rank trial points
+#: any more (they differ by less than the energy's round-off), see docs/solvers.md.
+ATOL = 1e-5
+#: a stalled line search at a residual below this many ATOLs counts as converged
+FLOOR_FACTOR = 10.0
+
+_REASONS = {v: k for k, v in vars(PETSc.SNES.ConvergedReason).items() if isinstance(v, int)}
+
+
+class NonlinearSolver:
+    """Owns the SNES, its KSP/PC and the Jacobian; ``problem`` supplies local physics.
+
+    Collective (construction and :meth:`solve`).
+    """
+
+    def __init__(self, problem: Problem, layout: Layout, prefix: str = "", near_null_space: bool = True):
+        self.problem = problem
+        self.layout = layout
+        self.mpi = layout.mpi
+        pat = problem.pattern
+        ensure_petsc_arrays(pat)
+        self.vals = np.zeros(pat.nnz)
+        self.A = layout.create_matrix(pat)
+        self.x = layout.create_vec()
+        self.r = layout.create_vec()
+        self._x_loc = np.empty((problem.n_nodes, 3))
+        self._domain_error = False
+        self.snes = PETSc.SNES().create(comm=layout.petsc_comm)
+        self.snes.setOptionsPrefix(prefix)
+        self.snes.setType("newtonls")
+        self.snes.setTolerances(rtol=1e-10, atol=ATOL, stol=1e-12, max_it=40)
+        self.snes.setObjective(self._objective)
+        self.snes.setFunction(self._function, self.r)
+        self.snes.setJacobian(self._jacobian, self.A, self.A)
+        # backtracking on the objective (energy); newtonls' default, made explicit
+        if hasattr(self.snes, "getLineSearch"):  # petsc4py >= 3.19
+            self.snes.getLineSearch().setType("bt")
+        else:
+            opts = PETSc.Options(prefix)
+            if not opts.hasName("snes_linesearch_type"):
+                opts["snes_linesearch_type"] = "bt"
+        ksp = self.snes.getKSP()
+        self._set_default_linear_solver(ksp)
+        self._near_null = near_null_space
+        self.snes.setLineSearchPreCheck(self._precheck)
+        self.snes.setFromOptions()
+        # the shifted solve of non-descent directions (see _precheck): its own KSP
+        self._shift_ksp = PETSc.KSP().create(comm=layout.petsc_comm)
+        self._shift_ksp.setOptionsPrefix(prefix + "shift_")
+        self._set_default_linear_solver(self._shift_ksp)
+        self._shift_ksp.setFromOptions()
+        self._shifted = None
+        self._y = self.x.duplicate()
+        self.n_shifted = 0
+        self._energy_x = np.nan
+
+    # -- defaults -------------------------------------------------------------------
+    def _set_default_linear_solver(self, ksp: PETSc.KSP) -> None:
+        """Direct LU with MUMPS where PETSc has it: fastest in docs/solvers.md's table.
+
+        Without MUMPS: PETSc's own LU in serial, SuperLU_DIST in parallel, else
+        block Jacobi with LU blocks (feature detection, not version checks).
+        """
+        ksp.setType("preonly")
+        pc = ksp.getPC()
+        if has_package("mumps"):
+            pc.setType("lu")
+            pc.setFactorSolverType("mumps")
+        elif self.mpi.size == 1:
+            pc.setType("lu")
+        elif has_package("superlu_dist"):
+            pc.setType("lu")
+            pc.setFactorSolverType("superlu_dist")
+        else:  # pragma: no cover - PETSc without parallel direct solvers
+            ksp.setType("gmres")
+            pc.setType("bjacobi")
+
+    # -- callbacks (collective) -------------------------------------------------------
+    def _local(self, X: PETSc.Vec) -> np.ndarray:
+        self._x_loc.reshape(-1)[:] = X.getArray(readonly=True)
+        return self._x_loc
+
+    def _objective(self, snes, X) -> float:
+        with _Event("Energy"):
+            e = self.problem.energy(self._local(X))
+        e = self.mpi.allreduce(e if np.isfinite(e) else np.inf)
+        return float(e)
+
+    def _function(self, snes, X, F) -> None:
+        with _Event("Residual"):
+            x = self._local(X)
+            r = F.getArray().reshape(-1, 3)
+            ok = self.problem.residual(x, r)
+        bad = self.mpi.allreduce(0 if ok else 1)
+        self._domain_error = bad > 0
+        if bad:
+            F.getArray()[:] = 0.0
+            set_function_domain_error(snes)
+
+    def _jacobian(self, snes, X, J, P) -> None:
+        with _Event("Assembly"):
+            self.problem.tangent(self._local(X), self.vals)
+            self.layout.set_matrix_values(P, self.problem.pattern, self.vals)
+        if J != P:  # pragma: no cover - matrix-free operators not used yet
+            J.assemble()
+
+    def _precheck(self, X, Y, *args) -> bool:
+        """Make the Newton direction a descent direction of the energy.
+
+        SNES passes Y = J⁻¹F (F = ∇E at X) and steps to X − λY. Away from equilibrium the tangent of a
+        pre-stressed body is indefinite along its (weakly dragged) rigid rotations, and Y
+        can point uphill. Then solve (J + τ D) Y = F, D = |diag J|, with τ = 1e-3, 1e-2,
+        ... until F·Y > 0 (a Levenberg-Marquardt shift). Collective.
+        """
+        F = self.r
+        if Y.dot(F) > 0.0:
+            return False
+        if self._shifted is None:
+            self._shifted = self.A.duplicate(copy=False)
+        d = self.A.getDiagonal()
+        d.abs()
+        tau = 1e-3
+        for _ in range(12):
+            self.A.copy(self._shifted, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+            dd = d.copy()
+            dd.scale(tau)
+            self._shifted.setDiagonal(dd, addv=PETSc.InsertMode.ADD_VALUES)
+            self._shift_ksp.setOperators(self._shifted)
+            self._shift_ksp.solve(F, self._y)
+            if self._y.dot(F) > 0.0:
+                self._y.copy(Y)
+                self.n_shifted += 1
+                return True
+            tau *= 10.0
+        return False
+
+    # -- solve --------------------------------------------------------------------------
+    def set_near_null_space(self, x_local: np.ndarray) -> None:
+        """Collective. Rigid-body modes at x for GAMG (used only when the PC is gamg)."""
+        pc = self.snes.getKSP().getPC()
+        if self._near_null and pc.getType() == "gamg":
+            self.A.setNearNullSpace(self.layout.rigid_body_modes(x_local))
+
+    def solve(self, x_local: np.ndarray) -> SolveResult:
+        """Collective. Solve from the guess x_local (n, 3); on success x_local is updated."""
+        self.problem.apply_constraints(x_local)
+        self.x.getArray()[:] = x_local.ravel()
+        self._domain_error = False
+        self.set_near_null_space(x_local)
+        with _Event("SNESSolve"):
+            try:
+                self.snes.solve(None, self.x)
+            except PETSc.Error as exc:  # a failed factorisation etc.: report, do not crash
+                return SolveResult(False, f"PETSc error {exc.ierr}", self.snes.getIterationNumber(),
+                                   self.snes.getLinearSolveIterations(), self._domain_error, np.nan)
+        reason = self.snes.getConvergedReason()
+        its = self.snes.getIterationNumber()
+        fnorm = float(self.snes.getFunctionNorm())
+        name = _REASONS.get(reason, str(reason))
+        atol = self.snes.getTolerances()[1]
+        if reason == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH and fnorm <= FLOOR_FACTOR * atol:
+            reason, name = 1, "CONVERGED_ENERGY_FLOOR"
+        result = SolveResult(reason > 0, name, its,
+                             self.snes.getLinearSolveIterations(),
+                             self._domain_error or reason == PETSc.SNES.ConvergedReason.DIVERGED_FUNCTION_DOMAIN,
+                             fnorm)
+        if result.converged:
+            x_local.ravel()[:] = self.x.getArray(readonly=True)
+        return result
+
+    def destroy(self) -> None:
+        for obj in (self.snes, self.A, self.x, self.r):
+            obj.destroy()
+
+
+class _Event:
+    def __init__(self, name):
+        self.ev = event(name)
+
+    def __enter__(self):
+        self.ev.begin()
+
+    def __exit__(self, *exc):
+        self.ev.end()
