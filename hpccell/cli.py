@@ -117,10 +117,11 @@ def _make_out(comm, out: str | None, default: str) -> Path:
 
 def _mesh(scene) -> int:
     from hpccell import mesh as M
-    m = M.ellipsoid_mesh(scene.semi_axes(), scene.mesh.surface_level, scene.mesh.layers)
+    m = M.ellipsoid_mesh(scene.semi_axes(), scene.mesh.surface_level, scene.mesh.layers,
+                         pole_refinement=scene.mesh.pole_refinement)
     q = M.quality(m.nodes, m.tets)
     print(f"surface level {scene.mesh.surface_level}, {scene.mesh.layers} layer(s), shell levels "
-          f"{M.shell_levels(scene.mesh.surface_level, scene.mesh.layers)}: {q}; "
+          f"{M.shell_levels(scene.mesh.surface_level, scene.mesh.layers, scene.mesh.pole_refinement)}: {q}; "
           f"{len(m.surface_nodes)} surface nodes, mean surface edge {M.mean_surface_edge(m.nodes, m.tris):.3f} µm, "
           f"volume {M.mesh_volume(m.nodes, m.tets):.2f} µm³ (sphere {scene.cell.volume:.2f})")
     return 0

@@ -5,8 +5,8 @@ A cell mesh is set by a *surface level* ``s`` (icosphere subdivision: 12, 42, 16
 
 * ``r = 1``: every surface triangle plus the centre node is one tet (the chapter's coarse
   mesh for ``s = 1``: 43 nodes, 80 tets).
-* ``r > 1``: concentric shells at radii ``k/r`` (k = 1..r). The outer shell has level ``s``;
-  inner shells coarsen (one icosphere level at a time, through a conforming transition
+* ``r > 1``: concentric shells (uniform radii k/r, or graded so the outermost layer is as
+  thick as the surface edge when r allows). The outer shell has level ``s``; inner shells coarsen (one icosphere level at a time, through a conforming transition
   layer) so that tangential and radial spacing stay alike, which keeps the tets shapely.
 
 Shape convention: ``nodes`` (n, 3) float64, ``tets`` (m, 4) int64 positively oriented,
@@ -93,20 +93,45 @@ def _orient_outward(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return tris
 
 
-def shell_levels(surface_level: int, layers: int) -> list[int]:
-    """Icosphere level of each shell k = 1..layers (index 0 = innermost)."""
+def shell_radii(surface_level: int, layers: int, pole_refinement: float = 1.0) -> np.ndarray:
+    """Radii (unit sphere) of shells k = 1..layers, innermost first.
+
+    Uniform (k / layers) when that already makes the outer layer no thicker than the
+    surface edge; otherwise graded geometrically so that the outermost layer is as thick
+    as the surface edge and the layers thicken inward (contact stresses live near the
+    surface, so that is where radial resolution pays).
+    """
     if layers < 1:
         raise ValueError(f"mesh.layers must be >= 1, got {layers}")
+    h = _ICO_EDGE / 2**surface_level / pole_refinement
+    if layers == 1 or layers * h >= 1.0:
+        return np.arange(1, layers + 1) / layers
+    from scipy.optimize import brentq
+    q = brentq(lambda q: h * (q**layers - 1.0) / (q - 1.0) - 1.0, 1.0 + 1e-12, 1.0 + 1.0 / h, xtol=1e-14)
+    thick = h * q ** np.arange(layers)  # outermost first
+    radii = 1.0 - np.concatenate([[0.0], np.cumsum(thick)[:-1]])
+    return np.sort(radii)
+
+
+def shell_levels(surface_level: int, layers: int, pole_refinement: float = 1.0) -> list[int]:
+    """Icosphere level of each shell k = 1..layers (index 0 = innermost).
+
+    The outer shell has the surface level; going inward a shell drops one level when its
+    tangential spacing would otherwise be finer than _ASPECT_TARGET⁻¹ times the radial
+    spacing below it.
+    """
+    radii = shell_radii(surface_level, layers, pole_refinement)
     levels = [surface_level]
-    for k in range(layers - 1, 0, -1):
-        want = math.ceil(math.log2(max(k * _ICO_EDGE / _ASPECT_TARGET, 1e-12)))
+    for k in range(layers - 2, -1, -1):
+        below = radii[k] - (radii[k - 1] if k > 0 else 0.0)
+        want = math.ceil(math.log2(max(radii[k] * _ICO_EDGE / (_ASPECT_TARGET * below), 1e-12)))
         levels.append(max(0, min(levels[-1], max(want, levels[-1] - 1))))
     return levels[::-1]
 
 
-def estimate_counts(surface_level: int, layers: int) -> tuple[int, int]:
+def estimate_counts(surface_level: int, layers: int, pole_refinement: float = 1.0) -> tuple[int, int]:
     """(nodes, tets) of a mesh, without building it."""
-    levels = shell_levels(surface_level, layers)
+    levels = shell_levels(surface_level, layers, pole_refinement)
     nodes = 1 + sum(surface_node_count(l) for l in levels)
     tets = 20 * 4 ** levels[0]
     for inner, outer in zip(levels[:-1], levels[1:]):
@@ -131,19 +156,27 @@ class Mesh:
 
 
 def ellipsoid_mesh(semi_axes, surface_level: int, layers: int = 1, centre=(0.0, 0.0, 0.0),
-                   rotation: np.ndarray | None = None) -> Mesh:
+                   rotation: np.ndarray | None = None, pole_refinement: float = 1.0) -> Mesh:
     """Tet mesh of an ellipsoid with the given semi-axes (µm), rotated then translated.
+
+    ``pole_refinement`` c >= 1 moves nodes toward the ±z poles (polar angle θ → θ − β
+    sin 2θ / 2, β = 1 − 1/c): spacing at the poles shrinks by c, at the equator it grows
+    by 2 − 1/c; the outer layer thickness follows the pole spacing. Meant for contact at
+    the poles (the compression test); 1 = uniform.
 
     Node sets: ``centre`` (the single centre node), ``surface`` (outer shell),
     ``top``/``bottom`` (surface nodes at the extreme ±z of the reference shape).
     """
-    levels = shell_levels(surface_level, layers)
+    if pole_refinement < 1.0:
+        raise ValueError(f"pole_refinement must be >= 1, got {pole_refinement}")
+    levels = shell_levels(surface_level, layers, pole_refinement)
+    radii = shell_radii(surface_level, layers, pole_refinement)
     nodes = [np.zeros((1, 3))]
     offsets = []
     n = 1
-    for k, lev in enumerate(levels, start=1):
+    for k, lev in enumerate(levels):
         ico = icosphere(lev)
-        nodes.append(ico.verts * (k / layers))
+        nodes.append(ico.verts * radii[k])
         offsets.append(n)
         n += len(ico.verts)
     nodes = np.concatenate(nodes)
@@ -163,6 +196,8 @@ def ellipsoid_mesh(semi_axes, surface_level: int, layers: int = 1, centre=(0.0, 
     tris = surf.tris + offsets[-1]
     surface = np.arange(offsets[-1], n, dtype=np.int64)
 
+    if pole_refinement > 1.0:
+        nodes = _refine_poles(nodes, 1.0 - 1.0 / pole_refinement)
     a = np.asarray(semi_axes, dtype=float)
     x = nodes * a
     if rotation is not None:
@@ -177,6 +212,17 @@ def ellipsoid_mesh(semi_axes, surface_level: int, layers: int = 1, centre=(0.0, 
         "bottom": surface[zs <= zs.min() + 1e-12],
     }
     return Mesh(x, tets, tris, node_sets)
+
+
+def _refine_poles(p: np.ndarray, beta: float) -> np.ndarray:
+    r = np.linalg.norm(p, axis=1)
+    out = p.copy()
+    ok = r > 0
+    theta = np.arccos(np.clip(p[ok, 2] / r[ok], -1.0, 1.0))
+    phi = np.arctan2(p[ok, 1], p[ok, 0])
+    t2 = theta - 0.5 * beta * np.sin(2.0 * theta)
+    out[ok] = r[ok, None] * np.column_stack([np.sin(t2) * np.cos(phi), np.sin(t2) * np.sin(phi), np.cos(t2)])
+    return out
 
 
 def _prism_tets(tris: np.ndarray, off_in: int, off_out: int) -> np.ndarray:

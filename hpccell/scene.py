@@ -34,6 +34,9 @@ class SceneError(ValueError):
         where = f"{source}: {key}: " if key else f"{source}: "
         super().__init__(where + message)
 
+    def __reduce__(self):  # survives the pickling of an MPI broadcast
+        return (type(self), (self.source, self.key, self.message))
+
 
 def param(default, *, unit: str = "", doc: str = "", gt=None, ge=None, lt=None, le=None,
           choices=None, length=None, item_choices=None):
@@ -74,6 +77,8 @@ class Material:
 class MeshSpec:
     surface_level: int = param(1, ge=0, doc="icosphere level: 12, 42, 162, 642, ... surface nodes")
     layers: int = param(1, ge=1, le=64, doc="radial layers (1 = one centre node)")
+    pole_refinement: float = param(1.0, ge=1.0, le=8.0,
+                                   doc="node spacing at the ±z poles is 1/c of the uniform one (1 = uniform)")
 
 
 @dataclass(frozen=True)
@@ -339,11 +344,12 @@ def _check_scene(scene: Scene, label: str) -> None:
     s, r = scene.mesh.surface_level, scene.mesh.layers
     if s > 12:
         raise SceneError(label, "mesh.surface_level", f"expected at most 12, got {s}")
-    nodes, _ = meshmod.estimate_counts(s, r)
+    nodes, _ = meshmod.estimate_counts(s, r, scene.mesh.pole_refinement)
     need = nodes * BYTES_PER_NODE
     have = machine_memory_bytes()
     if need > 0.8 * have:
-        top = max((lvl for lvl in range(0, 13) if meshmod.estimate_counts(lvl, r)[0] * BYTES_PER_NODE <= 0.8 * have),
+        top = max((lvl for lvl in range(0, 13)
+                   if meshmod.estimate_counts(lvl, r, scene.mesh.pole_refinement)[0] * BYTES_PER_NODE <= 0.8 * have),
                   default=0)
         raise SceneError(label, "mesh.surface_level",
                          f"a mesh of level {s} with {r} layers ({nodes:,} nodes) needs about "

@@ -75,7 +75,8 @@ class CompressionRun:
         self.R = sc.radius
         axes = sc.semi_axes()
         self.half_height = axes[2]
-        self.mesh = meshmod.ellipsoid_mesh(axes, sc.mesh.surface_level, sc.mesh.layers)
+        self.mesh = meshmod.ellipsoid_mesh(axes, sc.mesh.surface_level, sc.mesh.layers,
+                                           pole_refinement=sc.mesh.pole_refinement)
         part = contiguous_partition([3 * self.mesh.n_nodes], comm.size)
         mine = [c for c in range(1) if part[c] == comm.rank]
         self.store = CellStore.from_meshes(mine, [self.mesh for _ in mine], sc.material.lam, sc.material.mu)
