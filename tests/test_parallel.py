@@ -1,0 +1,44 @@
+"""MPI tests (run by scripts/test under mpirun at 2 and 3 ranks; marked 'parallel')."""
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from hpccell.parallel import on_root
+from hpccell.scene import SceneError, load_scene
+from hpccell.simulation import CompressionRun
+
+pytestmark = pytest.mark.parallel
+
+
+def _curve(comm, overrides):
+    run = CompressionRun(load_scene("compression", overrides), comm)
+    try:
+        recs = run.run(writers=False)
+        return np.array([[r.strain, r.force, r.newton_its] for r in recs]), run.store.n_cells
+    finally:
+        run.destroy()
+
+
+def test_compression_same_curve_on_all_ranks_as_on_one():
+    world = MPI.COMM_WORLD
+    assert world.size >= 2, "run me under mpirun -n 2 or 3"
+    ov = ["loading.steps=10", "mesh.surface_level=2", "mesh.layers=2"]
+    par, n_mine = _curve(world, ov)
+    owners = world.allgather(n_mine)
+    assert sorted(owners) == [0] * (world.size - 1) + [1]  # one rank owns the cell, the others nothing
+    ser, _ = _curve(MPI.COMM_SELF, ov) if world.rank == 0 else (None, None)
+    ser = world.bcast(ser, root=0)
+    assert np.allclose(par[:, 0], ser[:, 0], rtol=0, atol=1e-14)
+    assert np.allclose(par[:, 1], ser[:, 1], rtol=1e-7)
+    assert np.array_equal(par[:, 2], ser[:, 2])
+
+
+def test_scene_error_reaches_every_rank(tmp_path_factory):
+    world = MPI.COMM_WORLD
+    path = on_root(world, lambda: str(tmp_path_factory.mktemp("bad") / "bad.toml"))
+    if world.rank == 0:
+        open(path, "w").write("[material]\nmu = -1.0\n")
+    world.Barrier()
+    with pytest.raises(SceneError, match="material.mu"):
+        on_root(world, load_scene, path)
+    world.Barrier()  # every rank got here: nobody was left in a collective
