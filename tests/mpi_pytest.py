@@ -17,7 +17,7 @@ if comm.rank != 0:
     log = open(f"out/test-logs/np{comm.size}-rank{comm.rank}.log", "w")
     os.dup2(log.fileno(), 1)
     os.dup2(log.fileno(), 2)
-args = sys.argv[1:] + ["-p", "no:cacheprovider"]
+args = sys.argv[1:] + ["-p", "no:cacheprovider", "--color=no"]
 rc = int(pytest.main(args))
 worst = comm.allreduce(rc, op=MPI.MAX)
 sys.stdout.flush()
