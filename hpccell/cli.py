@@ -167,8 +167,12 @@ def reference_curve():
 
 
 def _plot_compression(run, out: Path) -> None:
-    from hpccell.io.plots import compression_plot
+    from hpccell.io.plots import compression_plot, force_time_plot
     sc = run.scene
+    if sc.loading.max_strain == 0.0:
+        force_time_plot(out / "compression.png", [0.0] + [r.time for r in run.records],
+                        [0.0] + [r.force for r in run.records], f"{sc.scene.name}: plate force")
+        return
     ref = reference_curve() if sc.cell.aspect == (1.0, 1.0, 1.0) else None
     compression_plot(out / "compression.png", [0.0] + [r.strain for r in run.records],
                      [0.0] + [r.force for r in run.records], run.R, sc.material.lam, sc.material.mu,

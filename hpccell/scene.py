@@ -181,6 +181,34 @@ def _sections():
     return [f for f in dataclasses.fields(Scene) if f.name != "source"]
 
 
+def reference_markdown() -> str:
+    """docs/scenes.md: every section and key with its default, unit, range and meaning."""
+    out = ["# Scene reference", "",
+           "Generated from `hpccell/scene.py` (`python -m hpccell.scene > docs/scenes.md`; a test keeps",
+           "this page in step with the code). Units: µm, kPa (= nN/µm²), nN, hours.", ""]
+    for sec in _sections():
+        cls = sec.default_factory
+        out += [f"## [{sec.name}]", "", "| key | default | unit | allowed | meaning |", "|---|---|---|---|---|"]
+        for f in dataclasses.fields(cls):
+            m = f.metadata
+            allowed = []
+            for op, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+                if m.get(op) is not None:
+                    allowed.append(f"{sym} {m[op]}")
+            if m.get("choices"):
+                allowed.append(" / ".join(m["choices"]))
+            if m.get("item_choices"):
+                allowed.append("items: " + " / ".join(m["item_choices"]))
+            if m.get("length"):
+                allowed.append(f"{m['length']} items")
+            out.append(f"| `{_toml_key(f.name)}` | `{_toml_value(f.default)}` | {m.get('unit', '')} | "
+                       f"{', '.join(allowed)} | {m.get('doc', '')} |")
+        out.append("")
+    out += ["A mesh whose estimated memory (about "
+            f"{BYTES_PER_NODE // 1000} kB per node) exceeds 80 % of this machine's memory is refused.", ""]
+    return "\n".join(out)
+
+
 def builtin_names() -> list[str]:
     return sorted(p.name[:-5] for p in resources.files("hpccell.scenes").iterdir() if p.name.endswith(".toml"))
 
@@ -355,3 +383,7 @@ def _check_scene(scene: Scene, label: str) -> None:
                          f"a mesh of level {s} with {r} layers ({nodes:,} nodes) needs about "
                          f"{need / 2**30:.0f} GiB, more than this machine's {have / 2**30:.0f} GiB can hold; "
                          f"expected at most {top} with mesh.layers = {r}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    print(reference_markdown(), end="")

@@ -125,3 +125,9 @@ def test_unreadable_scene_file(tmp_path):
 
 def test_defaults_scene_is_valid():
     assert Scene().material.lam == 40.3
+
+
+def test_docs_scene_reference_is_current():
+    from hpccell.scene import reference_markdown
+    doc = (ROOT / "docs" / "scenes.md").read_text(encoding="utf-8")
+    assert doc == reference_markdown(), "regenerate: .venv/bin/python -m hpccell.scene > docs/scenes.md"

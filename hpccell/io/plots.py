@@ -6,6 +6,22 @@ from pathlib import Path
 import numpy as np
 
 
+def force_time_plot(path: Path, time, force, title: str) -> None:
+    """Plate force against time (runs whose plates do not move, e.g. growth_plates)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.4, 4.6), dpi=120)
+    ax.plot(time, force, "o-", ms=3)
+    ax.set_xlabel("time (h)")
+    ax.set_ylabel("plate force (nN)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def compression_plot(path: Path, strain, force, radius: float, lam: float, mu: float, title: str,
                      reference: tuple[np.ndarray, np.ndarray] | None = None) -> None:
     import matplotlib
