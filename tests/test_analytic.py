@@ -88,10 +88,12 @@ def test_homogeneous_uniaxial_stretch(stretch):
     bottom = np.nonzero(np.isclose(X[:, 2], 0))[0]
     top = np.nonzero(np.isclose(X[:, 2], H))[0]
     origin = np.nonzero(np.all(np.isclose(X, 0), axis=1))[0]
+    # the node at (Lx, 0, 0) keeps y = 0: no rigid rotation about z (the exact solution obeys it)
+    on_x = np.nonzero(np.isclose(X[:, 1], 0) & np.isclose(X[:, 2], 0) & np.isclose(X[:, 0], X[:, 0].max()))[0]
     xt = X[top].copy()
     xt[:, 2] = stretch * H
     cons = [Dirichlet(bottom, X[bottom], components=(2,)), Dirichlet(top, xt, components=(2,)),
-            Dirichlet(origin, X[origin])]
+            Dirichlet(origin, X[origin]), Dirichlet(on_x, X[on_x], components=(1,))]
     x0 = X.copy()
     x0[:, 2] *= stretch
     el, x = _solve_relaxed(X, tets, 1.0, cons, x0, n_steps=6)
