@@ -68,11 +68,13 @@ SETS: dict[str, tuple[str, dict[str, str]]] = {
                 {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": "1e-8"}),
     "gmres-gamg": ("GMRES + GAMG (rigid-body near-null space)",
                    {"ksp_type": "gmres", "pc_type": "gamg", "ksp_rtol": "1e-8"}),
+    "minres-gamg": ("MINRES + GAMG (symmetric indefinite Krylov)",
+                    {"ksp_type": "minres", "pc_type": "gamg", "ksp_rtol": "1e-8"}),
     "cg-hypre": ("CG + hypre BoomerAMG",
                  {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg", "ksp_rtol": "1e-8"}),
 }
 DEFAULT_SETS = ["mumps-lu", "petsc-lu", "superlu-lu", "mumps-cholesky", "petsc-cholesky", "cg-bjacobi-icc",
-                "gmres-bjacobi-icc", "gmres-bjacobi-ilu", "cg-gamg", "gmres-gamg"]
+                "gmres-bjacobi-icc", "gmres-bjacobi-ilu", "cg-gamg", "gmres-gamg", "minres-gamg"]
 
 #: mesh presets: name -> scene overrides (on top of --set / the common loading overrides)
 MESHES = {
@@ -132,10 +134,20 @@ def one_run(mesh_name: str, set_name: str, overrides: list[str], args, comm) -> 
         deadline = time.perf_counter() + args.max_wall
         orig = run.try_step
 
+        failures: dict[str, int] = {}
+        ksp_reasons = {v: k for k, v in vars(PETSc.KSP.ConvergedReason).items() if isinstance(v, int)}
+
         def guarded(t0, t1, _orig=orig):  # stop a run that is too slow at the next attempt
             if time.perf_counter() > deadline:
                 raise Timeout(f"wall time over --max-wall {args.max_wall:g} s")
-            return _orig(t0, t1)
+            res, x_new = _orig(t0, t1)
+            if x_new is None:  # a failed attempt (the step is cut): why
+                why = res.reason
+                if "LINEAR" in why:
+                    kr = run.solver.snes.getKSP().getConvergedReason()
+                    why += f" (KSP {ksp_reasons.get(kr, kr)})"
+                failures[why] = failures.get(why, 0) + 1
+            return res, x_new
 
         run.try_step = guarded
         t0 = time.perf_counter()
@@ -147,6 +159,7 @@ def one_run(mesh_name: str, set_name: str, overrides: list[str], args, comm) -> 
         except Timeout as exc:
             status, error = "timeout", str(exc)
         row["wall_s"] = time.perf_counter() - t0
+        row["failed_attempts"] = failures
         recs = run.records
         row.update({
             "converged": status == "converged", "status": status, "error": error,
@@ -188,7 +201,7 @@ def git_commit() -> str | None:
 
 
 def table(rows: list[dict]) -> str:
-    hdr = (f"{'mesh':<6} {'dofs':>6} {'option set':<18} {'status':<9} {'wall s':>7} {'KSP s':>7} {'Newton':>6} "
+    hdr = (f"{'mesh':<6} {'dofs':>6} {'option set':<18} {'status':<9} {'wall s':>7} {'lin. s':>7} {'Newton':>6} "
            f"{'linear':>7} {'cuts':>4} {'shift':>5} {'F last (nN)':>12} {'ΔF/F':>8}")
     lines = [hdr, "-" * len(hdr)]
     ref: dict[str, float] = {}
@@ -201,7 +214,7 @@ def table(rows: list[dict]) -> str:
         fmt_f = f"{f:12.6f}" if f is not None else f"{'-':>12}"
         fmt_d = f"{d:8.1e}" if d is not None else f"{'-':>8}"
         lines.append(f"{r['mesh']:<6} {r.get('dofs', 0):>6} {r['set']:<18} {r['status']:<9} {r['wall_s']:7.2f} "
-                     f"{r.get('KSPSolve_s', 0.0):7.2f} {r.get('newton_its', 0):>6} {r.get('linear_its', 0):>7} "
+                     f"{r.get('KSPSolve_s', 0.0) + r.get('PCSetUp_s', 0.0):7.2f} {r.get('newton_its', 0):>6} {r.get('linear_its', 0):>7} "
                      f"{r.get('step_cuts', 0):>4} {r.get('shifted_directions', 0):>5} {fmt_f} {fmt_d}")
     return "\n".join(lines)
 
@@ -228,8 +241,8 @@ def main(argv=None) -> int:
                     help=f"comma-separated option sets (default: {','.join(DEFAULT_SETS)}; see --list)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help=f"extra scene overrides (after the presets and {' '.join(COMMON)})")
-    ap.add_argument("--max-wall", type=float, default=120.0,
-                    help="seconds after which a run stops at its next step attempt (default 120)")
+    ap.add_argument("--max-wall", type=float, default=30.0,
+                    help="seconds after which a run stops at its next step attempt (default 30)")
     ap.add_argument("--force-tol", type=float, default=1e-5,
                     help="relative force agreement a run needs to count as the same answer (default 1e-5)")
     ap.add_argument("--no-shift-mirror", action="store_true",
@@ -282,12 +295,15 @@ def main(argv=None) -> int:
         commands = old.get("meta", {}).get("commands", []) + commands
     if comm.rank == 0:
         print(f"compression scene, {COMMON}; {comm.size} rank(s); wall = the loading only (mesh and solver "
-              f"set-up excluded); KSP s = time in KSPSolve (factorisations included)")
+              f"set-up excluded); lin. s = time in KSPSolve + PCSetUp (factorisations, AMG set-up)")
         print(table(all_rows))
         best = best_by_mesh(all_rows, args.force_tol)
         for mesh, name in best.items():
             print(f"fastest converged set with the reference force (±{args.force_tol:g}) on '{mesh}': {name}")
         for r in rows:
+            if r.get("failed_attempts"):
+                print(f"  {r['mesh']} {r['set']}: failed attempts (cut steps): "
+                      + ", ".join(f"{k} x{v}" for k, v in r["failed_attempts"].items()))
             if not r.get("converged"):
                 print(f"  {r['mesh']} {r['set']}: {r['status']}: {r['error'][:300]}")
         if args.json:

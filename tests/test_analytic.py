@@ -106,3 +106,41 @@ def test_homogeneous_uniaxial_stretch(stretch):
     J = stretch * l2**2
     szz = (MU * (stretch**2 - 1) + LAM * np.log(J)) / J
     assert np.allclose(sigma[:, 2, 2], szz, rtol=1e-8)
+
+
+def test_solver_reports_a_domain_error_instead_of_nan():
+    """Starting inside the domain-error region: SNES stops with DIVERGED_FUNCTION_DOMAIN
+    on the rank, through SNESSetFunctionDomainError (petsc4py 3.18 lacks the wrapper)."""
+    m = M.ellipsoid_mesh((5.0, 5.0, 5.0), 1, 1)
+    el = NeoHookeanGrowth(m.nodes, m.tets, LAM, MU)
+    drag = Drag(M.nodal_volumes(m.nodes, m.tets, m.n_nodes), 1e-5)
+    pb = Problem(m.n_nodes, [el, drag])
+    solver = NonlinearSolver(pb, Layout(MPI.COMM_SELF, m.n_nodes), prefix="domain_")
+    pb.update(TermContext(dt=1.0, x_prev=m.nodes.copy()))
+    x = m.nodes.copy()
+    x[m.node_sets["centre"][0]] = 2.0 * m.nodes[m.node_sets["top"][0]]
+    res = solver.solve(x)
+    assert not res.converged and res.domain_error and res.reason == "DIVERGED_FUNCTION_DOMAIN"
+    assert np.isfinite(x).all()
+    solver.destroy()
+
+
+def test_energy_line_search_backs_off_an_inverting_step():
+    """A load step whose full Newton step would invert tets still converges: the energy
+    is +inf there and the backtracking line search shortens the step."""
+    m = M.ellipsoid_mesh((5.0, 5.0, 5.0), 2, 2)
+    el = NeoHookeanGrowth(m.nodes, m.tets, LAM, MU)
+    infinite = []
+    energy = el.energy
+    el.energy = lambda x: infinite.append(energy(x)) or infinite[-1]
+    drag = Drag(M.nodal_volumes(m.nodes, m.tets, m.n_nodes), 1e-3)
+    c = m.node_sets["centre"]
+    pb = Problem(m.n_nodes, [el, drag], [Dirichlet(c, m.nodes[c])])
+    solver = NonlinearSolver(pb, Layout(MPI.COMM_SELF, m.n_nodes), prefix="backoff_")
+    pb.update(TermContext(dt=1.0, x_prev=m.nodes.copy()))
+    x = m.nodes * 2.5  # far from equilibrium: full Newton steps overshoot through J = 0
+    res = solver.solve(x)
+    assert res.converged, res
+    assert np.inf in infinite  # some trial points were outside the domain ...
+    assert np.allclose(x, m.nodes, atol=1e-4)  # ... and were backed off
+    solver.destroy()
