@@ -204,8 +204,9 @@ def reference_markdown() -> str:
             out.append(f"| `{_toml_key(f.name)}` | `{_toml_value(f.default)}` | {m.get('unit', '')} | "
                        f"{', '.join(allowed)} | {m.get('doc', '')} |")
         out.append("")
-    out += ["A mesh whose estimated memory (about "
-            f"{BYTES_PER_NODE // 1000} kB per node) exceeds 80 % of this machine's memory is refused.", ""]
+    out += ["A mesh whose estimated peak memory (`estimate_run_bytes`: about 60 kB per node, growing like",
+            "n^(4/3) beyond 10^4 nodes with the direct solver's fill) exceeds 80 % of this machine's",
+            "memory is refused with the largest surface level that fits.", ""]
     return "\n".join(out)
 
 
@@ -356,9 +357,15 @@ def _coerce_scalar(raw, tp, meta, label, key):
     return value
 
 
-#: bytes per mesh node a run needs (matrix, its LU factors, element maps), measured on
-#: the compression scene with MUMPS (docs/solvers.md); used to refuse meshes that cannot fit
-BYTES_PER_NODE = 120_000
+def estimate_run_bytes(nodes: int) -> float:
+    """Peak memory of a single-cell run with the default direct solver (bytes).
+
+    Measured peak RSS of the compression scene with MUMPS LU (``/usr/bin/time -f %M``):
+    572 MB at 9,187 nodes (s=4, r=8) and 1,043 MB at 16,381 nodes (s=4, r=10, pole
+    refinement 3), about 60 kB per node above a ~150 MB interpreter baseline; LU fill of a
+    3-D mesh grows like n^(4/3), hence the cube-root factor beyond 10^4 nodes.
+    """
+    return 150e6 + 60e3 * nodes * max(1.0, nodes / 1e4) ** (1.0 / 3.0)
 
 
 def machine_memory_bytes() -> int:
@@ -373,11 +380,11 @@ def _check_scene(scene: Scene, label: str) -> None:
     if s > 12:
         raise SceneError(label, "mesh.surface_level", f"expected at most 12, got {s}")
     nodes, _ = meshmod.estimate_counts(s, r, scene.mesh.pole_refinement)
-    need = nodes * BYTES_PER_NODE
+    need = estimate_run_bytes(nodes)
     have = machine_memory_bytes()
     if need > 0.8 * have:
         top = max((lvl for lvl in range(0, 13)
-                   if meshmod.estimate_counts(lvl, r, scene.mesh.pole_refinement)[0] * BYTES_PER_NODE <= 0.8 * have),
+                   if estimate_run_bytes(meshmod.estimate_counts(lvl, r, scene.mesh.pole_refinement)[0]) <= 0.8 * have),
                   default=0)
         raise SceneError(label, "mesh.surface_level",
                          f"a mesh of level {s} with {r} layers ({nodes:,} nodes) needs about "

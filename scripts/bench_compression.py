@@ -13,7 +13,8 @@ done first so that numba's JIT / cache load is not in any timing. For each run:
   be a load step of every step count, which the script checks), its relative error
   against the FEBio tet10 reference curve (``hpccell.cli.reference_curve()``) and
   against a Richardson extrapolation of the three finest meshes at the largest step
-  count: the observed order p solves (F₁ − F₂)/(F₂ − F₃) = (h₁ᵖ − h₂ᵖ)/(h₂ᵖ − h₃ᵖ)
+  count (finest by h; levels sharing a surface level share h, and of those the one with
+  the most layers is used): the observed order p solves (F₁ − F₂)/(F₂ − F₃) = (h₁ᵖ − h₂ᵖ)/(h₂ᵖ − h₃ᵖ)
   (1 coarsest, 3 finest; h = ``run.h``) and F∞ = F₃ + (F₃ − F₂)/((h₂/h₃)ᵖ − 1). It is
   reported only when p is positive and finite; the JSON says why otherwise;
 * the whole force curve and F/F_Hertz at every step (``hpccell.analytic.hertz_force``).
@@ -38,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import hashlib
 import json
 import math
 import os
@@ -73,14 +75,21 @@ def parse_level(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected S,R (e.g. 3,4), got {text!r}") from None
 
 
-def git_commit() -> str | None:
+def git_state() -> dict | None:
+    """Commit, modified tracked files and a hash of their diff, taken when the runs start."""
     try:
         here = Path(__file__).resolve().parent.parent
-        out = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else None
+
+        def git(*a):
+            return subprocess.run(["git", "-C", str(here), *a], capture_output=True, text=True, timeout=10)
+
+        head = git("rev-parse", "--short", "HEAD")
+        if head.returncode != 0:
+            return None
+        modified = git("diff", "--name-only", "HEAD").stdout.split()
+        diff = git("diff", "HEAD").stdout
+        return {"commit": head.stdout.strip() + ("+dirty" if modified else ""), "modified": modified,
+                "diff_sha1": hashlib.sha1(diff.encode()).hexdigest() if modified else None}
     except Exception:  # noqa: BLE001 - metadata only
         return None
 
@@ -152,7 +161,14 @@ def observed_order(h, F) -> tuple[float | None, str]:
 
 
 def richardson(runs: list[dict], strains, steps_max: int) -> dict:
-    fin = sorted((r for r in runs if r["steps"] == steps_max and not r["failed"]), key=lambda r: -r["h_um"])
+    done = [r for r in runs if r["steps"] == steps_max and not r["failed"]]
+    # levels of one surface level share h: keep the one with the most nodes (most layers)
+    by_h = {}
+    for r in done:
+        k = round(r["h_um"], 9)
+        if k not in by_h or r["nodes"] > by_h[k]["nodes"]:
+            by_h[k] = r
+    fin = sorted(by_h.values(), key=lambda r: -r["h_um"])
     out = {"steps": steps_max}
     if len(fin) < 3:
         out["available"] = False
@@ -182,6 +198,7 @@ def plot(path: Path, data: dict, febio) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     strains = data["strains"]
     runs = [r for r in data["runs"] if not r["failed"]]
@@ -196,22 +213,24 @@ def plot(path: Path, data: dict, febio) -> None:
         for j, n in enumerate(steps):
             sel = sorted((r for r in runs if r["steps"] == n), key=lambda r: r["nodes"])
             w = [r["wall_s"] for r in sel]
-            err = [abs(r["err_ref"][key]) for r in sel]
+            err = [100 * abs(r["err_ref"][key]) for r in sel]
             ax.plot(w, err, "-", color=colors[j % len(colors)], alpha=0.7, label=f"{n} steps")
             for r in sel:
                 i = levels.index((r["s"], r["r"]))
-                ax.plot(r["wall_s"], abs(r["err_ref"][key]), markers[i % len(markers)],
+                ax.plot(r["wall_s"], 100 * abs(r["err_ref"][key]), markers[i % len(markers)],
                         color=colors[j % len(colors)], ms=7, mfc="none" if j else None)
         for i, (s, r) in enumerate(levels):
             nodes = next(x["nodes"] for x in runs if (x["s"], x["r"]) == (s, r))
             ax.plot([], [], markers[i % len(markers)], color="0.3", mfc="none", label=f"s={s} r={r} ({nodes} nodes)")
         if febio is not None and abs(febio[2] - e) < 1e-12:
-            ax.plot([febio[0]], [febio[1]], "*", color="k", ms=14,
+            ax.plot([febio[0]], [100 * febio[1]], "*", color="k", ms=14,
                     label=f"FEBio linear tets, 1 core ({febio[0]:g} s, {100 * febio[1]:g} %)")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("wall time of the whole run (s, one core)")
-        ax.set_ylabel(f"|force error| at {100 * e:g} % vs FEBio tet10 reference")
+        ax.set_ylabel(f"|force error| at {100 * e:g} % vs FEBio tet10 reference (%)")
+        ax.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
         ax.set_title(f"Δ/2R = {100 * e:g} %")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
@@ -256,6 +275,8 @@ def main(argv=None) -> int:
     for e in args.strains:
         ref[f"{e:g}"] = float(np.interp(e, ref_e, ref_f)) if ref_e.min() <= e <= ref_e.max() else None
 
+    state = git_state()
+    import hpccell
     # numba JIT / cache load, outside every timing
     t0 = time.perf_counter()
     one_run(["mesh.surface_level=1", "mesh.layers=1", "loading.steps=1", "loading.max_strain=0.05"])
@@ -329,7 +350,8 @@ def main(argv=None) -> int:
                                             "what": "FEBio fine linear-tet mesh on one core (project brief)"},
         "warmup_s": warm, "runs": runs,
         "meta": {"command": " ".join([Path(sys.executable).name] + sys.argv),
-                 "date": _dt.datetime.now().isoformat(timespec="seconds"), "commit": git_commit(),
+                 "date": _dt.datetime.now().isoformat(timespec="seconds"), "git_at_start": state,
+                 "hpccell": str(Path(hpccell.__file__).resolve().parent),
                  "host": platform.node(), "machine": platform.machine(), "processor": platform.processor(),
                  "cpu_count": os.cpu_count(), "python": platform.python_version(),
                  "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")},
