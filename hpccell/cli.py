@@ -152,7 +152,8 @@ def _run(scene, args, comm, log) -> int:
         on_root(comm, _plot_compression, run, out)
     run.destroy()
     log(f"results in {out}/ (compression.csv, steps.csv, summary.json"
-        f"{', compression.png' if scene.output.plot else ''}, scene.toml)")
+        f"{', compression.png' if scene.output.plot else ''}"
+        f"{', paraview/cells.xmf' if scene.output.every else ''}, scene.toml)")
     return status
 
 

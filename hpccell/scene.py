@@ -118,6 +118,7 @@ class Constraints:
 @dataclass(frozen=True)
 class Output:
     plot: bool = param(True, doc="write PNG plots")
+    every: int = param(1, ge=0, doc="ParaView (XDMF + HDF5) surfaces every N steps; 0 = none")
 
 
 @dataclass(frozen=True)

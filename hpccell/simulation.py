@@ -22,6 +22,7 @@ from hpccell import mesh as meshmod
 from hpccell.analytic import young_poisson
 from hpccell.cells import CellStore
 from hpccell.io.series import CSVSeries
+from hpccell.io.xdmf import SurfaceSeries
 from hpccell.parallel import Log, on_root
 from hpccell.petsc import Layout
 from hpccell.physics.base import TermContext
@@ -159,10 +160,14 @@ class CompressionRun:
         """Collective. The whole loading; raises StepFailure when a step cannot be taken."""
         sc = self.scene
         L = sc.loading
-        series = steps = None
+        series = steps = surfaces = None
         if writers and self.out is not None:
             series = CSVSeries(self.comm, self.out / "compression.csv", COMPRESSION_COLUMNS)
             steps = CSVSeries(self.comm, self.out / "steps.csv", STEP_COLUMNS)
+            if sc.output.every > 0:
+                on_root(self.comm, lambda: (self.out / "paraview").mkdir(exist_ok=True))
+                surfaces = SurfaceSeries(self.comm, self.out / "paraview", "cells")
+                self.write_surfaces(surfaces, 0.0)
         self.log(f"{sc.scene.name}: {self.quality}; κ = {self.kappa:.4g} kPa/µm, "
                  f"{self.comm.size} rank(s), {L.steps} steps")
         wall0 = time.perf_counter()
@@ -203,6 +208,8 @@ class CompressionRun:
                     steps.append((rec.step, rec.time, rec.strain, rec.force, rec.force_bottom, rec.penetration,
                                    rec.g, rec.volume, rec.min_J, rec.newton_its, rec.linear_its, rec.cuts,
                                    rec.shifted, rec.wall))
+                if surfaces is not None and (k % sc.output.every == 0 or k == L.steps):
+                    self.write_surfaces(surfaces, t)
                 if k == 1 or k == L.steps or k % max(1, L.steps // 10) == 0:
                     eta = rec.wall / k * (L.steps - k)
                     self.log(f"step {k:4d}/{L.steps}  ε = {rec.strain:.3f}  F = {rec.force:10.4f} nN  "
@@ -213,6 +220,33 @@ class CompressionRun:
                 series.close()
                 steps.close()
         return self.records
+
+    def pressures(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean pressure p = −tr σ / 3 (kPa) per node (volume-weighted over its tets) and
+        per cell (volume-weighted over the cell)."""
+        st = self.store
+        if st.n_cells == 0:
+            return np.zeros(0), np.zeros(0)
+        sigma = self.elastic.cauchy_stress(st.x)
+        p = -np.trace(sigma, axis1=1, axis2=2) / 3.0
+        v = meshmod.tet_volumes(st.x, st.tets)
+        node_w = np.zeros(st.n_nodes)
+        node_p = np.zeros(st.n_nodes)
+        np.add.at(node_w, st.tets.ravel(), np.repeat(v, 4))
+        np.add.at(node_p, st.tets.ravel(), np.repeat(p * v, 4))
+        cell = st.cell_of_tet()
+        cell_p = np.bincount(cell, weights=p * v, minlength=st.n_cells) / np.bincount(cell, weights=v,
+                                                                                       minlength=st.n_cells)
+        return node_p / np.maximum(node_w, 1e-300), cell_p
+
+    def write_surfaces(self, surfaces: SurfaceSeries, t: float) -> None:
+        """Collective. Cell surfaces with displacement, pressure, cell id and owner rank."""
+        st = self.store
+        node_p, cell_p = self.pressures()
+        cell_of_tri = np.repeat(np.arange(st.n_cells), np.diff(st.tri_ptr))
+        surfaces.write(t, st.x, st.tris, {"displacement_um": st.x - st.X, "pressure_kPa": node_p}, cell_of_tri,
+                       {"cell_id": st.ids.astype(np.int64), "pressure_kPa": cell_p,
+                        "owner_rank": np.full(st.n_cells, self.comm.rank, dtype=np.int64)})
 
     def _record(self, k, t, its, lits, cuts, shifted, wall) -> StepRecord:
         x = self.store.x

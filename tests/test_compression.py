@@ -153,3 +153,29 @@ def test_step_control_refuses_cleanly(tmp_path):
     assert "run stopped: step 1" in r.stderr and "loading.max_cuts = 0" in r.stderr
     assert "Traceback" not in r.stderr
     assert (tmp_path / "o" / "FAILED").exists() and (tmp_path / "o" / "summary.json").exists()
+
+
+def test_paraview_files_describe_the_surfaces(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    from hpccell.io.xdmf import read_step
+    sc = load_scene("compression", ["loading.steps=4", "output.every=2"])
+    run = CompressionRun(sc, MPI.COMM_SELF, tmp_path)
+    try:
+        run.run()
+    finally:
+        run.destroy()
+    pv = tmp_path / "paraview"
+    steps = sorted(pv.glob("cells_*.h5"))
+    assert [p.name for p in steps] == ["cells_00000.h5", "cells_00001.h5", "cells_00002.h5"]  # t=0, steps 2, 4
+    root = ET.parse(pv / "cells.xmf").getroot()
+    grids = root.findall(".//Grid[@GridType='Uniform']")
+    assert [float(g.find("Time").get("Value")) for g in grids] == [0.0, 0.5, 1.0]
+    last = read_step(steps[-1])
+    assert last["geometry"].shape == (42, 3) and last["topology"].shape == (80, 3)
+    assert np.allclose(last["geometry"][:, 2].max(), 8.44 * 0.5, atol=0.1)  # pressed to half the height
+    assert last["node/pressure_kPa"].max() > 0 and np.isfinite(last["cell/pressure_kPa"]).all()
+    for item in root.iter("DataItem"):  # every referenced dataset exists with the declared shape
+        fname, dset = item.text.split(":")
+        data = read_step(pv / fname)[dset.lstrip("/")]
+        assert list(data.shape) == [int(d) for d in item.get("Dimensions").split()]
