@@ -135,13 +135,16 @@ def one_run(mesh_name: str, set_name: str, overrides: list[str], args, comm) -> 
         orig = run.try_step
 
         failures: dict[str, int] = {}
+        accepted: dict[str, int] = {}
         ksp_reasons = {v: k for k, v in vars(PETSc.KSP.ConvergedReason).items() if isinstance(v, int)}
 
         def guarded(t0, t1, _orig=orig):  # stop a run that is too slow at the next attempt
             if time.perf_counter() > deadline:
                 raise Timeout(f"wall time over --max-wall {args.max_wall:g} s")
             res, x_new = _orig(t0, t1)
-            if x_new is None:  # a failed attempt (the step is cut): why
+            if x_new is not None:
+                accepted[res.reason] = accepted.get(res.reason, 0) + 1
+            else:  # a failed attempt (the step is cut): why
                 why = res.reason
                 if "LINEAR" in why:
                     kr = run.solver.snes.getKSP().getConvergedReason()
@@ -160,6 +163,7 @@ def one_run(mesh_name: str, set_name: str, overrides: list[str], args, comm) -> 
             status, error = "timeout", str(exc)
         row["wall_s"] = time.perf_counter() - t0
         row["failed_attempts"] = failures
+        row["converged_reasons"] = accepted
         recs = run.records
         row.update({
             "converged": status == "converged", "status": status, "error": error,
@@ -266,6 +270,7 @@ def main(argv=None) -> int:
         ap.error(f"unknown option set(s) {', '.join(bad)}; choose from {', '.join(SETS)}")
     comm = MPI.COMM_WORLD
     PETSc.Log.begin()
+    load0 = os.getloadavg()
     if not args.no_warmup:  # numba cache load, PETSc/MUMPS first use: not in any timing
         w = load_scene("compression", ["loading.steps=2", "output.plot=false"])
         wr = CompressionRun(w, comm)
@@ -297,6 +302,9 @@ def main(argv=None) -> int:
         print(f"compression scene, {COMMON}; {comm.size} rank(s); wall = the loading only (mesh and solver "
               f"set-up excluded); lin. s = time in KSPSolve + PCSetUp (factorisations, AMG set-up)")
         print(table(all_rows))
+        floor = sum(r.get("converged_reasons", {}).get("CONVERGED_ENERGY_FLOOR", 0) for r in rows)
+        solves = sum(sum(r.get("converged_reasons", {}).values()) for r in rows)
+        print(f"accepted solves: {solves}, of which CONVERGED_ENERGY_FLOOR: {floor}")
         best = best_by_mesh(all_rows, args.force_tol)
         for mesh, name in best.items():
             print(f"fastest converged set with the reference force (±{args.force_tol:g}) on '{mesh}': {name}")
@@ -314,7 +322,8 @@ def main(argv=None) -> int:
                             "python": platform.python_version(),
                      "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}, "common_overrides": COMMON,
                             "meshes": MESHES, "shift_mirror": not args.no_shift_mirror,
-                            "max_wall_s": args.max_wall, "force_tol": args.force_tol}}
+                            "max_wall_s": args.max_wall,
+                            "loadavg_start_end": [load0[0], os.getloadavg()[0]], "force_tol": args.force_tol}}
             p = Path(args.json)
             p.parent.mkdir(parents=True, exist_ok=True)
             p.write_text(json.dumps(out, indent=2, default=_json_default) + "\n")
