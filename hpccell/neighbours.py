@@ -1,0 +1,163 @@
+"""Neighbour search between cells (no PETSc, no MPI): which cells, nodes and triangles
+may interact.
+
+Broad phase: every cell's bounding sphere (centre = mean of its surface nodes, radius =
+farthest surface node) inflated by the interaction range plus a skin; two cells are a
+candidate pair when their inflated spheres overlap (a k-d tree over the centres keeps the
+cost per cell flat as the cluster grows). The list is a Verlet list: it stays valid until
+some node has moved more than half the skin since it was built, and only then is rebuilt.
+
+Narrow phase, per candidate pair: node-triangle candidates (a surface node of one cell
+within range + skin of a triangle's centre of the other, inflated by the triangle's
+circumradius) for contact, and triangle-triangle candidates (centres closer than range +
+skin) for adhesion.
+
+Shape convention: positions (n, 3) float64 in µm; ``node_ptr``/``tri_ptr`` (n_cells + 1)
+offsets of each cell's nodes and surface triangles; ``tris`` (k, 3) store-local node ids.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass
+class BoundingSpheres:
+    centres: np.ndarray  # (n_cells, 3)
+    radii: np.ndarray  # (n_cells,)
+
+
+def bounding_spheres(x: np.ndarray, tris: np.ndarray, tri_ptr: np.ndarray) -> BoundingSpheres:
+    """Centre (mean of surface nodes) and radius (farthest surface node) of every cell."""
+    n_cells = len(tri_ptr) - 1
+    cell_of_tri = np.repeat(np.arange(n_cells), np.diff(tri_ptr))
+    nodes = tris.ravel()
+    cell_of_node = np.repeat(cell_of_tri, 3)
+    # unique surface nodes per cell (a node belongs to one cell)
+    uniq, first = np.unique(nodes, return_index=True)
+    owner = cell_of_node[first]
+    counts = np.bincount(owner, minlength=n_cells)
+    centres = np.zeros((n_cells, 3))
+    for k in range(3):
+        centres[:, k] = np.bincount(owner, weights=x[uniq, k], minlength=n_cells)
+    centres /= np.maximum(counts, 1)[:, None]
+    d = np.linalg.norm(x[uniq] - centres[owner], axis=1)
+    radii = np.zeros(n_cells)
+    np.maximum.at(radii, owner, d)
+    return BoundingSpheres(centres, radii)
+
+
+def candidate_pairs(spheres: BoundingSpheres, reach: float) -> np.ndarray:
+    """(k, 2) cell index pairs (i < j) whose spheres, each inflated by ``reach``/2, overlap:
+    |c_i − c_j| < r_i + r_j + reach. Sorted lexicographically (deterministic)."""
+    n = len(spheres.radii)
+    if n < 2:
+        return np.empty((0, 2), dtype=np.int64)
+    tree = cKDTree(spheres.centres)
+    rmax = float(spheres.radii.max())
+    pairs = tree.query_pairs(2.0 * rmax + reach, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.empty((0, 2), dtype=np.int64)
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = np.linalg.norm(spheres.centres[i] - spheres.centres[j], axis=1)
+    keep = d < spheres.radii[i] + spheres.radii[j] + reach
+    pairs = np.sort(pairs[keep], axis=1).astype(np.int64)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    return pairs[order]
+
+
+def node_triangle_candidates(x, nodes_a: np.ndarray, tris_b: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """(node, triangle) index pairs: nodes of cell A within ``reach`` of a triangle of
+    cell B (triangle centre distance minus its circumradius). Returns arrays of indices
+    into ``nodes_a`` and ``tris_b``."""
+    if len(nodes_a) == 0 or len(tris_b) == 0:
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    p = x[tris_b]
+    c = p.mean(axis=1)
+    circ = np.linalg.norm(p - c[:, None, :], axis=2).max(axis=1)
+    tree = cKDTree(c)
+    hits = tree.query_ball_point(x[nodes_a], reach + float(circ.max()))
+    ni = np.repeat(np.arange(len(nodes_a)), [len(h) for h in hits])
+    ti = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits]) if len(ni) else np.empty(0, np.int64)
+    if len(ni):
+        d = np.linalg.norm(x[nodes_a[ni]] - c[ti], axis=1)
+        keep = d <= reach + circ[ti]
+        ni, ti = ni[keep], ti[keep]
+    return ni.astype(np.int64), ti.astype(np.int64)
+
+
+def triangle_pair_candidates(x, tris_a: np.ndarray, tris_b: np.ndarray, reach: float) -> np.ndarray:
+    """(k, 2) pairs (triangle of A, triangle of B) with centres closer than ``reach``."""
+    if len(tris_a) == 0 or len(tris_b) == 0:
+        return np.empty((0, 2), dtype=np.int64)
+    ca = x[tris_a].mean(axis=1)
+    cb = x[tris_b].mean(axis=1)
+    ta, tb = cKDTree(ca), cKDTree(cb)
+    sm = ta.sparse_distance_matrix(tb, reach, output_type="ndarray")
+    out = np.column_stack([sm["i"], sm["j"]]).astype(np.int64)
+    return out[np.lexsort((out[:, 1], out[:, 0]))]
+
+
+class VerletList:
+    """Candidate cell pairs that stay valid until a node has moved more than skin/2.
+
+    ``interaction_range`` (µm): the largest distance at which two surfaces interact
+    (contact: 0 plus a tolerance; adhesion: δ₀). ``skin`` (µm) > 0.
+    """
+
+    def __init__(self, interaction_range: float, skin: float):
+        if skin <= 0:
+            raise ValueError(f"skin must be > 0 µm, got {skin}")
+        if interaction_range < 0:
+            raise ValueError(f"interaction range must be >= 0 µm, got {interaction_range}")
+        self.range = float(interaction_range)
+        self.skin = float(skin)
+        self.pairs = np.empty((0, 2), dtype=np.int64)
+        self.x_built: np.ndarray | None = None
+        self.builds = 0
+        self.checks = 0
+
+    def needs_rebuild(self, x: np.ndarray) -> bool:
+        if self.x_built is None or self.x_built.shape != x.shape:
+            return True
+        moved = np.einsum("ij,ij->i", x - self.x_built, x - self.x_built)
+        return bool(moved.size and moved.max() > (0.5 * self.skin) ** 2)
+
+    def update(self, x: np.ndarray, tris: np.ndarray, tri_ptr: np.ndarray, force: bool = False) -> bool:
+        """Rebuild the pair list if needed (or forced); returns whether it was rebuilt."""
+        self.checks += 1
+        if not force and not self.needs_rebuild(x):
+            return False
+        self.pairs = candidate_pairs(bounding_spheres(x, tris, tri_ptr), self.range + self.skin)
+        self.x_built = x.copy()
+        self.builds += 1
+        return True
+
+
+def cluster_node_triangle_candidates(x: np.ndarray, tris: np.ndarray, tri_ptr: np.ndarray,
+                                     reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """All (surface node, triangle) candidates between *different* cells, in one pass.
+
+    One k-d tree over every triangle centre, queried by every surface node within
+    ``reach`` + the largest circumradius, then filtered exactly; cost per cell is flat in
+    the cluster size. Returns (node ids, triangle ids), sorted by node then triangle.
+    """
+    n_cells = len(tri_ptr) - 1
+    if n_cells < 2 or len(tris) == 0:
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    cell_of_tri = np.repeat(np.arange(n_cells), np.diff(tri_ptr))
+    nodes, first = np.unique(tris.ravel(), return_index=True)
+    cell_of_node = np.repeat(cell_of_tri, 3)[first]
+    p = x[tris]
+    c = p.mean(axis=1)
+    circ = np.linalg.norm(p - c[:, None, :], axis=2).max(axis=1)
+    hits = cKDTree(c).query_ball_point(x[nodes], reach + float(circ.max()), return_sorted=True)
+    lens = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
+    ni = np.repeat(np.arange(len(nodes)), lens)
+    ti = np.fromiter((t for h in hits for t in h), dtype=np.int64, count=int(lens.sum()))
+    keep = cell_of_node[ni] != cell_of_tri[ti]
+    ni, ti = ni[keep], ti[keep]
+    keep = np.linalg.norm(x[nodes[ni]] - c[ti], axis=1) <= reach + circ[ti]
+    return nodes[ni[keep]], ti[keep]

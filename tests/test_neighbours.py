@@ -1,0 +1,108 @@
+"""Neighbour search: the k-d-tree broad and narrow phases agree with brute force, and
+the Verlet list rebuilds exactly when a node has moved more than half the skin."""
+import itertools
+
+import numpy as np
+import pytest
+
+from hpccell import mesh as M
+from hpccell.cells import CellStore
+from hpccell.neighbours import (VerletList, bounding_spheres, candidate_pairs, node_triangle_candidates,
+                                triangle_pair_candidates)
+
+RNG = np.random.default_rng(7)
+
+
+def lattice(n_side, spacing=10.0, radius=5.2, level=1, jitter=0.5):
+    meshes = []
+    for idx in itertools.product(range(n_side), repeat=3):
+        centre = np.array(idx, float) * spacing + RNG.uniform(-jitter, jitter, 3)
+        meshes.append(M.ellipsoid_mesh((radius, radius * 0.9, radius * 1.1), level, 1, centre=centre))
+    return CellStore.from_meshes(np.arange(len(meshes)), meshes, 40.3, 4.48)
+
+
+def _brute_pairs(x, store, reach):
+    out = []
+    for i in range(store.n_cells):
+        for j in range(i + 1, store.n_cells):
+            a = np.unique(store.tris[store.tri_ptr[i]:store.tri_ptr[i + 1]])
+            b = np.unique(store.tris[store.tri_ptr[j]:store.tri_ptr[j + 1]])
+            d = np.linalg.norm(x[a][:, None] - x[b][None], axis=2).min()
+            out.append((i, j, d))
+    return out
+
+
+def test_bounding_spheres_contain_every_surface_node():
+    st = lattice(2)
+    sph = bounding_spheres(st.x, st.tris, st.tri_ptr)
+    for c in range(st.n_cells):
+        nodes = np.unique(st.tris[st.tri_ptr[c]:st.tri_ptr[c + 1]])
+        assert np.allclose(sph.centres[c], st.x[nodes].mean(axis=0))
+        assert np.linalg.norm(st.x[nodes] - sph.centres[c], axis=1).max() == pytest.approx(sph.radii[c])
+
+
+@pytest.mark.parametrize("reach", [0.0, 0.5, 3.0])
+def test_candidate_pairs_contain_every_close_pair(reach):
+    st = lattice(3)
+    pairs = {tuple(p) for p in candidate_pairs(bounding_spheres(st.x, st.tris, st.tri_ptr), reach)}
+    for i, j, d in _brute_pairs(st.x, st, reach):
+        if d < reach:
+            assert (i, j) in pairs  # never miss an interacting pair
+    sph = bounding_spheres(st.x, st.tris, st.tri_ptr)
+    for i, j in pairs:  # and every listed pair really overlaps as inflated spheres
+        assert np.linalg.norm(sph.centres[i] - sph.centres[j]) < sph.radii[i] + sph.radii[j] + reach
+
+
+def test_empty_and_single_cell():
+    assert candidate_pairs(bounding_spheres(*(lambda s: (s.x, s.tris, s.tri_ptr))(lattice(1))), 1.0).shape == (0, 2)
+
+
+def test_narrow_phase_against_brute_force():
+    st = lattice(2, spacing=10.0, radius=5.3, level=2)
+    reach = 0.8
+    for i, j in candidate_pairs(bounding_spheres(st.x, st.tris, st.tri_ptr), reach):
+        na = np.unique(st.tris[st.tri_ptr[i]:st.tri_ptr[i + 1]])
+        tb = st.tris[st.tri_ptr[j]:st.tri_ptr[j + 1]]
+        ni, ti = node_triangle_candidates(st.x, na, tb, reach)
+        got = set(zip(ni.tolist(), ti.tolist()))
+        # brute force: node-to-triangle distance bounded below by |x - c| - circumradius
+        p = st.x[tb]
+        c = p.mean(axis=1)
+        circ = np.linalg.norm(p - c[:, None], axis=2).max(axis=1)
+        for a in range(len(na)):
+            d = np.linalg.norm(st.x[na[a]] - c, axis=1)
+            for t in np.nonzero(d <= reach + circ)[0]:
+                assert (a, int(t)) in got
+        assert len(got) == int(sum(((np.linalg.norm(st.x[na][:, None] - c[None], axis=2)) <= reach + circ).ravel()))
+        ta = st.tris[st.tri_ptr[i]:st.tri_ptr[i + 1]]
+        tt = triangle_pair_candidates(st.x, ta, tb, 2.0)
+        ca, cb = st.x[ta].mean(axis=1), st.x[tb].mean(axis=1)
+        want = np.argwhere(np.linalg.norm(ca[:, None] - cb[None], axis=2) <= 2.0)
+        assert np.array_equal(tt, want[np.lexsort((want[:, 1], want[:, 0]))])
+
+
+def test_verlet_list_rebuilds_only_past_half_the_skin():
+    st = lattice(2)
+    v = VerletList(interaction_range=0.5, skin=1.0)
+    assert v.update(st.x, st.tris, st.tri_ptr) and v.builds == 1
+    x = st.x.copy()
+    x[3] += [0.49, 0.0, 0.0]
+    assert not v.update(x, st.tris, st.tri_ptr) and v.builds == 1
+    x[3] += [0.02, 0.0, 0.0]
+    assert v.update(x, st.tris, st.tri_ptr) and v.builds == 2
+    with pytest.raises(ValueError):
+        VerletList(0.5, 0.0)
+
+
+def test_verlet_list_stays_valid_between_rebuilds():
+    """Random motions below skin/2: no pair within range is ever missing from the list."""
+    st = lattice(2, spacing=10.6)
+    v = VerletList(interaction_range=0.3, skin=1.2)
+    x = st.x.copy()
+    for _ in range(6):
+        x = x + RNG.uniform(-0.1, 0.1, x.shape)
+        v.update(x, st.tris, st.tri_ptr)
+        listed = {tuple(p) for p in v.pairs}
+        for i, j, d in _brute_pairs(x, st, 0.3):
+            if d < 0.3:
+                assert (i, j) in listed
