@@ -42,3 +42,37 @@ def test_scene_error_reaches_every_rank(tmp_path_factory):
     with pytest.raises(SceneError, match="material.mu"):
         on_root(world, load_scene, path)
     world.Barrier()  # every rank got here: nobody was left in a collective
+
+
+def test_outputs_under_mpi_match_one_rank(tmp_path_factory):
+    """Writers on several ranks (the ones without cells take part): the CSV equals the
+    one-rank run and the ParaView step files hold the whole surface."""
+    from hpccell.io.xdmf import read_step
+    world = MPI.COMM_WORLD
+    base = on_root(world, lambda: tmp_path_factory.mktemp("mpi_out"))
+    sc = load_scene("compression", ["loading.steps=4", "output.every=2"])
+    outs = {}
+    for label, comm in (("par", world), ("ser", MPI.COMM_SELF if world.rank == 0 else None)):
+        if comm is None:
+            continue
+        out = base / label
+        if comm.rank == 0:
+            out.mkdir(exist_ok=True)
+        comm.Barrier()
+        run = CompressionRun(sc, comm, out)
+        try:
+            run.run()
+        finally:
+            run.destroy()
+        outs[label] = out
+    world.Barrier()
+    checks = None
+    if world.rank == 0:  # read on rank 0, then every rank asserts (no rank left in a collective)
+        par = np.loadtxt(outs["par"] / "compression.csv", delimiter=",", skiprows=1)
+        ser = np.loadtxt(outs["ser"] / "compression.csv", delimiter=",", skiprows=1)
+        last = read_step(outs["par"] / "paraview" / "cells_00002.h5")
+        checks = (par.shape, ser.shape, bool(np.allclose(par, ser, rtol=1e-7)), last["geometry"].shape,
+                  np.unique(last["cell/owner_rank"]).tolist())
+    shape_par, shape_ser, same, geo, owners = world.bcast(checks, root=0)
+    assert shape_par == shape_ser == (4, 3) and same
+    assert geo == (42, 3) and len(owners) == 1 and 0 <= owners[0] < world.size
