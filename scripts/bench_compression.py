@@ -26,7 +26,14 @@ run, ``--febio SECONDS ERROR``, marked on the panel of its strain) and ``--targe
 FILE`` (the curve of the finest mesh at the largest step count, columns
 relative_diameter_change,force_nN: a calibration target for ``hpccell calibrate``).
 ``--set section.key=value`` overrides every run's scene (penalty, drag, pole refinement).
-Units: µm, kPa, nN, s (wall time).
+``--from-json A.json B.json ...`` runs nothing and redoes table, Richardson, chart and
+JSON from earlier results (e.g. to put the slow fine meshes, run once, beside the
+default sweep); ``--richardson-levels`` / ``--richardson-steps`` pick the extrapolation's
+three levels and step count.
+Units: µm, kPa, nN, s (wall time). One rank, and one BLAS/OpenMP thread unless
+OMP_NUM_THREADS / OPENBLAS_NUM_THREADS / MKL_NUM_THREADS are set (the JSON records them
+and the load average at start and end: timings on a shared machine are only as good as
+its load).
 
     .venv/bin/python scripts/bench_compression.py --json docs/data/bench_compression.json \\
         --png docs/img/bench_compression.png
@@ -34,6 +41,9 @@ Units: µm, kPa, nN, s (wall time).
     .venv/bin/python scripts/bench_compression.py --levels 3,4 --steps 8 --set plates.penalty_factor=300
     .venv/bin/python scripts/bench_compression.py --levels 4,8 --steps 10 --max-strain 0.5 \\
         --target-csv docs/data/calibration_target_fine.csv
+    .venv/bin/python scripts/bench_compression.py --from-json docs/data/bench_compression.json \\
+        docs/data/bench_compression_fine.json --richardson-levels 3,4 4,8 5,12 --richardson-steps 4 \\
+        --png docs/img/bench_compression_all.png
 """
 from __future__ import annotations
 
@@ -49,7 +59,11 @@ import sys
 import time
 from pathlib import Path
 
-import petsc4py
+# one core, as FEBio's comparison run: one BLAS/OpenMP thread unless the caller says otherwise
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import petsc4py  # noqa: E402
 
 petsc4py.init(sys.argv[:1])
 
@@ -160,21 +174,32 @@ def observed_order(h, F) -> tuple[float | None, str]:
     return brentq(g, 1e-9, hi, xtol=1e-12), ""
 
 
-def richardson(runs: list[dict], strains, steps_max: int) -> dict:
+def richardson(runs: list[dict], strains, steps_max: int, levels=None) -> dict:
     done = [r for r in runs if r["steps"] == steps_max and not r["failed"]]
-    # levels of one surface level share h: keep the one with the most nodes (most layers)
-    by_h = {}
-    for r in done:
-        k = round(r["h_um"], 9)
-        if k not in by_h or r["nodes"] > by_h[k]["nodes"]:
-            by_h[k] = r
-    fin = sorted(by_h.values(), key=lambda r: -r["h_um"])
     out = {"steps": steps_max}
-    if len(fin) < 3:
-        out["available"] = False
-        out["why"] = f"needs three mesh levels at {steps_max} steps, have {len(fin)}"
-        return out
-    three = fin[-3:]
+    if levels:
+        pick = {(r["s"], r["r"]): r for r in done}
+        missing = [lv for lv in levels if tuple(lv) not in pick]
+        if missing:
+            out["available"] = False
+            out["why"] = f"no finished run of s,r = {missing} at {steps_max} steps"
+            return out
+        three = sorted((pick[tuple(lv)] for lv in levels), key=lambda r: -r["h_um"])
+        out["chosen"] = "given (--richardson-levels)"
+    else:
+        # levels of one surface level share h: keep the one with the most nodes (most layers)
+        by_h = {}
+        for r in done:
+            k = round(r["h_um"], 9)
+            if k not in by_h or r["nodes"] > by_h[k]["nodes"]:
+                by_h[k] = r
+        fin = sorted(by_h.values(), key=lambda r: -r["h_um"])
+        if len(fin) < 3:
+            out["available"] = False
+            out["why"] = f"needs three mesh levels at {steps_max} steps, have {len(fin)}"
+            return out
+        three = fin[-3:]
+        out["chosen"] = "the three finest h"
     out["levels"] = [[r["s"], r["r"]] for r in three]
     out["h_um"] = [r["h_um"] for r in three]
     per = {}
@@ -256,15 +281,43 @@ def main(argv=None) -> int:
     ap.add_argument("--febio", nargs=3, type=float, default=[136.0, 0.019, 0.4], metavar=("SECONDS", "ERROR", "STRAIN"),
                     help="FEBio's point for the chart: wall time, relative error, its strain "
                          "(default: the project brief's fine linear-tet run, 136 s, 1.9 %% at 40 %%)")
+    ap.add_argument("--richardson-levels", nargs=3, type=parse_level, metavar="S,R",
+                    help="the three levels to extrapolate from (default: the three finest h)")
+    ap.add_argument("--richardson-steps", type=int, help="their step count (default: the largest)")
+    ap.add_argument("--from-json", nargs="+", metavar="FILE",
+                    help="run nothing: table, Richardson, chart and JSON from the runs in these earlier "
+                         "--json files (same max strain, report strains and --set; the first file's run "
+                         "of a repeated (s, r, steps) is kept)")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--png", help="write the time-error chart here")
     ap.add_argument("--target-csv", help="write the finest mesh's curve at the largest step count here")
     args = ap.parse_args(argv)
 
-    levels = list(args.levels or DEFAULT_LEVELS)
-    if args.fine:
-        levels += [lv for lv in FINE_LEVELS if lv not in levels]
-    steps = sorted(set(args.steps))
+    sources = []
+    if args.from_json:
+        loaded = []
+        for f in args.from_json:
+            d = json.loads(Path(f).read_text())
+            got = (d["max_strain"], d["strains"], d["overrides"])
+            if loaded and got != loaded[0][1]:
+                ap.error(f"{f}: max strain, strains or --set {got} differ from {args.from_json[0]}'s {loaded[0][1]}")
+            loaded.append((d, got))
+            sources.append({"file": f, "meta": d["meta"], "warmup_s": d.get("warmup_s")})
+        args.max_strain, args.strains, args.overrides = loaded[0][1]
+        old_runs, seen = [], set()
+        for d, _ in loaded:
+            for r in d["runs"]:
+                if (r["s"], r["r"], r["steps"]) not in seen:
+                    seen.add((r["s"], r["r"], r["steps"]))
+                    old_runs.append(r)
+        old_runs.sort(key=lambda r: (r["nodes"], r["steps"]))
+        levels = list(dict.fromkeys((r["s"], r["r"]) for r in old_runs))
+        steps = sorted({r["steps"] for r in old_runs})
+    else:
+        levels = list(args.levels or DEFAULT_LEVELS)
+        if args.fine:
+            levels += [lv for lv in FINE_LEVELS if lv not in levels]
+        steps = sorted(set(args.steps))
     for e in args.strains:
         for n in steps:
             if step_index(e, args.max_strain, n) is None:
@@ -276,15 +329,19 @@ def main(argv=None) -> int:
         ref[f"{e:g}"] = float(np.interp(e, ref_e, ref_f)) if ref_e.min() <= e <= ref_e.max() else None
 
     state = git_state()
+    load_start = os.getloadavg()
     import hpccell
-    # numba JIT / cache load, outside every timing
-    t0 = time.perf_counter()
-    one_run(["mesh.surface_level=1", "mesh.layers=1", "loading.steps=1", "loading.max_strain=0.05"])
-    warm = time.perf_counter() - t0
-    print(f"warm-up run (JIT / cache load): {warm:.2f} s")
-
-    runs = []
-    for s, r in levels:
+    if args.from_json:
+        warm = None
+        runs = old_runs
+    else:
+        # numba JIT / cache load, outside every timing
+        t0 = time.perf_counter()
+        one_run(["mesh.surface_level=1", "mesh.layers=1", "loading.steps=1", "loading.max_strain=0.05"])
+        warm = time.perf_counter() - t0
+        print(f"warm-up run (JIT / cache load): {warm:.2f} s")
+        runs = []
+    for s, r in ([] if args.from_json else levels):
         for n in steps:
             ov = [f"mesh.surface_level={s}", f"mesh.layers={r}", f"loading.steps={n}",
                   f"loading.max_strain={args.max_strain!r}"] + list(args.overrides)
@@ -305,7 +362,7 @@ def main(argv=None) -> int:
                   f"its={res['newton_its']:4d}  {fs}" + (f"  FAILED: {res['failed']}" if res["failed"] else ""),
                   flush=True)
 
-    rich = richardson(runs, args.strains, steps[-1])
+    rich = richardson(runs, args.strains, args.richardson_steps or steps[-1], args.richardson_levels)
     for res in runs:
         res["err_richardson"] = {}
         for key, f in res["force_at"].items():
@@ -348,13 +405,14 @@ def main(argv=None) -> int:
         "richardson": rich, "febio_point": {"wall_s": args.febio[0], "rel_error": args.febio[1],
                                             "strain": args.febio[2],
                                             "what": "FEBio fine linear-tet mesh on one core (project brief)"},
-        "warmup_s": warm, "runs": runs,
+        "warmup_s": warm, "from_json": sources or None, "runs": runs,
         "meta": {"command": " ".join([Path(sys.executable).name] + sys.argv),
                  "date": _dt.datetime.now().isoformat(timespec="seconds"), "git_at_start": state,
                  "hpccell": str(Path(hpccell.__file__).resolve().parent),
                  "host": platform.node(), "machine": platform.machine(), "processor": platform.processor(),
-                 "cpu_count": os.cpu_count(), "python": platform.python_version(),
-                 "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")},
+                 "cpu_count": os.cpu_count(), "loadavg_start": load_start, "loadavg_end": os.getloadavg(),
+                 "python": platform.python_version(),
+                 "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
                  "numpy": np.__version__, "petsc": ".".join(map(str, PETSc.Sys.getVersion()))},
     }
     if args.json:
