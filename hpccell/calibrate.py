@@ -29,7 +29,7 @@ def compression_curve(run: CompressionRun, lam: float, mu: float) -> tuple[np.nd
     return strain, force
 
 
-def calibrate(scene, comm, strain, force, log=print, out: Path | None = None) -> dict:
+def calibrate(scene, comm, strain, force, log=print, out: Path | None = None, target_label: str = "") -> dict:
     strain = np.asarray(strain, dtype=float)
     force = np.asarray(force, dtype=float)
     keep = (strain > 0) & (force > 0)
@@ -62,7 +62,18 @@ def calibrate(scene, comm, strain, force, log=print, out: Path | None = None) ->
         "evaluations": len(history), "target_strain": eps_t.tolist(), "target_force": f_t.tolist(),
         "fitted_force": np.interp(eps_t, e, f).tolist(), "start": {"lambda": float(np.exp(p0[0])),
                                                                   "mu": float(np.exp(p0[1]))},
+        "optimizer": {"status": int(fit.status), "message": str(fit.message), "nfev": int(fit.nfev),
+                      "hit_max_nfev": bool(fit.status == 0)},
+        "warnings": [], "target_file": target_label,
     }
+    if nu > 0.499:
+        result["warnings"].append(
+            f"ν = {nu:.5f}: the fit ran to the incompressible limit, where the misfit hardly depends on λ; "
+            "λ is not determined by this target (the mesh cannot reproduce the target curve's shape)")
+    if fit.status == 0:
+        result["warnings"].append(f"the optimiser stopped at max_nfev = {fit.nfev} before converging")
+    for w in result["warnings"]:
+        log(f"warning: {w}")
     if out is not None:
         on_root(comm, _write, out, result, e, f)
     return result

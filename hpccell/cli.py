@@ -198,7 +198,7 @@ def _calibrate(scene, args, comm, log) -> int:
         return EXIT_INPUT
     out = _make_out(comm, args.out, f"calibrate-{scene.scene.name}-s{scene.mesh.surface_level}"
                                     f"-r{scene.mesh.layers}")
-    result = calibrate(scene, comm, strain, force, log=log, out=out)
+    result = calibrate(scene, comm, strain, force, log=log, out=out, target_label=str(args.target))
     log(f"fitted λ = {result['lambda']:.4f} kPa, μ = {result['mu']:.4f} kPa "
         f"(E = {result['E']:.3f} kPa, ν = {result['nu']:.4f}); rms relative misfit {result['rms_rel']:.4f} "
         f"after {result['evaluations']} runs; written to {out}/calibration.json")
