@@ -1,0 +1,170 @@
+"""Surface adhesion between cells (MODEL.md §3, chapter eq. 1.14), as a potential.
+
+Over candidate pairs (T_i on one cell, T_j on another) of surface triangles with current
+areas A and centres C, r = |C_j − C_i|:
+
+    U = Σ_pairs κ_a A_i A_j φ(r),
+
+    φ(r) = r − δ₀                    (w = 0: the chapter's constant-magnitude force,
+                                       continuous energy, kinked at δ₀)
+    φ(r) = r − δ₀ + w/2              r ≤ δ₀ − w
+         = −(δ₀ − r)² / (2w)         δ₀ − w < r < δ₀      (smoothed, C¹)
+         = 0                         r ≥ δ₀
+
+so the pair force −∂U/∂C_j = −κ_a A_i A_j φ'(r) u pulls the centres together with
+magnitude κ_a A_i A_j inside δ₀ − w, ramping to 0 at δ₀; it is spread to the triangle's
+three nodes (a third each) and the area derivatives add the work done by stretching the
+surfaces. Each pair's gradient sums to zero over its six nodes (translation invariance),
+so action and reaction cancel exactly in the discrete sum.
+
+Units: κ_a in nN/µm⁴ (force per unit area squared), lengths in µm, energy nN·µm.
+
+Tangent: the exact Hessian of each pair's energy by complex-step differentiation of the
+analytic gradient (18 complex gradient evaluations per pair, exact to round-off: no
+subtractive cancellation), computed only for pairs inside δ₀.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from hpccell.physics.base import Term
+
+_H = 1e-30  # complex step
+
+
+@njit(cache=True, inline="always")
+def _phi(r, d0, w):
+    """φ(r) and φ'(r) (real part drives the branch; complex-safe)."""
+    if r.real >= d0:
+        return 0.0 * r, 0.0 * r
+    if w > 0.0 and r.real > d0 - w:
+        s = d0 - r
+        return -s * s / (2.0 * w), s / w
+    return r - d0 + (0.5 * w if w > 0.0 else 0.0), 1.0 + 0.0 * r
+
+
+@njit(cache=True)
+def _pair_grad(p, kappa, d0, w, g):
+    """Gradient (6, 3) of κ A_i A_j φ(r) for the nodes p (6, 3) = (tri i, tri j); returns E."""
+    a0, a1, a2 = p[0], p[1], p[2]
+    b0, b1, b2 = p[3], p[4], p[5]
+    n1 = np.cross(a1 - a0, a2 - a0)
+    n2 = np.cross(b1 - b0, b2 - b0)
+    A1 = 0.5 * np.sqrt(n1[0] * n1[0] + n1[1] * n1[1] + n1[2] * n1[2])
+    A2 = 0.5 * np.sqrt(n2[0] * n2[0] + n2[1] * n2[1] + n2[2] * n2[2])
+    d = (b0 + b1 + b2 - a0 - a1 - a2) / 3.0
+    r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    ph, dph = _phi(r, d0, w)
+    # dA/dx_k = (n/(4A)) × (x_{k+2} − x_{k+1})... written out: ∇_{x0} A = (n × (x2 − x1)) / (4A)... see tests
+    m1 = n1 / (4.0 * A1)
+    m2 = n2 / (4.0 * A2)
+    gA1 = np.empty((3, 3), dtype=p.dtype)
+    gA2 = np.empty((3, 3), dtype=p.dtype)
+    gA1[0] = np.cross(a1 - a2, m1)
+    gA1[1] = np.cross(a2 - a0, m1)
+    gA1[2] = np.cross(a0 - a1, m1)
+    gA2[0] = np.cross(b1 - b2, m2)
+    gA2[1] = np.cross(b2 - b0, m2)
+    gA2[2] = np.cross(b0 - b1, m2)
+    u = d / r
+    for k in range(3):
+        g[k] = kappa * (ph * A2 * gA1[k] - A1 * A2 * dph * u / 3.0)
+        g[3 + k] = kappa * (ph * A1 * gA2[k] + A1 * A2 * dph * u / 3.0)
+    return kappa * A1 * A2 * ph
+
+
+@njit(cache=True)
+def adhesion_energy(x, tri_i, tri_j, kappa, d0, w):
+    p = np.empty((6, 3))
+    g = np.empty((6, 3))
+    e = 0.0
+    for k in range(len(tri_i)):
+        for a in range(3):
+            p[a] = x[tri_i[k, a]]
+            p[3 + a] = x[tri_j[k, a]]
+        e += _pair_grad(p, kappa, d0, w, g)
+    return e
+
+
+@njit(cache=True)
+def adhesion_residual(x, tri_i, tri_j, kappa, d0, w, r):
+    p = np.empty((6, 3))
+    g = np.empty((6, 3))
+    for k in range(len(tri_i)):
+        for a in range(3):
+            p[a] = x[tri_i[k, a]]
+            p[3 + a] = x[tri_j[k, a]]
+        _pair_grad(p, kappa, d0, w, g)
+        for a in range(3):
+            for c in range(3):
+                r[tri_i[k, a], c] += g[a, c]
+                r[tri_j[k, a], c] += g[3 + a, c]
+
+
+@njit(cache=True)
+def adhesion_tangent(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
+    pc = np.empty((6, 3), dtype=np.complex128)
+    gc = np.empty((6, 3), dtype=np.complex128)
+    for k in range(len(tri_i)):
+        for a in range(3):
+            for c in range(3):
+                pc[a, c] = x[tri_i[k, a], c]
+                pc[3 + a, c] = x[tri_j[k, a], c]
+        # centres beyond δ0 contribute nothing
+        dr = 0.0
+        for c in range(3):
+            t = (pc[3, c] + pc[4, c] + pc[5, c] - pc[0, c] - pc[1, c] - pc[2, c]).real / 3.0
+            dr += t * t
+        if dr >= d0 * d0:
+            continue
+        for col in range(18):
+            q, c = col // 3, col % 3
+            pc[q, c] += 1j * _H
+            _pair_grad(pc, kappa, d0, w, gc)
+            pc[q, c] -= 1j * _H
+            for row in range(18):
+                vals[kmap[k, row * 18 + col]] += gc[row // 3, row % 3].imag / _H
+
+
+class Adhesion(Term):
+    """Adhesion over fixed candidate triangle pairs (store-local node ids)."""
+
+    name = "adhesion"
+
+    def __init__(self, tri_i: np.ndarray, tri_j: np.ndarray, kappa: float, delta0: float, smoothing: float = 0.0):
+        if kappa < 0 or delta0 <= 0 or not 0 <= smoothing <= delta0:
+            raise ValueError("adhesion needs κ_a >= 0, δ₀ > 0 and 0 <= w <= δ₀")
+        self.tri_i = np.ascontiguousarray(tri_i, dtype=np.int64).reshape(-1, 3)
+        self.tri_j = np.ascontiguousarray(tri_j, dtype=np.int64).reshape(-1, 3)
+        self.kappa, self.d0, self.w = float(kappa), float(delta0), float(smoothing)
+        self.kmap = None
+
+    def node_pairs(self):
+        nodes = np.hstack([self.tri_i, self.tri_j])  # (k, 6)
+        i, j = np.triu_indices(6, 1)
+        return np.column_stack([nodes[:, i].ravel(), nodes[:, j].ravel()])
+
+    def bind(self, pattern):
+        self.pattern = pattern
+        self.kmap = pattern.element_map(np.hstack([self.tri_i, self.tri_j]))
+
+    def energy(self, x):
+        return adhesion_energy(x, self.tri_i, self.tri_j, self.kappa, self.d0, self.w)
+
+    def add_residual(self, x, r):
+        adhesion_residual(x, self.tri_i, self.tri_j, self.kappa, self.d0, self.w, r)
+        return True
+
+    def add_tangent(self, x, vals):
+        adhesion_tangent(x, self.tri_i, self.tri_j, self.kappa, self.d0, self.w, vals, self.kmap)
+
+    def pair_forces(self, x) -> np.ndarray:
+        """(k, 6, 3) force on each node of each pair (−gradient), for checks and output."""
+        out = np.zeros((len(self.tri_i), 6, 3))
+        for k in range(len(self.tri_i)):
+            r = np.zeros_like(x)
+            adhesion_residual(x, self.tri_i[k:k + 1], self.tri_j[k:k + 1], self.kappa, self.d0, self.w, r)
+            out[k, :3] = -r[self.tri_i[k]]
+            out[k, 3:] = -r[self.tri_j[k]]
+        return out

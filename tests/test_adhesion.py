@@ -1,0 +1,80 @@
+"""Adhesion term: gradient of the energy, exact tangent (FD check), action-reaction."""
+import numpy as np
+import pytest
+
+from hpccell import mesh as M
+from hpccell.cells import CellStore
+from hpccell.neighbours import triangle_pair_candidates
+from hpccell.physics.adhesion import Adhesion
+from tests.test_terms import _check_term
+
+RNG = np.random.default_rng(3)
+
+
+def two_cells(gap=0.3, level=2):
+    R = 2.8
+    a = M.ellipsoid_mesh((R, R, R), level, 1, centre=(0.0, 0.0, 0.0))
+    b = M.ellipsoid_mesh((R, R, R), level, 1, centre=(2 * R + gap, 0.0, 0.0))
+    return CellStore.from_meshes([0, 1], [a, b], 40.3, 4.48)
+
+
+def term_for(st, d0=1.0, w=0.0, kappa=2.0):
+    ta = st.tris[st.tri_ptr[0]:st.tri_ptr[1]]
+    tb = st.tris[st.tri_ptr[1]:st.tri_ptr[2]]
+    pairs = triangle_pair_candidates(st.x, ta, tb, d0 + 0.5)
+    return Adhesion(ta[pairs[:, 0]], tb[pairs[:, 1]], kappa, d0, w)
+
+
+def _away_from_kinks(t, x, margin=2e-3):
+    ci = x[t.tri_i].mean(axis=1)
+    cj = x[t.tri_j].mean(axis=1)
+    r = np.linalg.norm(cj - ci, axis=1)
+    bad = (np.abs(r - t.d0) < margin) | ((t.w > 0) & (np.abs(r - (t.d0 - t.w)) < margin))
+    return not bad.any()
+
+
+@pytest.mark.parametrize("w", [0.0, 0.3])
+def test_adhesion_gradient_and_tangent(w):
+    st = two_cells()
+    for seed in range(20):
+        x = st.x + 0.05 * np.random.default_rng(seed).standard_normal(st.x.shape)
+        t = term_for(st, w=w)
+        if _away_from_kinks(t, x):
+            break
+    assert _away_from_kinks(t, x)
+    ci, cj = x[t.tri_i].mean(axis=1), x[t.tri_j].mean(axis=1)
+    assert (np.linalg.norm(cj - ci, axis=1) < t.d0).sum() > 10  # many bonds active
+    _check_term(t, x, h=1e-7)
+
+
+def test_action_reaction_per_pair_and_in_total():
+    st = two_cells()
+    t = term_for(st, w=0.2)
+    x = st.x + 0.05 * RNG.standard_normal(st.x.shape)
+    f = t.pair_forces(x)
+    scale = np.abs(f).max()
+    assert scale > 0
+    assert np.abs(f.sum(axis=1)).max() <= 1e-12 * scale  # every pair balances
+    r = np.zeros_like(x)
+    t.add_residual(x, r)
+    fa = -r[st.node_ptr[0]:st.node_ptr[1]].sum(axis=0)
+    fb = -r[st.node_ptr[1]:st.node_ptr[2]].sum(axis=0)
+    assert np.allclose(fa, -fb, rtol=0, atol=1e-12 * np.abs(fa).max())
+    assert fa[0] > 0 and fb[0] < 0  # the cells pull toward each other along x
+
+
+def test_constant_magnitude_inside_the_cutoff():
+    """w = 0: each bond pulls with κ A_i A_j (the chapter's eq. 1.14), independent of r."""
+    p = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 0.4], [0, 1, 0.4], [1, 0, 0.4]], float)
+    for dz in (0.4, 0.7):
+        q = p.copy()
+        q[3:, 2] = dz
+        t = Adhesion(np.array([[0, 1, 2]]), np.array([[3, 4, 5]]), 2.0, 1.0, 0.0)
+        r = np.zeros_like(q)
+        t.add_residual(q, r)
+        # translate the second triangle: the derivative of U wrt its rigid motion along z
+        assert -r[3:, 2].sum() == pytest.approx(-2.0 * 0.5 * 0.5)
+    q[3:, 2] = 1.2  # beyond δ0: nothing
+    r = np.zeros_like(q)
+    t.add_residual(q, r)
+    assert t.energy(q) == 0.0 and not r.any()
