@@ -1,0 +1,72 @@
+"""Node-to-surface contact: signed distance and inside test, gradient and exact tangent
+(FD check), action-reaction, both directions."""
+import numpy as np
+import pytest
+
+from hpccell import mesh as M
+from hpccell.cells import CellStore
+from hpccell.neighbours import node_triangle_candidates
+from hpccell.physics.contact import NodeSurfaceContact, closest_feature
+from tests.test_terms import _check_term
+
+
+def pressed_pair(overlap=0.4, level=2):
+    R = 2.8
+    a = M.ellipsoid_mesh((R, R, R), level, 1)
+    b = M.ellipsoid_mesh((R, R * 0.9, R * 1.1), level, 1, centre=(2 * R - overlap, 0.2, -0.1))
+    return CellStore.from_meshes([0, 1], [a, b], 40.3, 4.48)
+
+
+def contact_of(st, a, b, reach=0.6, kappa=300.0):
+    nodes = np.unique(st.tris[st.tri_ptr[a]:st.tri_ptr[a + 1]])
+    tris = st.tris[st.tri_ptr[b]:st.tri_ptr[b + 1]]
+    ni, ti = node_triangle_candidates(st.x, nodes, tris, reach)
+    order = np.argsort(ni, kind="stable")
+    ni, ti = ni[order], ti[order]
+    ptr = np.zeros(len(nodes) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(ni, minlength=len(nodes)), out=ptr[1:])
+    areas = st.reference_nodal_areas()[nodes]
+    return NodeSurfaceContact(nodes, areas, tris, ptr, ti, kappa)
+
+
+def test_closest_feature_regions():
+    a, b, c = np.array([0.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0.0, 1, 0])
+    f, p = closest_feature(np.array([0.2, 0.2, 0.5]), a, b, c)
+    assert f == 0 and np.allclose(p, [0.2, 0.2, 0])
+    f, p = closest_feature(np.array([-1.0, -1, 0.3]), a, b, c)
+    assert f == 4 and np.allclose(p, a)
+    f, p = closest_feature(np.array([0.5, -1, 0.0]), a, b, c)
+    assert f == 1 and np.allclose(p, [0.5, 0, 0])
+    f, p = closest_feature(np.array([1.0, 1, 0.0]), a, b, c)
+    assert f == 2 and np.allclose(p, [0.5, 0.5, 0])
+
+
+def test_penetration_found_and_signed():
+    st = pressed_pair()
+    t = contact_of(st, 0, 1)
+    pen = t.penetration(st.x)
+    assert (pen > 0).sum() >= 3 and pen.max() < 0.4 + 1e-9
+    far = pressed_pair(overlap=-0.5)  # a 0.5 µm gap: no contact
+    assert not contact_of(far, 0, 1).penetration(far.x).any()
+
+
+@pytest.mark.parametrize("direction", [(0, 1), (1, 0)])
+def test_contact_gradient_and_tangent(direction):
+    st = pressed_pair()
+    t = contact_of(st, *direction)
+    x = st.x + 0.01 * np.random.default_rng(5).standard_normal(st.x.shape)
+    assert (t.penetration(x) > 0).sum() >= 3
+    _check_term(t, x, h=1e-8)
+
+
+def test_contact_action_reaction():
+    st = pressed_pair()
+    x = st.x
+    r = np.zeros_like(x)
+    for d in ((0, 1), (1, 0)):
+        contact_of(st, *d).add_residual(x, r)
+    fa = -r[st.node_ptr[0]:st.node_ptr[1]].sum(axis=0)
+    fb = -r[st.node_ptr[1]:st.node_ptr[2]].sum(axis=0)
+    assert np.abs(fa).max() > 0
+    assert np.allclose(fa, -fb, atol=1e-12 * np.abs(fa).max())
+    assert fa[0] < 0 and fb[0] > 0  # pushed apart along x
