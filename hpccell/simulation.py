@@ -63,7 +63,122 @@ class StepRecord:
     wall: float
 
 
-class CompressionRun:
+class QuasiStaticRun:
+    """The step machinery every run kind shares (subclasses build store, terms, solver).
+
+    Subclasses set ``scene, comm, out, log, store, elastic, problem, solver`` and
+    implement ``_set_state(t, dt, x_prev)`` (time-dependent loads, growth, the drag
+    anchor). ``_before_solve`` / ``_after_solve`` are hooks for terms whose candidate
+    sets depend on the positions (contact, adhesion).
+    """
+
+    _last = None  # (positions before, Δt) of the last accepted step: the predictor
+
+    def _before_solve(self, x: np.ndarray) -> None:
+        """Hook: refresh position-dependent candidates before a solve from x."""
+
+    def _after_solve(self, x_new: np.ndarray) -> bool:
+        """Hook: True if the converged x_new is valid for the candidates it was solved
+        with; False asks for one more solve from x_new (candidates were refreshed)."""
+        return True
+
+    def try_step(self, t0: float, t1: float):
+        """Collective. Attempt one step; on failure nothing changes (returns None).
+
+        The initial guess extrapolates the last accepted step linearly in time (about a
+        third fewer Newton iterations than starting from the previous state).
+        """
+        x0 = self.store.x
+        self._set_state(t1, t1 - t0, x0)
+        if self._last is not None:
+            x_before, dt_before = self._last
+            guess = x0 + (x0 - x_before) * ((t1 - t0) / dt_before)
+        else:
+            guess = x0.copy()
+        self._before_solve(x0)
+        res = self.solver.solve(guess)
+        its, lits = res.newton_its, res.linear_its
+        for _ in range(3):
+            if not res.converged or self._after_solve(guess):
+                break
+            res = self.solver.solve(guess)
+            its += res.newton_its
+            lits += res.linear_its
+        res.newton_its, res.linear_its = its, lits
+        if not res.converged:
+            return res, None
+        return res, guess
+
+    def advance(self, k: int, t: float, t_target: float, max_cuts: int, where) -> tuple[float, int, int, int]:
+        """Collective. Take the time from t to t_target, halving the step on failure.
+
+        Returns (t, Newton its, linear its, cuts); raises StepFailure after ``max_cuts``
+        halvings, with ``where(t1)`` describing the state in the message. A rejected
+        attempt leaves the state untouched.
+        """
+        cuts = its = lits = 0
+        dt = t_target - t
+        tol = 1e-12 * max(abs(t_target), 1.0)
+        while t < t_target - tol:
+            t1 = min(t + dt, t_target)
+            res, x_new = self.try_step(t, t1)
+            its += res.newton_its
+            lits += res.linear_its
+            if x_new is None:
+                cuts += 1
+                if cuts > max_cuts:
+                    raise StepFailure(
+                        f"step {k} (t = {t1:.6g} h, {where(t1)}): the solver failed {cuts} times ({res.reason}"
+                        f"{', a tet inverted (J <= 0)' if res.domain_error else ''}), down to Δt = {dt:.3g} h; "
+                        f"loading.max_cuts = {max_cuts} reached")
+                dt *= 0.5
+                continue
+            if not np.isfinite(x_new).all():  # pragma: no cover - guarded by the solver
+                raise StepFailure(f"step {k}: non-finite positions after a converged solve")
+            self._last = (self.store.x.copy(), t1 - t)
+            self.store.x[:] = x_new
+            t = t1
+        return t, its, lits, cuts
+
+    def pressures(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean pressure p = −tr σ / 3 (kPa) per node (volume-weighted over its tets) and
+        per cell (volume-weighted over the cell)."""
+        st = self.store
+        if st.n_cells == 0:
+            return np.zeros(0), np.zeros(0)
+        sigma = self.elastic.cauchy_stress(st.x)
+        p = -np.trace(sigma, axis1=1, axis2=2) / 3.0
+        v = meshmod.tet_volumes(st.x, st.tets)
+        node_w = np.zeros(st.n_nodes)
+        node_p = np.zeros(st.n_nodes)
+        np.add.at(node_w, st.tets.ravel(), np.repeat(v, 4))
+        np.add.at(node_p, st.tets.ravel(), np.repeat(p * v, 4))
+        cell = st.cell_of_tet()
+        cell_p = np.bincount(cell, weights=p * v, minlength=st.n_cells) / np.bincount(cell, weights=v,
+                                                                                       minlength=st.n_cells)
+        return node_p / np.maximum(node_w, 1e-300), cell_p
+
+    def open_surfaces(self) -> SurfaceSeries:
+        """Collective. The ParaView series in OUT/paraview/, with the initial state."""
+        on_root(self.comm, lambda: (self.out / "paraview").mkdir(exist_ok=True))
+        surfaces = SurfaceSeries(self.comm, self.out / "paraview", "cells")
+        self.write_surfaces(surfaces, 0.0)
+        return surfaces
+
+    def write_surfaces(self, surfaces: SurfaceSeries, t: float) -> None:
+        """Collective. Cell surfaces with displacement, pressure, cell id and owner rank."""
+        st = self.store
+        node_p, cell_p = self.pressures()
+        cell_of_tri = np.repeat(np.arange(st.n_cells), np.diff(st.tri_ptr))
+        surfaces.write(t, st.x, st.tris, {"displacement_um": st.x - st.X, "pressure_kPa": node_p}, cell_of_tri,
+                       {"cell_id": st.ids.astype(np.int64), "pressure_kPa": cell_p,
+                        "owner_rank": np.full(st.n_cells, self.comm.rank, dtype=np.int64)})
+
+    def destroy(self) -> None:
+        self.solver.destroy()
+
+
+class CompressionRun(QuasiStaticRun):
     """Collective. One cell between two rigid plates (scene kind ``compression``)."""
 
     def __init__(self, scene: Scene, comm, out_dir: str | Path | None = None, prefix: str = "",
@@ -104,7 +219,6 @@ class CompressionRun:
         self.problem = Problem(st.n_nodes, terms, cons, node_offset=self.layout.start)
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=prefix)
         self.records: list[StepRecord] = []
-        self._last = None  # (positions before, Δt) of the last accepted step: the predictor
         self.quality = meshmod.quality(self.mesh.nodes, self.mesh.tets)
 
     def reset(self, lam: float | None = None, mu: float | None = None) -> None:
@@ -138,24 +252,6 @@ class CompressionRun:
         self.problem.update(TermContext(time=t, dt=dt, x_prev=x_prev))
 
     # -- the step loop ---------------------------------------------------------------------
-    def try_step(self, t0: float, t1: float):
-        """Collective. Attempt one step; on failure nothing changes (returns None).
-
-        The initial guess extrapolates the last accepted step linearly in time (about a
-        third fewer Newton iterations than starting from the previous state).
-        """
-        x0 = self.store.x
-        self._set_state(t1, t1 - t0, x0)
-        if self._last is not None:
-            x_before, dt_before = self._last
-            guess = x0 + (x0 - x_before) * ((t1 - t0) / dt_before)
-        else:
-            guess = x0.copy()
-        res = self.solver.solve(guess)
-        if not res.converged:
-            return res, None
-        return res, guess
-
     def run(self, writers: bool = True) -> list[StepRecord]:
         """Collective. The whole loading; raises StepFailure when a step cannot be taken."""
         sc = self.scene
@@ -165,9 +261,7 @@ class CompressionRun:
             series = CSVSeries(self.comm, self.out / "compression.csv", COMPRESSION_COLUMNS)
             steps = CSVSeries(self.comm, self.out / "steps.csv", STEP_COLUMNS)
             if sc.output.every > 0:
-                on_root(self.comm, lambda: (self.out / "paraview").mkdir(exist_ok=True))
-                surfaces = SurfaceSeries(self.comm, self.out / "paraview", "cells")
-                self.write_surfaces(surfaces, 0.0)
+                surfaces = self.open_surfaces()
         self.log(f"{sc.scene.name}: {self.quality}; κ = {self.kappa:.4g} kPa/µm, "
                  f"{self.comm.size} rank(s), {L.steps} steps")
         wall0 = time.perf_counter()
@@ -176,30 +270,9 @@ class CompressionRun:
         try:
             for k in range(1, L.steps + 1):
                 t_target = k * dt_nominal
-                cuts = its = lits = shifted = 0
-                dt = t_target - t
                 n_shift0 = self.solver.n_shifted
-                while t < t_target - 1e-12 * L.duration:
-                    t1 = min(t + dt, t_target)
-                    res, x_new = self.try_step(t, t1)
-                    its += res.newton_its
-                    lits += res.linear_its
-                    if x_new is None:
-                        cuts += 1
-                        if cuts > L.max_cuts:
-                            raise StepFailure(
-                                f"step {k} (t = {t1:.6g} h, relative diameter change {self.strain_at(t1):.4f}): "
-                                f"the solver failed {cuts} times ({res.reason}"
-                                f"{', a tet inverted (J <= 0)' if res.domain_error else ''}), "
-                                f"down to Δt = {dt:.3g} h; loading.max_cuts = {L.max_cuts} reached, "
-                                f"cell {self.scene.scene.name}#0")
-                        dt *= 0.5
-                        continue
-                    if not np.isfinite(x_new).all():  # pragma: no cover - guarded by the solver
-                        raise StepFailure(f"step {k}: non-finite positions after a converged solve")
-                    self._last = (self.store.x.copy(), t1 - t)
-                    self.store.x[:] = x_new
-                    t = t1
+                t, its, lits, cuts = self.advance(k, t, t_target, L.max_cuts,
+                                                  lambda t1: f"relative diameter change {self.strain_at(t1):.4f}")
                 shifted = self.solver.n_shifted - n_shift0
                 rec = self._record(k, t, its, lits, cuts, shifted, time.perf_counter() - wall0)
                 self.records.append(rec)
@@ -220,33 +293,6 @@ class CompressionRun:
                 series.close()
                 steps.close()
         return self.records
-
-    def pressures(self) -> tuple[np.ndarray, np.ndarray]:
-        """Mean pressure p = −tr σ / 3 (kPa) per node (volume-weighted over its tets) and
-        per cell (volume-weighted over the cell)."""
-        st = self.store
-        if st.n_cells == 0:
-            return np.zeros(0), np.zeros(0)
-        sigma = self.elastic.cauchy_stress(st.x)
-        p = -np.trace(sigma, axis1=1, axis2=2) / 3.0
-        v = meshmod.tet_volumes(st.x, st.tets)
-        node_w = np.zeros(st.n_nodes)
-        node_p = np.zeros(st.n_nodes)
-        np.add.at(node_w, st.tets.ravel(), np.repeat(v, 4))
-        np.add.at(node_p, st.tets.ravel(), np.repeat(p * v, 4))
-        cell = st.cell_of_tet()
-        cell_p = np.bincount(cell, weights=p * v, minlength=st.n_cells) / np.bincount(cell, weights=v,
-                                                                                       minlength=st.n_cells)
-        return node_p / np.maximum(node_w, 1e-300), cell_p
-
-    def write_surfaces(self, surfaces: SurfaceSeries, t: float) -> None:
-        """Collective. Cell surfaces with displacement, pressure, cell id and owner rank."""
-        st = self.store
-        node_p, cell_p = self.pressures()
-        cell_of_tri = np.repeat(np.arange(st.n_cells), np.diff(st.tri_ptr))
-        surfaces.write(t, st.x, st.tris, {"displacement_um": st.x - st.X, "pressure_kPa": node_p}, cell_of_tri,
-                       {"cell_id": st.ids.astype(np.int64), "pressure_kPa": cell_p,
-                        "owner_rank": np.full(st.n_cells, self.comm.rank, dtype=np.int64)})
 
     def _record(self, k, t, its, lits, cuts, shifted, wall) -> StepRecord:
         x = self.store.x
@@ -289,6 +335,4 @@ class CompressionRun:
         s = self.summary()
         on_root(self.comm, lambda: (self.out / "summary.json").write_text(json.dumps(s, indent=2) + "\n"))
 
-    def destroy(self) -> None:
-        self.solver.destroy()
 

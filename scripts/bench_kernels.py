@@ -247,8 +247,8 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=float, nargs="+", default=[1e3, 1e4, 1e5],
                     help="target tet counts (default: 1e3 1e4 1e5)")
-    ap.add_argument("--repeats", type=int, default=7, help="repeats per timing (best and median reported)")
-    ap.add_argument("--min-time", type=float, default=0.05, help="seconds each repeat lasts at least")
+    ap.add_argument("--repeats", type=int, default=15, help="repeats per timing (best and median reported)")
+    ap.add_argument("--min-time", type=float, default=0.03, help="seconds each repeat lasts at least")
     ap.add_argument("--numpy-max-tets", type=int, default=30000,
                     help="time the numpy reference on meshes up to this many tets (default 30000)")
     ap.add_argument("--json", help="write the results to this JSON file")
@@ -259,14 +259,15 @@ def main(argv=None) -> int:
     if os.environ.get("NUMBA_NUM_THREADS") not in (None, "1"):
         print("note: the kernels are serial numba functions; NUMBA_NUM_THREADS does not matter", file=sys.stderr)
 
+    load0 = os.getloadavg()[0]
     rows = []
     for target in sorted(args.sizes):
         rows.append(bench_size(target, args))
         print(f"  {rows[-1]['tets']:>8d} tets done", file=sys.stderr, flush=True)
 
-    hdr = (f"{'s':>2} {'r':>3} {'nodes':>7} {'tets':>8} {'nnz/tet':>7} | {'res+tan':>8} {'numpy':>8} "
-           f"{'speedup':>7} | {'assembly':>8} {'setCSR':>8} {'asmB/E':>8} | {'zero':>6}")
-    print("µs per tet (best of repeats; one core). res+tan = NeoHookeanGrowth.add_residual_tangent,")
+    hdr = (f"{'s':>2} {'r':>3} {'nodes':>7} {'tets':>8} {'nnz/tet':>7} | {'res+tan':>8} {'(med)':>7} {'numpy':>8} "
+           f"{'speedup':>7} | {'assembly':>8} {'(med)':>7} {'setCSR':>8} {'asmB/E':>8} | {'zero':>6}")
+    print("µs per tet (best of repeats, (med) = median; one core). res+tan = NeoHookeanGrowth.add_residual_tangent,")
     print("assembly = Layout.set_matrix_values (setValuesCSR + assemble) on a reused pattern.")
     print(f"targets: residual+tangent <= {TARGET_RT_US} µs/tet, assembly <= {TARGET_ASM_US} µs/tet")
     print(hdr)
@@ -275,12 +276,16 @@ def main(argv=None) -> int:
         npv = rw.get("numpy_residual_tangent_us_per_tet", float("nan"))
         sp = npv / rw["residual_tangent_us_per_tet"] if math.isfinite(npv) else float("nan")
         print(f"{rw['surface_level']:>2} {rw['layers']:>3} {rw['nodes']:>7} {rw['tets']:>8} {rw['nnz_per_tet']:7.1f} | "
-              f"{fmt(rw['residual_tangent_us_per_tet'])} {fmt(npv)} {fmt(sp, 7, 1)} | "
-              f"{fmt(rw['assembly_us_per_tet'])} {fmt(rw['set_values_csr_us_per_tet'])} "
+              f"{fmt(rw['residual_tangent_us_per_tet'])} {fmt(rw['residual_tangent_median_us_per_tet'], 7)} "
+              f"{fmt(npv)} {fmt(sp, 7, 1)} | "
+              f"{fmt(rw['assembly_us_per_tet'])} {fmt(rw['assembly_median_us_per_tet'], 7)} "
+              f"{fmt(rw['set_values_csr_us_per_tet'])} "
               f"{fmt(rw['assembly_begin_end_us_per_tet'])} | {fmt(rw['zero_arrays_us_per_tet'], 6)}")
     big = rows[-1]
     ok_rt = big["residual_tangent_us_per_tet"] <= TARGET_RT_US
     ok_asm = big["assembly_us_per_tet"] <= TARGET_ASM_US
+    print(f"1-min load average {load0:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
+          f"(other jobs inflate these numbers)")
     print(f"at {big['tets']} tets: residual+tangent {big['residual_tangent_us_per_tet']:.3f} µs/tet "
           f"({'meets' if ok_rt else 'MISSES'} <= {TARGET_RT_US}), assembly {big['assembly_us_per_tet']:.3f} µs/tet "
           f"({'meets' if ok_asm else 'MISSES'} <= {TARGET_ASM_US})")
@@ -310,7 +315,8 @@ def main(argv=None) -> int:
                      "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}, "numpy": np.__version__,
                      "numba": __import__("numba").__version__,
                      "petsc": ".".join(map(str, PETSc.Sys.getVersion())), "repeats": args.repeats,
-                     "min_time_s": args.min_time},
+                     "min_time_s": args.min_time,
+                     "loadavg_start_end": [load0, os.getloadavg()[0]]},
         }
         p = Path(args.json)
         p.parent.mkdir(parents=True, exist_ok=True)
