@@ -139,7 +139,11 @@ def _run(scene, args, comm, log) -> int:
                   f"{exc.strerror or exc}", file=sys.stderr)
         return EXIT_INPUT
     on_root(comm, lambda: (out / "scene.toml").write_text(scene.to_toml(), encoding="utf-8"))
-    run = CompressionRun(scene, comm, out, log=log)
+    if scene.scene.kind == "two_cells":
+        from hpccell.twocells import TwoCellRun
+        run = TwoCellRun(scene, comm, out, log=log)
+    else:
+        run = CompressionRun(scene, comm, out, log=log)
     status = 0
     try:
         run.run()
@@ -148,11 +152,13 @@ def _run(scene, args, comm, log) -> int:
         on_root(comm, lambda: (out / "FAILED").write_text(str(exc) + "\n", encoding="utf-8"))
         status = EXIT_STEP
     run.write_summary()
+    two = scene.scene.kind == "two_cells"
     if scene.output.plot and run.records:
-        on_root(comm, _plot_compression, run, out)
+        on_root(comm, _plot_two_cells if two else _plot_compression, run, out)
     run.destroy()
-    log(f"results in {out}/ (compression.csv, steps.csv, summary.json"
-        f"{', compression.png' if scene.output.plot else ''}"
+    files = "two_cells.csv" if two else "compression.csv, steps.csv"
+    log(f"results in {out}/ ({files}, summary.json"
+        f"{', %s.png' % ('two_cells' if two else 'compression') if scene.output.plot else ''}"
         f"{', paraview/cells.xmf' if scene.output.every else ''}, scene.toml)")
     return status
 
@@ -180,6 +186,11 @@ def _plot_compression(run, out: Path) -> None:
                      f"{sc.scene.name}: s={sc.mesh.surface_level}, r={sc.mesh.layers} "
                      f"({run.quality.n_nodes} nodes), λ={sc.material.lam:g}, μ={sc.material.mu:g} kPa",
                      reference=ref if abs(sc.cell.volume - 2520.0) < 1e-9 else None)
+
+
+def _plot_two_cells(run, out: Path) -> None:
+    from hpccell.io.plots import two_cells_plot
+    two_cells_plot(out / "two_cells.png", run.records, run.scene.pulling.start, run.scene.scene.name)
 
 
 def _calibrate(scene, args, comm, log) -> int:

@@ -214,6 +214,17 @@ def ellipsoid_mesh(semi_axes, surface_level: int, layers: int = 1, centre=(0.0, 
     return Mesh(x, tets, tris, node_sets)
 
 
+def mirrored(m: Mesh, axis: int = 2, at: float = 0.0) -> Mesh:
+    """The mirror image of a mesh through the plane x[axis] = at (orientations kept
+    positive, node sets swapped where the mirror swaps them: top <-> bottom for z)."""
+    x = m.nodes.copy()
+    x[:, axis] = 2.0 * at - x[:, axis]
+    sets = dict(m.node_sets)
+    if axis == 2:
+        sets["top"], sets["bottom"] = m.node_sets["bottom"], m.node_sets["top"]
+    return Mesh(x, m.tets[:, [0, 2, 1, 3]].copy(), m.tris[:, [0, 2, 1]].copy(), sets)
+
+
 def _refine_poles(p: np.ndarray, beta: float) -> np.ndarray:
     r = np.linalg.norm(p, axis=1)
     out = p.copy()

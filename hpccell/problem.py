@@ -18,16 +18,28 @@ class Problem:
         self.n_nodes = n_nodes
         self.terms = list(terms)
         self.node_offset = node_offset
+        self.pattern_builds = 0
+        self._constraints = list(constraints)
+        self.rebuild_pattern()
+        self.counts = {t.name: {"energy": 0, "residual": 0, "tangent": 0} for t in self.terms}
+
+    def rebuild_pattern(self) -> None:
+        """Sparsity pattern from the terms' current couplings; terms rebind their maps.
+
+        Called at construction and whenever a term's candidate set changed (contact and
+        adhesion pairs); the solver then needs ``NonlinearSolver.reset_pattern``.
+        """
         pairs = [t.node_pairs() for t in self.terms]
         pairs = np.concatenate(pairs) if pairs else np.empty((0, 2), np.int64)
-        self.pattern = Pattern(n_nodes, pairs, col_offset=node_offset)
+        self.pattern = Pattern(self.n_nodes, pairs, col_offset=self.node_offset)
         for t in self.terms:
             t.bind(self.pattern)
-        self.set_constraints(list(constraints))
-        self.counts = {t.name: {"energy": 0, "residual": 0, "tangent": 0} for t in self.terms}
+        self.set_constraints(self._constraints)
+        self.pattern_builds += 1
 
     # -- constraints ---------------------------------------------------------------
     def set_constraints(self, constraints: list[Dirichlet]) -> None:
+        self._constraints = list(constraints)
         self.fixed_dofs, self.fixed_values = Dirichlet.merge(constraints)
         pat = self.pattern
         if len(self.fixed_dofs):

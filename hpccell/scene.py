@@ -23,7 +23,7 @@ from hpccell import mesh as meshmod
 from hpccell.physics.growth import LAWS
 
 NODE_SETS = ("centre", "surface", "top", "bottom")
-KINDS = ("compression",)
+KINDS = ("compression", "two_cells")
 
 
 class SceneError(ValueError):
@@ -101,6 +101,28 @@ class PlatesSpec:
 
 
 @dataclass(frozen=True)
+class ContactSpec:
+    penalty: float = param(0.0, unit="kPa/µm", ge=0.0, doc="κ_p; 0 = penalty_factor · E / h")
+    penalty_factor: float = param(100.0, gt=0.0, doc="κ_p = factor · E / h when penalty = 0")
+    skin: float = param(0.4, unit="µm", gt=0.0, doc="neighbour-list skin; rebuilt when a node moves skin/2")
+
+
+@dataclass(frozen=True)
+class AdhesionSpec:
+    kappa: float = param(0.0, unit="nN/µm⁴", ge=0.0, doc="κ_a, force per unit area squared; 0 = no adhesion")
+    delta0: float = param(0.5, unit="µm", gt=0.0, doc="δ₀, bonds act between triangle centres closer than this")
+    smoothing: float = param(0.3, unit="µm", ge=0.0,
+                             doc="w, C¹ cut-off width below δ₀ (0 = the chapter's kinked potential)")
+
+
+@dataclass(frozen=True)
+class Pulling:
+    distance: float = param(5.6, unit="µm", gt=0.0, doc="initial centre distance (two_cells)")
+    start: float = param(10.0, unit="h", ge=0.0, doc="time the centres start moving apart")
+    speed: float = param(0.5, unit="µm/h", ge=0.0, doc="speed at which the centre distance grows")
+
+
+@dataclass(frozen=True)
 class Loading:
     max_strain: float = param(0.5, ge=0.0, lt=0.95, doc="final relative diameter change")
     steps: int = param(50, ge=1, le=1_000_000, doc="load steps from 0 to max_strain")
@@ -130,6 +152,9 @@ class Scene:
     growth: Growth = field(default_factory=Growth)
     drag: DragSpec = field(default_factory=DragSpec)
     plates: PlatesSpec = field(default_factory=PlatesSpec)
+    contact: ContactSpec = field(default_factory=ContactSpec)
+    adhesion: AdhesionSpec = field(default_factory=AdhesionSpec)
+    pulling: Pulling = field(default_factory=Pulling)
     loading: Loading = field(default_factory=Loading)
     constraints: Constraints = field(default_factory=Constraints)
     output: Output = field(default_factory=Output)
@@ -378,6 +403,10 @@ def machine_memory_bytes() -> int:
 
 def _check_scene(scene: Scene, label: str) -> None:
     s, r = scene.mesh.surface_level, scene.mesh.layers
+    if scene.adhesion.smoothing > scene.adhesion.delta0:
+        raise SceneError(label, "adhesion.smoothing",
+                         f"expected a width <= adhesion.delta0 = {scene.adhesion.delta0} µm, "
+                         f"got {scene.adhesion.smoothing}")
     if s > 12:
         raise SceneError(label, "mesh.surface_level", f"expected at most 12, got {s}")
     nodes, _ = meshmod.estimate_counts(s, r, scene.mesh.pole_refinement)

@@ -73,6 +73,7 @@ class QuasiStaticRun:
     """
 
     _last = None  # (positions before, Δt) of the last accepted step: the predictor
+    max_resolves = 6  # re-solves of a step whose candidate/active set changed at the solution
 
     def _before_solve(self, x: np.ndarray) -> None:
         """Hook: refresh position-dependent candidates before a solve from x."""
@@ -98,7 +99,7 @@ class QuasiStaticRun:
         self._before_solve(x0)
         res = self.solver.solve(guess)
         its, lits = res.newton_its, res.linear_its
-        for _ in range(3):
+        for _ in range(self.max_resolves):
             if not res.converged or self._after_solve(guess):
                 break
             res = self.solver.solve(guess)

@@ -167,6 +167,22 @@ class NonlinearSolver:
             tau *= 10.0
         return False
 
+    def reset_pattern(self) -> None:
+        """Collective. A new Jacobian matrix for the problem's rebuilt pattern."""
+        pat = self.problem.pattern
+        ensure_petsc_arrays(pat)
+        self.vals = np.zeros(pat.nnz)
+        old = self.A
+        self.A = self.layout.create_matrix(pat)
+        self.snes.setJacobian(self._jacobian, self.A, self.A)
+        self.snes.getKSP().reset()
+        self._shift_ksp.reset()
+        old.destroy()
+        if self._shifted is not None:
+            self._shifted.destroy()
+            self._shifted = None
+        self.pattern_resets = getattr(self, "pattern_resets", 0) + 1
+
     # -- solve --------------------------------------------------------------------------
     def set_near_null_space(self, x_local: np.ndarray) -> None:
         """Collective. Rigid-body modes at x for GAMG (used only when the PC is gamg)."""

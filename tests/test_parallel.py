@@ -76,3 +76,22 @@ def test_outputs_under_mpi_match_one_rank(tmp_path_factory):
     shape_par, shape_ser, same, geo, owners = world.bcast(checks, root=0)
     assert shape_par == shape_ser == (4, 3) and same
     assert geo == (42, 3) and len(owners) == 1 and 0 <= owners[0] < world.size
+
+
+def test_two_cells_under_mpi_match_one_rank():
+    from hpccell.twocells import TwoCellRun
+    world = MPI.COMM_WORLD
+    sc = load_scene("two_cells", ["loading.steps=6", "loading.duration=12.0", "output.every=0"])
+    curves = {}
+    for label, comm in (("par", world), ("ser", MPI.COMM_SELF if world.rank == 0 else None)):
+        if comm is None:
+            continue
+        run = TwoCellRun(sc, comm)
+        try:
+            curves[label] = np.array([[r.contact, r.adhesion, r.newton_its] for r in run.run(writers=False)])
+        finally:
+            run.destroy()
+    ser = world.bcast(curves.get("ser"), root=0)
+    assert ser[:, 0].max() > 1.0
+    assert np.allclose(curves["par"][:, :2], ser[:, :2], rtol=1e-7, atol=1e-9)
+    assert np.array_equal(curves["par"][:, 2], ser[:, 2])

@@ -45,3 +45,38 @@ def compression_plot(path: Path, strain, force, radius: float, lam: float, mu: f
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def two_cells_plot(path: Path, records, pull_start: float, title: str) -> None:
+    """Forces on cell 2 against centre distance (pulling phase) and against time, and the
+    maximum contact pressure against time."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    t = np.array([r.time for r in records])
+    d = np.array([r.distance for r in records])
+    fc = np.array([r.contact for r in records])
+    fa = np.array([r.adhesion for r in records])
+    p = np.array([r.max_pressure for r in records])
+    fig, ax = plt.subplots(1, 3, figsize=(14, 4.2), dpi=110)
+    pull = t >= pull_start
+    for a, xv, lab in ((ax[0], t, "time (h)"), (ax[1], d, "centre distance (µm)")):
+        sel = slice(None) if a is ax[0] else pull
+        a.plot(xv[sel], fc[sel], "-", label="contact (pushing apart)")
+        a.plot(xv[sel], fa[sel], "-", label="adhesion (pulling together)")
+        a.plot(xv[sel], (fc - fa)[sel], "k--", lw=1, label="net")
+        a.set_xlabel(lab)
+        a.set_ylabel("force on cell 2 (nN)")
+        a.grid(alpha=0.3)
+    ax[0].axvline(pull_start, color="grey", lw=0.8)
+    ax[0].legend(fontsize=8)
+    ax[1].set_title("pulling phase")
+    ax[2].plot(t, p, "-")
+    ax[2].axvline(pull_start, color="grey", lw=0.8)
+    ax[2].set_xlabel("time (h)")
+    ax[2].set_ylabel("max contact pressure κ_p π (kPa)")
+    ax[2].grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -10,11 +10,14 @@ the nodal quadrature of κ_p/2 ∫ π² dS over both surfaces of every pair:
 angle-weighted pseudo-normal of the closest feature (face, edge or vertex; Bærentzen &
 Aanæs 2005), which is exact for closed triangulations even where a pressed cell is no
 longer convex. With the closest feature fixed, Δ is a smooth function of the node and the
-triangle's three nodes: face Δ = n̂·(x − x₁), edge or vertex Δ = s |x − p*|. Gradient and
-tangent are taken of that function (tangent by complex-step differentiation of the
-analytic gradient: exact to round-off); the active set (which nodes penetrate, which
-feature is closest) is refreshed at every residual evaluation and kept for the tangent at
-the same state, so the tangent is the exact derivative away from feature switches.
+triangle's three nodes: face Δ = n̂·(x − x₁) (the triangle's own normal), edge or vertex
+Δ = ν·(x − p*) (frozen pseudo-normal ν and edge parameter). Gradient and tangent are
+taken of that function (tangent by complex-step differentiation of the analytic
+gradient: exact to round-off). The active set (penetrating nodes, closest features) is
+either recomputed at every evaluation (default) or frozen for a whole Newton solve
+(:meth:`NodeSurfaceContact.freeze`), which makes the energy smooth within the solve and
+avoids the 2-cycles Newton falls into when a node's closest feature flips between
+iterations; the run then re-solves until the set at the solution is the frozen one.
 """
 from __future__ import annotations
 
@@ -66,10 +69,13 @@ def closest_feature(x, a, b, c):
 
 
 @njit(cache=True)
-def _signed_distance_grad(p, feature, sign, g):
+def _signed_distance_grad(p, feature, nrm, tpar, g):
     """Δ and its gradient (4, 3) wrt (x, t0, t1, t2) for a fixed closest feature.
 
-    Complex-safe (used with complex p for the complex-step tangent)."""
+    Face: Δ = n̂·(x − t0) with n̂ the triangle's own normal (exact, moves with it).
+    Edge / vertex: Δ = ν·(x − p*) with ν the feature's angle-weighted pseudo-normal and
+    p* = (1 − τ) p_i + τ p_j (τ the edge parameter) both frozen when the active set is
+    taken, so Δ is smooth (linear) while the set is fixed. Complex-safe."""
     x, a, b, c = p[0], p[1], p[2], p[3]
     for k in range(4):
         for j in range(3):
@@ -83,48 +89,41 @@ def _signed_distance_grad(p, feature, sign, g):
         # ∂Δ/∂x = n̂; ∂Δ/∂n = (I − n̂n̂ᵀ) d / |n|; n = (b − a) × (c − a)
         q = (d - dist * nh) / nn
         g[0] = nh
-        g[2] = np.cross(c - a, q)   # ∂n/∂b · q: δb × (c − a) · q = δb · ((c − a) × q)
+        g[2] = np.cross(c - a, q)   # δb × (c − a) · q = δb · ((c − a) × q)
         g[3] = np.cross(q, b - a)   # (b − a) × δc · q = δc · (q × (b − a))
         g[1] = -nh - g[2] - g[3]
         return dist
     if feature >= VERT0:
-        k = 1 + feature - VERT0
-        d = x - p[k]
-        r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-        u = sign * d / r
-        g[0] = u
-        g[k] = -u
-        return sign * r
-    # edge (i, j): closest point on the segment's line
-    if feature == EDGE01:
-        i, j = 1, 2
+        i, j, tau = 1 + feature - VERT0, 1 + feature - VERT0, 0.0
+    elif feature == EDGE01:
+        i, j, tau = 1, 2, tpar
     elif feature == EDGE12:
-        i, j = 2, 3
+        i, j, tau = 2, 3, tpar
     else:
-        i, j = 3, 1
-    e = p[j] - p[i]
-    ee = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
-    d = x - p[i]
-    t = (d[0] * e[0] + d[1] * e[1] + d[2] * e[2]) / ee
-    v = d - t * e
-    r = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    u = sign * v / r
-    # r = |x − p_i − t e| with t the minimiser: ∂r/∂x = û, ∂r/∂p_i = −(1 − t) û, ∂r/∂p_j = −t û
-    g[0] = u
-    g[i] = -(1.0 - t) * u
-    g[j] = -t * u
-    return sign * r
+        i, j, tau = 3, 1, tpar
+    d = x - ((1.0 - tau) * p[i] + tau * p[j])
+    dist = nrm[0] * d[0] + nrm[1] * d[1] + nrm[2] * d[2]
+    g[0] = nrm + 0.0 * p[0, 0]
+    if i == j:
+        g[i] = -nrm + 0.0 * p[0, 0]
+    else:
+        g[i] = -(1.0 - tau) * nrm + 0.0 * p[0, 0]
+        g[j] = -tau * nrm + 0.0 * p[0, 0]
+    return dist
 
 
 @njit(cache=True)
 def find_active(x, nodes, areas, cand_ptr, cand_tri, tris, pseudo_face, pseudo_edge, pseudo_vert, edge_of):
     """For each node: closest candidate triangle, feature and sign; returns the active
-    (penetrating) ones as (node index, triangle, feature, sign)."""
+    (penetrating) ones as (node index, triangle, feature, unit pseudo-normal, edge
+    parameter)."""
     n = len(nodes)
     act_node = np.empty(n, dtype=np.int64)
     act_tri = np.empty(n, dtype=np.int64)
     act_feat = np.empty(n, dtype=np.int64)
     act_sign = np.empty(n)
+    act_nrm = np.empty((n, 3))
+    act_t = np.zeros(n)
     m = 0
     for k in range(n):
         xa = x[nodes[k]]
@@ -150,8 +149,14 @@ def find_active(x, nodes, areas, cand_ptr, cand_tri, tris, pseudo_face, pseudo_e
         s = 1.0 if (xa - bp) @ nrm >= 0.0 else -1.0
         if s < 0.0:
             act_node[m], act_tri[m], act_feat[m], act_sign[m] = k, bt, bf, s
+            act_nrm[m] = nrm / np.sqrt(nrm @ nrm)
+            if bf >= EDGE01 and bf <= EDGE20:
+                i0 = tris[bt, bf - EDGE01]
+                i1 = tris[bt, (bf - EDGE01 + 1) % 3]
+                e = x[i1] - x[i0]
+                act_t[m] = ((bp - x[i0]) @ e) / (e @ e)
             m += 1
-    return act_node[:m], act_tri[:m], act_feat[:m], act_sign[:m]
+    return act_node[:m], act_tri[:m], act_feat[:m], act_nrm[:m], act_t[:m]
 
 
 def pseudo_normals(x: np.ndarray, tris: np.ndarray):
@@ -178,7 +183,8 @@ def pseudo_normals(x: np.ndarray, tris: np.ndarray):
 
 
 @njit(cache=True)
-def contact_energy_grad(x, nodes, areas, tris, act_node, act_tri, act_feat, act_sign, kappa, r, want_grad):
+def contact_energy_grad(x, nodes, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, r, want_grad,
+                        clip=True):
     p = np.empty((4, 3))
     g = np.empty((4, 3))
     e = 0.0
@@ -188,8 +194,8 @@ def contact_energy_grad(x, nodes, areas, tris, act_node, act_tri, act_feat, act_
         p[0] = x[a]
         for k in range(3):
             p[1 + k] = x[tris[t, k]]
-        dist = _signed_distance_grad(p, act_feat[m], act_sign[m], g)
-        if dist >= 0.0:
+        dist = _signed_distance_grad(p, act_feat[m], act_nrm[m], act_t[m], g)
+        if clip and dist >= 0.0:
             continue
         A = areas[act_node[m]]
         e += 0.5 * kappa * A * dist * dist
@@ -202,7 +208,7 @@ def contact_energy_grad(x, nodes, areas, tris, act_node, act_tri, act_feat, act_
 
 
 @njit(cache=True)
-def contact_tangent(x, nodes, areas, tris, act_node, act_tri, act_feat, act_sign, kappa, vals, kmap):
+def contact_tangent(x, nodes, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, kmap, clip=True):
     pc = np.empty((4, 3), dtype=np.complex128)
     gc = np.empty((4, 3), dtype=np.complex128)
     for m in range(len(act_node)):
@@ -216,8 +222,10 @@ def contact_tangent(x, nodes, areas, tris, act_node, act_tri, act_feat, act_sign
         for col in range(12):
             q, c = col // 3, col % 3
             pc[q, c] += 1j * _H
-            dist = _signed_distance_grad(pc, act_feat[m], act_sign[m], gc)
+            dist = _signed_distance_grad(pc, act_feat[m], act_nrm[m], act_t[m], gc)
             pc[q, c] -= 1j * _H
+            if clip and dist.real >= 0.0:
+                break
             # gradient of κ A Δ²/2 is κ A Δ ∇Δ
             for row in range(12):
                 vals[kmap[m, row * 12 + col]] += (kappa * A * dist * gc[row // 3, row % 3]).imag / _H
@@ -245,6 +253,7 @@ class NodeSurfaceContact(Term):
         self.kappa = float(penalty)
         self._active = None
         self._active_x = None
+        self.frozen = False
 
     def node_pairs(self):
         k = np.repeat(np.arange(len(self.nodes)), np.diff(self.cand_ptr))
@@ -255,38 +264,59 @@ class NodeSurfaceContact(Term):
     def bind(self, pattern):
         self.pattern = pattern
 
+    def _find(self, x):
+        fn, en, vn, edge_of = pseudo_normals(x, self.tris)
+        return find_active(x, self.nodes, self.areas, self.cand_ptr, self.cand_tri, self.tris, fn, en, vn, edge_of)
+
+    def freeze(self, x) -> None:
+        """Take the active set (penetrating nodes, closest features, pseudo-normals) at x
+        and keep it until the next freeze, as bilateral penalty springs: within a Newton
+        solve the contact energy is then smooth (no Macaulay kink, no feature flips) and
+        Newton converges quadratically; the run re-solves when the set at the solution
+        differs (a frozen node pulled outside leaves it, a new penetrating node joins)."""
+        self._active = self._find(x)
+        self.frozen = True
+
+    def active_set_changed(self, x) -> bool:
+        """Whether the (node, triangle, feature) set at x differs from the frozen one."""
+        new = self._find(x)
+        old = self._active
+        return not (len(new[0]) == len(old[0]) and all(np.array_equal(a, b) for a, b in zip(new[:3], old[:3])))
+
     def active(self, x):
+        if self.frozen:
+            return self._active
         if self._active_x is None or self._active_x.shape != x.shape or not np.array_equal(self._active_x, x):
-            fn, en, vn, edge_of = pseudo_normals(x, self.tris)
-            self._active = find_active(x, self.nodes, self.areas, self.cand_ptr, self.cand_tri, self.tris,
-                                       fn, en, vn, edge_of)
+            self._active = self._find(x)
             self._active_x = x.copy()
         return self._active
 
     def energy(self, x):
-        an, at, af, sg = self.active(x)
-        return contact_energy_grad(x, self.nodes, self.areas, self.tris, an, at, af, sg, self.kappa,
-                                   np.empty((0, 3)), False)
+        an, at, af, nr, tp = self.active(x)
+        return contact_energy_grad(x, self.nodes, self.areas, self.tris, an, at, af, nr, tp, self.kappa,
+                                   np.empty((0, 3)), False, not self.frozen)
 
     def add_residual(self, x, r):
-        an, at, af, sg = self.active(x)
-        contact_energy_grad(x, self.nodes, self.areas, self.tris, an, at, af, sg, self.kappa, r, True)
+        an, at, af, nr, tp = self.active(x)
+        contact_energy_grad(x, self.nodes, self.areas, self.tris, an, at, af, nr, tp, self.kappa, r, True,
+                            not self.frozen)
         return True
 
     def add_tangent(self, x, vals):
-        an, at, af, sg = self.active(x)
+        an, at, af, nr, tp = self.active(x)
         if len(an) == 0:
             return
         elems = np.column_stack([self.nodes[an], self.tris[at]])
         kmap = self.pattern.element_map(elems)
-        contact_tangent(x, self.nodes, self.areas, self.tris, an, at, af, sg, self.kappa, vals, kmap)
+        contact_tangent(x, self.nodes, self.areas, self.tris, an, at, af, nr, tp, self.kappa, vals, kmap,
+                        not self.frozen)
 
     def penetration(self, x) -> np.ndarray:
-        """Penetration π of every node (µm; 0 where not in contact)."""
-        an, at, af, sg = self.active(x)
+        """Penetration π of every node (µm; 0 where not in contact), measured afresh."""
+        an, at, af, nr, tp = self._find(x)
         out = np.zeros(len(self.nodes))
         g = np.empty((4, 3))
         for m in range(len(an)):
             p = np.vstack([x[self.nodes[an[m]]], x[self.tris[at[m]]]])
-            out[an[m]] = -_signed_distance_grad(p, af[m], sg[m], g)
+            out[an[m]] = -_signed_distance_grad(p, af[m], nr[m], tp[m], g)
         return np.maximum(out, 0.0)
