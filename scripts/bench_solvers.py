@@ -153,6 +153,12 @@ def one_run(mesh_name: str, set_name: str, overrides: list[str], args, comm) -> 
             return res, x_new
 
         run.try_step = guarded
+
+        def watchdog(snes, its, fnorm):  # and within a step, at every Newton iteration
+            if time.perf_counter() > deadline:
+                raise Timeout(f"wall time over --max-wall {args.max_wall:g} s (inside a step)")
+
+        run.solver.snes.setMonitor(watchdog)
         t0 = time.perf_counter()
         status, error = "converged", ""
         try:
@@ -205,8 +211,8 @@ def git_commit() -> str | None:
 
 
 def table(rows: list[dict]) -> str:
-    hdr = (f"{'mesh':<6} {'dofs':>6} {'option set':<18} {'status':<9} {'wall s':>7} {'lin. s':>7} {'Newton':>6} "
-           f"{'linear':>7} {'cuts':>4} {'shift':>5} {'F last (nN)':>12} {'ΔF/F':>8}")
+    hdr = (f"{'mesh':<6} {'dofs':>6} {'option set':<18} {'status':<9} {'steps':>5} {'wall s':>7} {'lin. s':>7} "
+           f"{'per J':>6} {'Newton':>6} {'linear':>7} {'cuts':>4} {'shift':>5} {'F last (nN)':>12} {'ΔF/F':>8}")
     lines = [hdr, "-" * len(hdr)]
     ref: dict[str, float] = {}
     for r in rows:  # reference force per mesh: mumps-lu if it converged, else the first converged run
@@ -217,8 +223,11 @@ def table(rows: list[dict]) -> str:
         d = (f - ref[r["mesh"]]) / ref[r["mesh"]] if r.get("converged") and r["mesh"] in ref else None
         fmt_f = f"{f:12.6f}" if f is not None else f"{'-':>12}"
         fmt_d = f"{d:8.1e}" if d is not None else f"{'-':>8}"
-        lines.append(f"{r['mesh']:<6} {r.get('dofs', 0):>6} {r['set']:<18} {r['status']:<9} {r['wall_s']:7.2f} "
-                     f"{r.get('KSPSolve_s', 0.0) + r.get('PCSetUp_s', 0.0):7.2f} {r.get('newton_its', 0):>6} {r.get('linear_its', 0):>7} "
+        lin = r.get("KSPSolve_s", 0.0) + r.get("PCSetUp_s", 0.0)
+        per_j = lin / r["tangent_evals"] if r.get("tangent_evals") else float("nan")
+        steps = f"{r.get('steps_done', 0)}/{r.get('steps_planned', 0)}"
+        lines.append(f"{r['mesh']:<6} {r.get('dofs', 0):>6} {r['set']:<18} {r['status']:<9} {steps:>5} "
+                     f"{r['wall_s']:7.2f} {lin:7.2f} {per_j:6.3f} {r.get('newton_its', 0):>6} {r.get('linear_its', 0):>7} "
                      f"{r.get('step_cuts', 0):>4} {r.get('shifted_directions', 0):>5} {fmt_f} {fmt_d}")
     return "\n".join(lines)
 
@@ -277,30 +286,35 @@ def main(argv=None) -> int:
         wr.run(writers=False)
         wr.destroy()
 
+    command = " ".join([Path(sys.executable).name] + sys.argv)
+    if comm.size > 1:
+        command = f"mpirun -n {comm.size} {command}"
     rows = []
     for mesh in args.mesh:
         overrides = MESHES[mesh] + COMMON + args.overrides
         for name in names:
             row = one_run(mesh, name, overrides, args, comm)
             row["ranks"] = comm.size
+            row["command"] = command
             rows.append(row)
             if comm.rank == 0:
                 print(f"  {mesh:<6} {name:<18} {row['status']:<9} {row['wall_s']:7.2f} s", file=sys.stderr,
                       flush=True)
 
-    command = " ".join([Path(sys.executable).name] + sys.argv)
-    if comm.size > 1:
-        command = f"mpirun -n {comm.size} {command}"
     commands = [command]
     all_rows = rows
     if args.json and args.merge and Path(args.json).exists():
         old = json.loads(Path(args.json).read_text())
         keep = [r for r in old.get("runs", []) if (r["mesh"], r["set"]) not in {(x["mesh"], x["set"]) for x in rows}]
         all_rows = keep + rows
-        commands = old.get("meta", {}).get("commands", []) + commands
+        commands = list(dict.fromkeys(old.get("meta", {}).get("commands", []) + commands))
     if comm.rank == 0:
         print(f"compression scene, {COMMON}; {comm.size} rank(s); wall = the loading only (mesh and solver "
-              f"set-up excluded); lin. s = time in KSPSolve + PCSetUp (factorisations, AMG set-up)")
+              f"set-up excluded); lin. s = time in KSPSolve + PCSetUp (factorisations, AMG set-up); "
+              f"per J = lin. s per Jacobian; steps = load steps done/planned")
+        order = {k: i for i, k in enumerate(SETS)}
+        meshes = {k: i for i, k in enumerate(MESHES)}
+        all_rows = sorted(all_rows, key=lambda r: (meshes.get(r["mesh"], 99), order.get(r["set"], 99)))
         print(table(all_rows))
         floor = sum(r.get("converged_reasons", {}).get("CONVERGED_ENERGY_FLOOR", 0) for r in rows)
         solves = sum(sum(r.get("converged_reasons", {}).values()) for r in rows)

@@ -51,12 +51,26 @@ def test_penetration_found_and_signed():
 
 
 @pytest.mark.parametrize("direction", [(0, 1), (1, 0)])
-def test_contact_gradient_and_tangent(direction):
+@pytest.mark.parametrize("frozen", [False, True])
+def test_contact_gradient_and_tangent(direction, frozen):
     st = pressed_pair()
     t = contact_of(st, *direction)
     x = st.x + 0.01 * np.random.default_rng(5).standard_normal(st.x.shape)
     assert (t.penetration(x) > 0).sum() >= 3
+    if frozen:  # the active set and features of a nearby state, as in a Newton solve
+        t.freeze(st.x)
+        assert t.frozen and len(t.active(x)[0]) >= 3
     _check_term(t, x, h=1e-8)
+
+
+def test_frozen_set_change_is_detected():
+    st = pressed_pair()
+    t = contact_of(st, 0, 1)
+    t.freeze(st.x)
+    assert not t.active_set_changed(st.x)
+    x = st.x.copy()
+    x[st.node_ptr[1]:st.node_ptr[2], 0] += 0.3  # pull cell 2 away: fewer nodes penetrate
+    assert t.active_set_changed(x)
 
 
 def test_contact_action_reaction():
