@@ -64,10 +64,13 @@ class TwoCellRecord:
 
 
 class TwoCellRun(QuasiStaticRun):
-    """Collective."""
+    """Collective. Cells in contact: the two-cell test, or any given list of meshes
+    (``meshes``; e.g. the contact benchmark's lattices), all on rank 0 for now. With
+    ``meshes`` given, the prescribed pulling applies to no cell; the scene's constraints
+    still apply to every cell's named node sets."""
 
     def __init__(self, scene: Scene, comm, out_dir: str | Path | None = None, prefix: str = "",
-                 log: Log | None = None):
+                 log: Log | None = None, meshes: list | None = None):
         self.scene = sc = scene
         self.comm = comm
         self.out = Path(out_dir) if out_dir is not None else None
@@ -78,8 +81,10 @@ class TwoCellRun(QuasiStaticRun):
                                        pole_refinement=sc.mesh.pole_refinement)
         # the second cell is the mirror image of the first through the mid-plane z = d/2,
         # so the set-up (meshes included) is exactly mirror-symmetric
-        meshes = [first, meshmod.mirrored(first, axis=2, at=0.5 * d0)]
-        mine = [0, 1] if comm.rank == 0 else []
+        self.pulled = 1 if meshes is None else None
+        if meshes is None:
+            meshes = [first, meshmod.mirrored(first, axis=2, at=0.5 * d0)]
+        mine = list(range(len(meshes))) if comm.rank == 0 else []
         self.store = st = CellStore.from_meshes(mine, [meshes[i] for i in mine], sc.material.lam, sc.material.mu)
         self.layout = Layout(comm, st.n_nodes)
         E, _ = young_poisson(sc.material.lam, sc.material.mu)
@@ -112,7 +117,9 @@ class TwoCellRun(QuasiStaticRun):
         if st.n_cells == 0:
             return []
         shift = np.zeros((st.n_nodes, 3))
-        shift[st.node_ptr[1]:st.node_ptr[2], 2] = self.distance_at(t) - sc.pulling.distance
+        if self.pulled is not None:
+            c = self.pulled
+            shift[st.node_ptr[c]:st.node_ptr[c + 1], 2] = self.distance_at(t) - sc.pulling.distance
         target = st.X + shift  # rigid placement of the prescribed nodes; growth scales about the centre
         cons = []
         for name in sc.constraints.fixed:
