@@ -153,11 +153,12 @@ def cluster_node_triangle_candidates(x: np.ndarray, tris: np.ndarray, tri_ptr: n
     p = x[tris]
     c = p.mean(axis=1)
     circ = np.linalg.norm(p - c[:, None, :], axis=2).max(axis=1)
-    hits = cKDTree(c).query_ball_point(x[nodes], reach + float(circ.max()), return_sorted=True)
-    lens = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
-    ni = np.repeat(np.arange(len(nodes)), lens)
-    ti = np.fromiter((t for h in hits for t in h), dtype=np.int64, count=int(lens.sum()))
-    keep = cell_of_node[ni] != cell_of_tri[ti]
+    pairs = cKDTree(x[nodes]).sparse_distance_matrix(cKDTree(c), reach + float(circ.max()), output_type="ndarray")
+    ni = pairs["i"].astype(np.int64)
+    ti = pairs["j"].astype(np.int64)
+    keep = (cell_of_node[ni] != cell_of_tri[ti]) & (pairs["v"] <= reach + circ[ti])
     ni, ti = ni[keep], ti[keep]
-    keep = np.linalg.norm(x[nodes[ni]] - c[ti], axis=1) <= reach + circ[ti]
+    order = np.lexsort((ti, ni))
+    ni, ti = ni[order], ti[order]
+    keep = np.ones(len(ni), dtype=bool)
     return nodes[ni[keep]], ti[keep]

@@ -106,3 +106,20 @@ def test_verlet_list_stays_valid_between_rebuilds():
         for i, j, d in _brute_pairs(x, st, 0.3):
             if d < 0.3:
                 assert (i, j) in listed
+
+
+def test_cluster_narrow_phase_matches_per_pair_narrow_phase():
+    from hpccell.neighbours import cluster_node_triangle_candidates
+    st = lattice(2, spacing=10.0, radius=5.3, level=1)
+    reach = 0.7
+    nodes, tris = cluster_node_triangle_candidates(st.x, st.tris, st.tri_ptr, reach)
+    got = set(zip(nodes.tolist(), tris.tolist()))
+    want = set()
+    for a in range(st.n_cells):
+        na = np.unique(st.tris[st.tri_ptr[a]:st.tri_ptr[a + 1]])
+        for b in range(st.n_cells):
+            if a == b:
+                continue
+            ni, ti = node_triangle_candidates(st.x, na, st.tris[st.tri_ptr[b]:st.tri_ptr[b + 1]], reach)
+            want |= set(zip(na[ni].tolist(), (ti + st.tri_ptr[b]).tolist()))
+    assert got == want and len(got) > 0
