@@ -403,10 +403,10 @@ def machine_memory_bytes() -> int:
 
 def _check_scene(scene: Scene, label: str) -> None:
     s, r = scene.mesh.surface_level, scene.mesh.layers
-    if scene.adhesion.smoothing > scene.adhesion.delta0:
+    if scene.adhesion.smoothing > 0.9 * scene.adhesion.delta0:
         raise SceneError(label, "adhesion.smoothing",
-                         f"expected a width <= adhesion.delta0 = {scene.adhesion.delta0} µm, "
-                         f"got {scene.adhesion.smoothing}")
+                         f"expected a width <= 0.9 adhesion.delta0 = {0.9 * scene.adhesion.delta0:g} µm "
+                         f"(the bond core takes the first 0.1 δ₀), got {scene.adhesion.smoothing}")
     if s > 12:
         raise SceneError(label, "mesh.surface_level", f"expected at most 12, got {s}")
     nodes, _ = meshmod.estimate_counts(s, r, scene.mesh.pole_refinement)

@@ -34,8 +34,11 @@ class SolveResult:
 #: 1e-16 relative; below a residual of ~1e-6 nN the line search cannot rank trial points
 #: any more (they differ by less than the energy's round-off), see docs/solvers.md.
 ATOL = 1e-5
-#: a stalled line search at a residual below this many ATOLs counts as converged
-FLOOR_FACTOR = 10.0
+#: a line search that stalled because every trial energy equalled the current one to
+#: round-off (|ΔE| <= FLOOR_RTOL |E|) counts as converged if the residual is below
+#: FLOOR_FACTOR times the absolute tolerance
+FLOOR_RTOL = 1e-12
+FLOOR_FACTOR = 1e3
 
 _REASONS = {v: k for k, v in vars(PETSc.SNES.ConvergedReason).items() if isinstance(v, int)}
 
@@ -85,11 +88,14 @@ class NonlinearSolver:
         self._shifted = None
         self._y = self.x.duplicate()
         self.n_shifted = 0
-        self._energy_x = np.nan
+        self._line_energies: list[float] = []
+        self.max_step = PETSc.Options(prefix).getReal("newton_max_step", 1.0)
 
     # -- defaults -------------------------------------------------------------------
     def _set_default_linear_solver(self, ksp: PETSc.KSP) -> None:
-        """Direct LU with MUMPS where PETSc has it: fastest in docs/solvers.md's table.
+        """MUMPS' symmetric LDLᵀ factorisation where PETSc has MUMPS: the fastest in
+        docs/solvers.md's table (26-31 % below MUMPS LU). The tangent is the symmetric
+        Hessian of the energy; MUMPS' pivoting LDLᵀ also handles it when indefinite.
 
         Without MUMPS: PETSc's own LU in serial, SuperLU_DIST in parallel, else
         block Jacobi with LU blocks (feature detection, not version checks).
@@ -97,7 +103,7 @@ class NonlinearSolver:
         ksp.setType("preonly")
         pc = ksp.getPC()
         if has_package("mumps"):
-            pc.setType("lu")
+            pc.setType("cholesky")
             pc.setFactorSolverType("mumps")
         elif self.mpi.size == 1:
             pc.setType("lu")
@@ -116,8 +122,9 @@ class NonlinearSolver:
     def _objective(self, snes, X) -> float:
         with _Event("Energy"):
             e = self.problem.energy(self._local(X))
-        e = self.mpi.allreduce(e if np.isfinite(e) else np.inf)
-        return float(e)
+        e = float(self.mpi.allreduce(e if np.isfinite(e) else np.inf))
+        self._line_energies.append(e)
+        return e
 
     def _function(self, snes, X, F) -> None:
         with _Event("Residual"):
@@ -138,29 +145,33 @@ class NonlinearSolver:
             J.assemble()
 
     def _precheck(self, X, Y, *args) -> bool:
-        """Make the Newton direction a descent direction of the energy.
+        """Make the Newton direction a descent direction of the energy, of bounded length.
 
-        SNES passes Y = J⁻¹F (F = ∇E at X) and steps to X − λY. Away from equilibrium the tangent of a
-        pre-stressed body is indefinite along its (weakly dragged) rigid rotations, and Y
-        can point uphill. Then solve (J + τ D) Y = F, D = |diag J|, with τ = 1e-3, 1e-2,
-        ... until F·Y > 0 (a Levenberg-Marquardt shift). Collective.
+        SNES passes Y = J⁻¹F (F = ∇E at X) and steps to X − λY. Away from equilibrium the
+        tangent of a pre-stressed body is indefinite along weakly dragged rigid motions
+        (rotation, rolling, sliding between frictionless neighbours); Y can then point
+        uphill, or be huge along a nearly singular mode so that even tiny λ overshoot.
+        In either case solve (J + τ D) Y = F, D = |diag J|, for τ = 1e-3, 1e-2, ... until
+        F·Y > 0 and max |Y| <= max_step (a Levenberg-Marquardt / trust-region shift);
+        ``-{prefix}newton_max_step`` (µm, default 1) sets the bound. Collective.
         """
+        self._line_energies = []  # the line search that follows evaluates E(X), then trials
         F = self.r
-        if Y.dot(F) > 0.0:
+        if Y.dot(F) > 0.0 and Y.norm(PETSc.NormType.NORM_INFINITY) <= self.max_step:
             return False
         if self._shifted is None:
             self._shifted = self.A.duplicate(copy=False)
         d = self.A.getDiagonal()
         d.abs()
         tau = 1e-3
-        for _ in range(12):
+        for _ in range(14):
             self.A.copy(self._shifted, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
             dd = d.copy()
             dd.scale(tau)
             self._shifted.setDiagonal(dd, addv=PETSc.InsertMode.ADD_VALUES)
             self._shift_ksp.setOperators(self._shifted)
             self._shift_ksp.solve(F, self._y)
-            if self._y.dot(F) > 0.0:
+            if self._y.dot(F) > 0.0 and self._y.norm(PETSc.NormType.NORM_INFINITY) <= self.max_step:
                 self._y.copy(Y)
                 self.n_shifted += 1
                 return True
@@ -207,7 +218,8 @@ class NonlinearSolver:
         fnorm = float(self.snes.getFunctionNorm())
         name = _REASONS.get(reason, str(reason))
         atol = self.snes.getTolerances()[1]
-        if reason == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH and fnorm <= FLOOR_FACTOR * atol:
+        if reason == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH and fnorm <= FLOOR_FACTOR * atol \
+                and self._at_energy_floor():
             reason, name = 1, "CONVERGED_ENERGY_FLOOR"
         result = SolveResult(reason > 0, name, its,
                              self.snes.getLinearSolveIterations(),
@@ -216,6 +228,15 @@ class NonlinearSolver:
         if result.converged:
             x_local.ravel()[:] = self.x.getArray(readonly=True)
         return result
+
+    def _at_energy_floor(self) -> bool:
+        """Did the last line search fail only because the energy could not tell its trial
+        points from the current state (every |ΔE| at round-off)?"""
+        e = self._line_energies
+        if len(e) < 2 or not np.isfinite(e[0]):
+            return False
+        return max(abs(v - e[0]) for v in e[1:] if np.isfinite(v)) <= FLOOR_RTOL * max(abs(e[0]), 1e-300) \
+            if any(np.isfinite(v) for v in e[1:]) else False
 
     def destroy(self) -> None:
         for obj in (self.snes, self.A, self.x, self.r):

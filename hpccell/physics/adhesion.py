@@ -5,11 +5,16 @@ areas A and centres C, r = |C_j − C_i|:
 
     U = Σ_pairs κ_a A_i A_j φ(r),
 
-    φ(r) = r − δ₀                    (w = 0: the chapter's constant-magnitude force,
-                                       continuous energy, kinked at δ₀)
-    φ(r) = r − δ₀ + w/2              r ≤ δ₀ − w
-         = −(δ₀ − r)² / (2w)         δ₀ − w < r < δ₀      (smoothed, C¹)
+    φ(r) = r − δ₀ + w/2              c ≤ r ≤ δ₀ − w      (w = 0: the chapter's
+                                                           constant-magnitude force)
+         = −(δ₀ − r)² / (2w)         δ₀ − w < r < δ₀      (smoothed cut-off, C¹)
          = 0                         r ≥ δ₀
+         = r²/(2c) + c/2 − δ₀ + w/2  r < c = 0.1 δ₀        (C¹ core: the force falls to 0
+                                                           as two centres meet)
+
+The core matters when cells press together: facing triangle centres then nearly
+coincide, and the constant-magnitude force of |C_j − C_i| would flip direction as they
+pass (a cone in the energy that Newton cannot converge at).
 
 so the pair force −∂U/∂C_j = −κ_a A_i A_j φ'(r) u pulls the centres together with
 magnitude κ_a A_i A_j inside δ₀ − w, ramping to 0 at δ₀; it is spread to the triangle's
@@ -33,15 +38,22 @@ from hpccell.physics.base import Term
 _H = 1e-30  # complex step
 
 
+#: the bond force ramps up from 0 over the first CORE·δ₀ of separation (C¹ at r = 0)
+CORE = 0.1
+
+
 @njit(cache=True, inline="always")
 def _phi(r, d0, w):
-    """φ(r) and φ'(r) (real part drives the branch; complex-safe)."""
+    """φ(r) and φ'(r)/r (real part drives the branch; complex-safe; finite at r = 0)."""
+    c = CORE * d0
     if r.real >= d0:
         return 0.0 * r, 0.0 * r
     if w > 0.0 and r.real > d0 - w:
         s = d0 - r
-        return -s * s / (2.0 * w), s / w
-    return r - d0 + (0.5 * w if w > 0.0 else 0.0), 1.0 + 0.0 * r
+        return -s * s / (2.0 * w), s / (w * r)
+    if r.real < c:
+        return r * r / (2.0 * c) + 0.5 * c - d0 + 0.5 * w, 1.0 / c + 0.0 * r
+    return r - d0 + 0.5 * w, 1.0 / r
 
 
 @njit(cache=True)
@@ -55,7 +67,7 @@ def _pair_grad(p, kappa, d0, w, g):
     A2 = 0.5 * np.sqrt(n2[0] * n2[0] + n2[1] * n2[1] + n2[2] * n2[2])
     d = (b0 + b1 + b2 - a0 - a1 - a2) / 3.0
     r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-    ph, dph = _phi(r, d0, w)
+    ph, dph_r = _phi(r, d0, w)
     # dA/dx_k = (n/(4A)) × (x_{k+2} − x_{k+1})... written out: ∇_{x0} A = (n × (x2 − x1)) / (4A)... see tests
     m1 = n1 / (4.0 * A1)
     m2 = n2 / (4.0 * A2)
@@ -67,10 +79,9 @@ def _pair_grad(p, kappa, d0, w, g):
     gA2[0] = np.cross(b1 - b2, m2)
     gA2[1] = np.cross(b2 - b0, m2)
     gA2[2] = np.cross(b0 - b1, m2)
-    u = d / r
     for k in range(3):
-        g[k] = kappa * (ph * A2 * gA1[k] - A1 * A2 * dph * u / 3.0)
-        g[3 + k] = kappa * (ph * A1 * gA2[k] + A1 * A2 * dph * u / 3.0)
+        g[k] = kappa * (ph * A2 * gA1[k] - A1 * A2 * dph_r * d / 3.0)
+        g[3 + k] = kappa * (ph * A1 * gA2[k] + A1 * A2 * dph_r * d / 3.0)
     return kappa * A1 * A2 * ph
 
 
@@ -133,8 +144,8 @@ class Adhesion(Term):
     name = "adhesion"
 
     def __init__(self, tri_i: np.ndarray, tri_j: np.ndarray, kappa: float, delta0: float, smoothing: float = 0.0):
-        if kappa < 0 or delta0 <= 0 or not 0 <= smoothing <= delta0:
-            raise ValueError("adhesion needs κ_a >= 0, δ₀ > 0 and 0 <= w <= δ₀")
+        if kappa < 0 or delta0 <= 0 or not 0 <= smoothing <= (1.0 - CORE) * delta0:
+            raise ValueError("adhesion needs κ_a >= 0, δ₀ > 0 and 0 <= w <= 0.9 δ₀")
         self.tri_i = np.ascontiguousarray(tri_i, dtype=np.int64).reshape(-1, 3)
         self.tri_j = np.ascontiguousarray(tri_j, dtype=np.int64).reshape(-1, 3)
         self.kappa, self.d0, self.w = float(kappa), float(delta0), float(smoothing)
