@@ -13,9 +13,10 @@ the smaller meshes as a reference, and checked against it. Meshes are
 ``hpccell.mesh.ellipsoid_mesh((8.44,)*3, s, r)`` with (s, r) chosen (by
 ``estimate_counts``, without building) to come closest to each target tet count; the
 state is the reference mesh under a fixed homogeneous stretch plus a small random
-perturbation (all J > 0). Numba is warmed up (JIT/cache load excluded); every timing is
-the best and the median of ``--repeats`` repeats, each repeat averaging enough calls to
-last at least ``--min-time`` seconds. Single process, no MPI launcher needed.
+perturbation (all J > 0), growth g = 1.02. Numba is warmed up (JIT/cache load
+excluded); every timing is the best and the median of ``--repeats`` repeats, each
+repeat averaging enough calls to last at least ``--min-time`` seconds. Single process,
+no MPI launcher needed; PETSc options on the command line (e.g. -log_view) pass through.
 
     .venv/bin/python scripts/bench_kernels.py --json docs/data/bench_kernels.json
     .venv/bin/python scripts/bench_kernels.py --sizes 1e3 1e4 --repeats 5
@@ -105,7 +106,7 @@ def choose_mesh(target: float, max_level: int = 6, max_layers: int = 24) -> tupl
 
 
 def deformed_state(X: np.ndarray, seed: int = 0) -> np.ndarray:
-    """A generic state inside the domain: stretch + shear + 1 % random perturbation."""
+    """A generic state inside the domain: stretch + shear + random noise of 0.1 % of the radius."""
     rng = np.random.default_rng(seed)
     F0 = np.array([[1.05, 0.02, 0.0], [0.0, 0.97, 0.03], [0.01, 0.0, 0.92]])
     return X @ F0.T + 0.01 * RADIUS / 10 * rng.standard_normal(X.shape)
@@ -141,7 +142,7 @@ def git_commit() -> str | None:
 
 
 def bench_size(target: float, args) -> dict:
-    s, r, m_est = choose_mesh(target)
+    s, r, _ = choose_mesh(target)
     t0 = time.perf_counter()
     mesh = meshmod.ellipsoid_mesh((RADIUS,) * 3, s, r)
     t_mesh = time.perf_counter() - t0
@@ -312,7 +313,8 @@ def main(argv=None) -> int:
                      "commit": git_commit(), "host": platform.node(), "machine": platform.machine(),
                      "processor": platform.processor(), "cpu_count": os.cpu_count(),
                      "python": platform.python_version(),
-                     "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}, "numpy": np.__version__,
+                     "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")},
+                     "numpy": np.__version__,
                      "numba": __import__("numba").__version__,
                      "petsc": ".".join(map(str, PETSc.Sys.getVersion())), "repeats": args.repeats,
                      "min_time_s": args.min_time,

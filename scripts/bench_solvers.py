@@ -48,7 +48,7 @@ from hpccell.simulation import CompressionRun, StepFailure  # noqa: E402
 
 #: option sets: name -> (description, options without the leading dash)
 SETS: dict[str, tuple[str, dict[str, str]]] = {
-    "mumps-lu": ("direct LU, MUMPS (current default)",
+    "mumps-lu": ("direct LU, MUMPS",
                  {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}),
     "petsc-lu": ("direct LU, PETSc's own",
                  {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "petsc"}),
@@ -87,6 +87,11 @@ EVENTS = ("KSPSolve", "PCSetUp", "Assembly", "Residual", "Energy", "SNESSolve")
 
 class Timeout(RuntimeError):
     pass
+
+
+#: a Timeout raised inside SNESSolve leaves PETSc's SNESSolve log event open, so that
+#: event's time is not reliable for this run or any later one in the same process
+_snes_event_open = False
 
 
 def event_times() -> dict[str, float]:
@@ -182,7 +187,7 @@ def one_run(mesh_name: str, set_name: str, overrides: list[str], args, comm) -> 
             "last_force_nN": recs[-1].force if recs else None,
             "max_penetration_um": max((r.penetration for r in recs), default=None),
         })
-        # iterations of the attempts that failed are not in the records: count them too
+        # evaluation counts over every attempt, the unfinished last step of a failed run included
         row["snes_energy_evals"] = int(run.problem.counts["elastic"]["energy"])
         row["tangent_evals"] = int(run.problem.counts["elastic"]["tangent"])
     except PETSc.Error as exc:  # e.g. a factorisation type PETSc does not offer
@@ -193,8 +198,13 @@ def one_run(mesh_name: str, set_name: str, overrides: list[str], args, comm) -> 
             run.destroy()
         clear_options(keys)
     ev1 = event_times()
+    global _snes_event_open
+    if row.get("status") == "timeout":
+        _snes_event_open = True
     for name in EVENTS:
         row[f"{name}_s"] = ev1[name] - ev0[name]
+    if _snes_event_open:
+        row["SNESSolve_s"] = None
     return row
 
 
@@ -227,7 +237,8 @@ def table(rows: list[dict]) -> str:
         per_j = lin / r["tangent_evals"] if r.get("tangent_evals") else float("nan")
         steps = f"{r.get('steps_done', 0)}/{r.get('steps_planned', 0)}"
         lines.append(f"{r['mesh']:<6} {r.get('dofs', 0):>6} {r['set']:<18} {r['status']:<9} {steps:>5} "
-                     f"{r['wall_s']:7.2f} {lin:7.2f} {per_j:6.3f} {r.get('newton_its', 0):>6} {r.get('linear_its', 0):>7} "
+                     f"{r['wall_s']:7.2f} {lin:7.2f} {per_j:6.3f} {r.get('newton_its', 0):>6} "
+                     f"{r.get('linear_its', 0):>7} "
                      f"{r.get('step_cuts', 0):>4} {r.get('shifted_directions', 0):>5} {fmt_f} {fmt_d}")
     return "\n".join(lines)
 
@@ -334,7 +345,9 @@ def main(argv=None) -> int:
                             "commit": git_commit(), "host": platform.node(), "cpu_count": os.cpu_count(),
                             "ranks": comm.size, "petsc": ".".join(map(str, PETSc.Sys.getVersion())),
                             "python": platform.python_version(),
-                     "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}, "common_overrides": COMMON,
+                            "threads_env": {k: os.environ.get(k)
+                                            for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")},
+                            "common_overrides": COMMON,
                             "meshes": MESHES, "shift_mirror": not args.no_shift_mirror,
                             "max_wall_s": args.max_wall,
                             "loadavg_start_end": [load0[0], os.getloadavg()[0]], "force_tol": args.force_tol}}
