@@ -30,9 +30,10 @@ class SolveResult:
     residual_norm: float
 
 
-#: default absolute residual tolerance (nN). The energy of a cell is resolved to about
-#: 1e-16 relative; below a residual of ~1e-6 nN the line search cannot rank trial points
-#: any more (they differ by less than the energy's round-off), see docs/solvers.md.
+#: default absolute residual tolerance (nN). The energy is resolved to about 1e-16
+#: relative; below a residual of ~sqrt(2 λ_max ε E), 1e-6-1e-5 nN on the compression
+#: meshes, the line search cannot rank trial points any more (they differ by less than
+#: the energy's round-off), see docs/solvers.md.
 ATOL = 1e-5
 #: a line search that stalled because every trial energy equalled the current one to
 #: round-off (|ΔE| <= FLOOR_RTOL |E|) counts as converged if the residual is below
@@ -89,7 +90,7 @@ class NonlinearSolver:
         self._y = self.x.duplicate()
         self.n_shifted = 0
         self._line_energies: list[float] = []
-        self.max_step = PETSc.Options(prefix).getReal("newton_max_step", 1.0)
+        self.max_step = PETSc.Options(prefix).getReal("newton_max_step", np.inf)
 
     # -- defaults -------------------------------------------------------------------
     def _set_default_linear_solver(self, ksp: PETSc.KSP) -> None:
@@ -105,6 +106,11 @@ class NonlinearSolver:
         if has_package("mumps"):
             pc.setType("cholesky")
             pc.setFactorSolverType("mumps")
+            # keep MUMPS when an option changes only the PC type (-pc_type lu): PETSc
+            # would otherwise fall back to its own, much slower factorisation
+            opts = PETSc.Options(ksp.getOptionsPrefix() or "")
+            if not opts.hasName("pc_factor_mat_solver_type"):
+                opts["pc_factor_mat_solver_type"] = "mumps"
         elif self.mpi.size == 1:
             pc.setType("lu")
         elif has_package("superlu_dist"):
@@ -153,7 +159,7 @@ class NonlinearSolver:
         uphill, or be huge along a nearly singular mode so that even tiny λ overshoot.
         In either case solve (J + τ D) Y = F, D = |diag J|, for τ = 1e-3, 1e-2, ... until
         F·Y > 0 and max |Y| <= max_step (a Levenberg-Marquardt / trust-region shift);
-        ``-{prefix}newton_max_step`` (µm, default 1) sets the bound. Collective.
+        ``-{prefix}newton_max_step`` (µm, default: no bound) sets the bound. Collective.
         """
         self._line_energies = []  # the line search that follows evaluates E(X), then trials
         F = self.r

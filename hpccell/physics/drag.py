@@ -28,7 +28,7 @@ class Drag(Term):
 
     def update(self, ctx):
         self.dt = ctx.dt
-        self.x_prev = ctx.x_prev
+        self.x_prev = None if ctx.x_prev is None else np.array(ctx.x_prev, copy=True)
 
     def bind(self, pattern):
         self.pattern = pattern

@@ -89,8 +89,9 @@ def energy_kernel(x, tet, G, vol, g, lam, mu):
 
 
 @njit(cache=True)
-def residual_tangent_kernel(x, tet, G, vol, g, lam, mu, r, vals, kmap, want_tangent):
-    """Add residual into r (n, 3) and, if want_tangent, the tangent into vals[kmap].
+def residual_tangent_kernel(x, tet, G, vol, g, lam, mu, r, vals, kmap, want_tangent, want_residual=True):
+    """Add residual into r (n, 3) (if want_residual) and, if want_tangent, the tangent
+    into vals[kmap].
 
     Returns the number of tets with J <= 0 (0 = inside the domain); on a domain error
     r and vals are left partly filled and must not be used.
@@ -126,7 +127,8 @@ def residual_tangent_kernel(x, tet, G, vol, g, lam, mu, r, vals, kmap, want_tang
                 for K in range(3):
                     s += P[i, K] * Gd[a, K]
                     b += Finv[K, i] * Gd[a, K]
-                r[tet[e, a], i] += Vg * s
+                if want_residual:
+                    r[tet[e, a], i] += Vg * s
                 B[a, i] = b
         if want_tangent:
             c1 = Vg * m
@@ -202,9 +204,8 @@ class NeoHookeanGrowth(Term):
                                        r, dummy, kmap, False) == 0
 
     def add_tangent(self, x, vals):
-        r = np.zeros_like(x)
         bad = residual_tangent_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu,
-                                      r, vals, self.kmap, True)
+                                      np.empty((0, 3)), vals, self.kmap, True, False)
         if bad:
             raise FloatingPointError("tangent requested outside the domain (J <= 0)")
 
