@@ -29,7 +29,6 @@ import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -45,6 +44,7 @@ from hpccell import mesh as meshmod  # noqa: E402
 from hpccell.petsc import Layout, ensure_petsc_arrays  # noqa: E402
 from hpccell.physics.elastic import NeoHookeanGrowth  # noqa: E402
 from hpccell.sparsity import Pattern  # noqa: E402
+from _benchlib import git_commit  # noqa: E402
 
 #: targets the kernels are held to (one core)
 TARGET_RT_US = 0.5
@@ -127,18 +127,6 @@ def timeit(fn, repeats: int, min_time: float) -> dict:
         per_call.append((time.perf_counter() - t0) / inner)
     return {"best_s": min(per_call), "median_s": float(np.median(per_call)), "calls_per_repeat": inner,
             "repeats": repeats}
-
-
-def git_commit() -> str | None:
-    try:
-        here = Path(__file__).resolve().parent.parent
-        out = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else None
-    except Exception:  # noqa: BLE001 - metadata only
-        return None
 
 
 def bench_size(target: float, args) -> dict:

@@ -31,7 +31,6 @@ import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -45,6 +44,7 @@ from petsc4py import PETSc  # noqa: E402
 
 from hpccell.scene import load_scene  # noqa: E402
 from hpccell.simulation import CompressionRun, StepFailure  # noqa: E402
+from _benchlib import git_commit  # noqa: E402
 
 #: option sets: name -> (description, options without the leading dash)
 SETS: dict[str, tuple[str, dict[str, str]]] = {
@@ -206,18 +206,6 @@ def one_run(mesh_name: str, set_name: str, overrides: list[str], args, comm) -> 
     if _snes_event_open:
         row["SNESSolve_s"] = None
     return row
-
-
-def git_commit() -> str | None:
-    try:
-        here = Path(__file__).resolve().parent.parent
-        out = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else None
-    except Exception:  # noqa: BLE001 - metadata only
-        return None
 
 
 def table(rows: list[dict]) -> str:
