@@ -119,7 +119,7 @@ class AdhesionSpec:
 class Pulling:
     distance: float = param(5.6, unit="µm", gt=0.0, doc="initial centre distance (two_cells)")
     start: float = param(10.0, unit="h", ge=0.0, doc="time the centres start moving apart")
-    speed: float = param(0.5, unit="µm/h", ge=0.0, doc="speed at which the centre distance grows")
+    speed: float = param(0.5, unit="µm/h", doc="rate of change of the centre distance (negative: approach)")
 
 
 @dataclass(frozen=True)
