@@ -18,8 +18,8 @@ IntType = PETSc.IntType
 ScalarType = PETSc.ScalarType
 
 STAGES = ("Setup", "Step", "IO")
-EVENTS = ("Assembly", "Residual", "Energy", "ContactSearch", "HaloExchange", "SNESSolve", "Lifecycle",
-          "Migration", "IO")
+EVENTS = ("Assembly", "Residual", "Energy", "ContactSearch", "PatternRebuild", "HaloExchange", "SNESSolve",
+          "Lifecycle", "Migration", "IO")
 
 
 @lru_cache(maxsize=None)

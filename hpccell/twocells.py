@@ -27,7 +27,7 @@ from hpccell.cells import CellStore
 from hpccell.io.series import CSVSeries
 from hpccell.neighbours import VerletList, node_triangle_candidates, triangle_pair_candidates
 from hpccell.parallel import Log, on_root
-from hpccell.petsc import Layout
+from hpccell.petsc import Layout, event
 from hpccell.physics.adhesion import Adhesion
 from hpccell.physics.base import TermContext
 from hpccell.physics.contact import NodeSurfaceContact
@@ -143,6 +143,8 @@ class TwoCellRun(QuasiStaticRun):
     def _refresh(self, x: np.ndarray, force: bool = False) -> bool:
         """Collective. Rebuild contact/adhesion candidates if the Verlet list says so."""
         t0 = time.perf_counter()
+        ev = event("ContactSearch")
+        ev.begin()
         rebuilt = self.verlet.update(x, self.store.tris, self.store.tri_ptr, force) if self.verlet else False
         rebuilt = bool(self.comm.allreduce(int(rebuilt), op=MPI.MAX))
         if rebuilt:
@@ -150,8 +152,13 @@ class TwoCellRun(QuasiStaticRun):
             self.problem.terms = self.base_terms + self.contacts + self.adhesions
             for t in self.problem.terms:
                 self.problem.counts.setdefault(t.name, {"energy": 0, "residual": 0, "tangent": 0})
+        ev.end()
+        if rebuilt:
+            ev = event("PatternRebuild")
+            ev.begin()
             self.problem.rebuild_pattern()
             self.solver.reset_pattern()
+            ev.end()
         self.search_time += time.perf_counter() - t0
         return rebuilt
 
