@@ -18,7 +18,7 @@ from scipy.optimize import least_squares
 
 from hpccell.analytic import young_poisson
 from hpccell.parallel import on_root
-from hpccell.simulation import CompressionRun
+from hpccell.simulation import CompressionRun, StepFailure
 
 
 def compression_curve(run: CompressionRun, lam: float, mu: float) -> tuple[np.ndarray, np.ndarray]:
@@ -41,9 +41,16 @@ def calibrate(scene, comm, strain, force, log=print, out: Path | None = None, ta
     run = CompressionRun(sc, comm)
     history = []
 
+    failed = []
+
     def residual(p):
         lam, mu = np.exp(p)
-        e, f = compression_curve(run, lam, mu)
+        try:
+            e, f = compression_curve(run, lam, mu)
+        except StepFailure as exc:  # this trial (λ, μ) cannot be loaded: a large misfit, not a crash
+            failed.append((float(lam), float(mu), str(exc)))
+            log(f"  λ = {lam:9.4f}  μ = {mu:8.4f}  run failed: {exc}")
+            return np.full(len(eps_t), 10.0)
         r = np.interp(eps_t, e, f) / f_t - 1.0
         history.append((float(lam), float(mu), float(np.sqrt(np.mean(r**2)))))
         log(f"  λ = {lam:9.4f}  μ = {mu:8.4f}  rms relative misfit {history[-1][2]:.5f}")
@@ -72,6 +79,9 @@ def calibrate(scene, comm, strain, force, log=print, out: Path | None = None, ta
             "λ is not determined by this target (the mesh cannot reproduce the target curve's shape)")
     if fit.status == 0:
         result["warnings"].append(f"the optimiser stopped at max_nfev = {fit.nfev} before converging")
+    if failed:
+        result["warnings"].append(f"{len(failed)} trial run(s) failed and counted as misfit 10: "
+                                  + "; ".join(f"λ={a:.4g}, μ={b:.4g}" for a, b, _ in failed[:5]))
     for w in result["warnings"]:
         log(f"warning: {w}")
     if out is not None:

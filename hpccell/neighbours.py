@@ -159,6 +159,4 @@ def cluster_node_triangle_candidates(x: np.ndarray, tris: np.ndarray, tri_ptr: n
     keep = (cell_of_node[ni] != cell_of_tri[ti]) & (pairs["v"] <= reach + circ[ti])
     ni, ti = ni[keep], ti[keep]
     order = np.lexsort((ti, ni))
-    ni, ti = ni[order], ti[order]
-    keep = np.ones(len(ni), dtype=bool)
-    return nodes[ni[keep]], ti[keep]
+    return nodes[ni[order]], ti[order]

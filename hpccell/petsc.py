@@ -15,9 +15,7 @@ import numpy as np
 from petsc4py import PETSc  # the CLI calls petsc4py.init(argv) before this import
 
 IntType = PETSc.IntType
-ScalarType = PETSc.ScalarType
 
-STAGES = ("Setup", "Step", "IO")
 EVENTS = ("Assembly", "Residual", "Energy", "ContactSearch", "PatternRebuild", "HaloExchange", "SNESSolve",
           "Lifecycle", "Migration", "IO")
 
@@ -26,11 +24,6 @@ EVENTS = ("Assembly", "Residual", "Energy", "ContactSearch", "PatternRebuild", "
 def event(name: str) -> PETSc.Log.Event:
     """The PETSc log event of a phase (shown by -log_view)."""
     return PETSc.Log.Event(name)
-
-
-@lru_cache(maxsize=None)
-def stage(name: str) -> PETSc.Log.Stage:
-    return PETSc.Log.Stage(name)
 
 
 def options() -> PETSc.Options:
@@ -65,13 +58,13 @@ class Layout:
         v.setUp()
         return v
 
-    def create_matrix(self, pattern, values: np.ndarray | None = None) -> PETSc.Mat:
+    def create_matrix(self, pattern) -> PETSc.Mat:
         """Collective. An AIJ matrix with block size 3 on ``pattern``'s rows (owned DOFs)."""
         n = 3 * self.n_local
         N = 3 * self.n_global
-        vals = np.zeros(pattern.nnz) if values is None else values
+        ensure_petsc_arrays(pattern)
         A = PETSc.Mat().createAIJ(size=((n, N), (n, N)), bsize=3,
-                                  csr=(pattern.indptr.astype(IntType), pattern.indices.astype(IntType), vals),
+                                  csr=(pattern.indptr_petsc, pattern.indices_petsc, np.zeros(pattern.nnz)),
                                   comm=self.petsc_comm)
         A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         A.assemble()

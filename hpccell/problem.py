@@ -39,8 +39,15 @@ class Problem:
 
     # -- constraints ---------------------------------------------------------------
     def set_constraints(self, constraints: list[Dirichlet]) -> None:
+        """Prescribed values; the matrix masks are rebuilt only when the set of fixed DOFs
+        (or the pattern) changed, so moving prescribed nodes each step is cheap."""
         self._constraints = list(constraints)
-        self.fixed_dofs, self.fixed_values = Dirichlet.merge(constraints)
+        dofs, self.fixed_values = Dirichlet.merge(constraints)
+        if getattr(self, "_mask_key", None) == (id(self.pattern), dofs.tobytes()):
+            self.fixed_dofs = dofs
+            return
+        self.fixed_dofs = dofs
+        self._mask_key = (id(self.pattern), dofs.tobytes())
         pat = self.pattern
         if len(self.fixed_dofs):
             rows = np.repeat(np.arange(3 * self.n_nodes), np.diff(pat.indptr))

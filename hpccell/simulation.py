@@ -99,13 +99,19 @@ class QuasiStaticRun:
         self._before_solve(x0)
         res = self.solver.solve(guess)
         its, lits = res.newton_its, res.linear_its
-        for _ in range(self.max_resolves):
-            if not res.converged or self._after_solve(guess):
+        valid = False
+        for _ in range(self.max_resolves + 1):
+            if not res.converged:
+                break
+            if self._after_solve(guess):
+                valid = True
                 break
             res = self.solver.solve(guess)
             its += res.newton_its
             lits += res.linear_its
         res.newton_its, res.linear_its = its, lits
+        if res.converged and not valid:  # the candidate/active set never settled: cut the step
+            res.converged, res.reason = False, f"active set still changing after {self.max_resolves} re-solves"
         if not res.converged:
             return res, None
         return res, guess
@@ -175,6 +181,13 @@ class QuasiStaticRun:
                        {"cell_id": st.ids.astype(np.int64), "pressure_kPa": cell_p,
                         "owner_rank": np.full(st.n_cells, self.comm.rank, dtype=np.int64)})
 
+    def write_summary(self) -> None:
+        """Collective. summary.json in the output folder (rank 0 writes)."""
+        if self.out is None:
+            return
+        s = self.summary()
+        on_root(self.comm, lambda: (self.out / "summary.json").write_text(json.dumps(s, indent=2) + "\n"))
+
     def destroy(self) -> None:
         self.solver.destroy()
 
@@ -233,6 +246,12 @@ class CompressionRun(QuasiStaticRun):
         if mu is not None:
             self.store.mu[:] = mu
             self.elastic.mu[:] = mu
+        if self.scene.plates.penalty == 0 and (lam is not None or mu is not None):
+            E, _ = young_poisson(float(self.store.lam[0]) if self.store.n_cells else self.scene.material.lam,
+                                 float(self.store.mu[0]) if self.store.n_cells else self.scene.material.mu)
+            E = self.comm.allreduce(E if self.store.n_cells else 0.0, op=MPI.MAX) if self.comm.size > 1 else E
+            self.kappa = self.scene.plates.penalty_factor * E / self.h
+            self.plates.kappa = self.kappa
 
     # -- loading protocol ---------------------------------------------------------------
     def strain_at(self, t: float) -> float:
@@ -329,11 +348,5 @@ class CompressionRun(QuasiStaticRun):
             "max_penetration_um": max((r.penetration for r in self.records), default=0.0),
             "wall_s": self.records[-1].wall if self.records else 0.0,
         }
-
-    def write_summary(self) -> None:
-        if self.out is None:
-            return
-        s = self.summary()
-        on_root(self.comm, lambda: (self.out / "summary.json").write_text(json.dumps(s, indent=2) + "\n"))
 
 

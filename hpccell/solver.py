@@ -198,7 +198,6 @@ class NonlinearSolver:
         if self._shifted is not None:
             self._shifted.destroy()
             self._shifted = None
-        self.pattern_resets = getattr(self, "pattern_resets", 0) + 1
 
     # -- solve --------------------------------------------------------------------------
     def set_near_null_space(self, x_local: np.ndarray) -> None:
@@ -245,7 +244,9 @@ class NonlinearSolver:
             if any(np.isfinite(v) for v in e[1:]) else False
 
     def destroy(self) -> None:
-        for obj in (self.snes, self.A, self.x, self.r):
+        for obj in (self.snes, self._shift_ksp, self._shifted, self._y, self.A, self.x, self.r):
+            if obj is None:
+                continue
             obj.destroy()
 
 

@@ -13,7 +13,6 @@ ranks own nothing and take part in every collective.
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +25,7 @@ from hpccell.analytic import young_poisson
 from hpccell.cells import CellStore
 from hpccell.io.series import CSVSeries
 from hpccell.neighbours import VerletList, node_triangle_candidates, triangle_pair_candidates
-from hpccell.parallel import Log, on_root
+from hpccell.parallel import Log
 from hpccell.petsc import Layout, event
 from hpccell.physics.adhesion import Adhesion
 from hpccell.physics.base import TermContext
@@ -230,8 +229,9 @@ class TwoCellRun(QuasiStaticRun):
             for t in self.adhesions:
                 t.add_residual(x, ra)
             fa = float((ra[second] @ e).sum())
-        vals = self.comm.allreduce(np.array([fc, fa, pmax, area]), op=MPI.SUM)
-        return tuple(float(v) + 0.0 for v in vals)  # + 0.0: no "-0" in the CSV
+        fc, fa, area = self.comm.allreduce(np.array([fc, fa, area]), op=MPI.SUM)
+        pmax = self.comm.allreduce(pmax, op=MPI.MAX)
+        return tuple(float(v) + 0.0 for v in (fc, fa, pmax, area))  # + 0.0: no "-0" in the CSV
 
     # -- the run ------------------------------------------------------------------------
     def run(self, writers: bool = True) -> list[TwoCellRecord]:
@@ -278,9 +278,3 @@ class TwoCellRun(QuasiStaticRun):
                 "pattern_builds": self.problem.pattern_builds, "search_s": self.search_time,
                 "active_set_resolves": self.active_set_resolves,
                 "wall_s": self.records[-1].wall if self.records else 0.0}
-
-    def write_summary(self) -> None:
-        if self.out is None:
-            return
-        s = self.summary()
-        on_root(self.comm, lambda: (self.out / "summary.json").write_text(json.dumps(s, indent=2) + "\n"))

@@ -30,10 +30,10 @@ class SurfaceSeries:
         parts = self.comm.gather((x, tris, node_fields, cell_of_tri, cell_fields), root=0)
         if self.comm.rank != 0:
             return
-        X, T, C = [], [], []
+        X, T = [], []
         nf = {k: [] for k in node_fields}
         cf = {k: [] for k in cell_fields}
-        n_off = c_off = 0
+        n_off = 0
         for xp, tp, nfp, ctp, cfp in parts:
             used = np.unique(tp)
             remap = -np.ones(len(xp), dtype=np.int64)
@@ -44,9 +44,7 @@ class SurfaceSeries:
                 nf[k].append(np.asarray(nfp[k])[used])
             for k in cf:
                 cf[k].append(np.asarray(cfp[k])[ctp])  # per triangle: ParaView cell data
-            C.append(ctp + c_off)
             n_off += len(used)
-            c_off += len(next(iter(cfp.values()))) if cfp else 0
         X = np.concatenate(X) if X else np.empty((0, 3))
         T = np.concatenate(T) if T else np.empty((0, 3), np.int64)
         k = len(self.steps)

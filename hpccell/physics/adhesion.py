@@ -85,12 +85,24 @@ def _pair_grad(p, kappa, d0, w, g):
     return kappa * A1 * A2 * ph
 
 
+@njit(cache=True, inline="always")
+def _beyond_cutoff(x, ti, tj, d0):
+    """Centres at least δ₀ apart: the pair contributes nothing (skip its gradient)."""
+    dd = 0.0
+    for c in range(3):
+        t = (x[tj[0], c] + x[tj[1], c] + x[tj[2], c] - x[ti[0], c] - x[ti[1], c] - x[ti[2], c]) / 3.0
+        dd += t * t
+    return dd >= d0 * d0
+
+
 @njit(cache=True)
 def adhesion_energy(x, tri_i, tri_j, kappa, d0, w):
     p = np.empty((6, 3))
     g = np.empty((6, 3))
     e = 0.0
     for k in range(len(tri_i)):
+        if _beyond_cutoff(x, tri_i[k], tri_j[k], d0):
+            continue
         for a in range(3):
             p[a] = x[tri_i[k, a]]
             p[3 + a] = x[tri_j[k, a]]
@@ -103,6 +115,8 @@ def adhesion_residual(x, tri_i, tri_j, kappa, d0, w, r):
     p = np.empty((6, 3))
     g = np.empty((6, 3))
     for k in range(len(tri_i)):
+        if _beyond_cutoff(x, tri_i[k], tri_j[k], d0):
+            continue
         for a in range(3):
             p[a] = x[tri_i[k, a]]
             p[3 + a] = x[tri_j[k, a]]

@@ -113,7 +113,7 @@ def _signed_distance_grad(p, feature, nrm, tpar, g):
 
 
 @njit(cache=True)
-def find_active(x, nodes, areas, cand_ptr, cand_tri, tris, pseudo_face, pseudo_edge, pseudo_vert, edge_of):
+def find_active(x, nodes, cand_ptr, cand_tri, tris, pseudo_face, pseudo_edge, pseudo_vert, edge_of):
     """For each node: closest candidate triangle, feature and sign; returns the active
     (penetrating) ones as (node index, triangle, feature, unit pseudo-normal, edge
     parameter)."""
@@ -121,7 +121,6 @@ def find_active(x, nodes, areas, cand_ptr, cand_tri, tris, pseudo_face, pseudo_e
     act_node = np.empty(n, dtype=np.int64)
     act_tri = np.empty(n, dtype=np.int64)
     act_feat = np.empty(n, dtype=np.int64)
-    act_sign = np.empty(n)
     act_nrm = np.empty((n, 3))
     act_t = np.zeros(n)
     m = 0
@@ -148,7 +147,7 @@ def find_active(x, nodes, areas, cand_ptr, cand_tri, tris, pseudo_face, pseudo_e
             nrm = pseudo_edge[edge_of[bt, bf - EDGE01]]
         s = 1.0 if (xa - bp) @ nrm >= 0.0 else -1.0
         if s < 0.0:
-            act_node[m], act_tri[m], act_feat[m], act_sign[m] = k, bt, bf, s
+            act_node[m], act_tri[m], act_feat[m] = k, bt, bf
             act_nrm[m] = nrm / np.sqrt(nrm @ nrm)
             if bf >= EDGE01 and bf <= EDGE20:
                 i0 = tris[bt, bf - EDGE01]
@@ -159,18 +158,25 @@ def find_active(x, nodes, areas, cand_ptr, cand_tri, tris, pseudo_face, pseudo_e
     return act_node[:m], act_tri[:m], act_feat[:m], act_nrm[:m], act_t[:m]
 
 
-def pseudo_normals(x: np.ndarray, tris: np.ndarray):
-    """Angle-weighted pseudo-normals of a closed outward triangulation: per face, per
-    edge (sum of the two face normals) and per vertex (faces weighted by their angle at
-    the vertex). Returns (face (k,3), edge (n_edges,3), vertex (n,3), edge id of each
-    triangle's edges (k,3) ordered 01, 12, 20)."""
-    p = x[tris]
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    fn = n / np.linalg.norm(n, axis=1, keepdims=True)
+def edge_topology(tris: np.ndarray) -> tuple[int, np.ndarray]:
+    """(number of edges, edge id of each triangle's edges (k, 3) ordered 01, 12, 20)."""
     e = np.stack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]], axis=1)  # (k, 3, 2)
     key = np.sort(e, axis=2).reshape(-1, 2)
     uniq, inv = np.unique(key, axis=0, return_inverse=True)
-    en = np.zeros((len(uniq), 3))
+    return len(uniq), inv.reshape(-1, 3)
+
+
+def pseudo_normals(x: np.ndarray, tris: np.ndarray, topology=None):
+    """Angle-weighted pseudo-normals of a closed outward triangulation: per face, per
+    edge (sum of the two face normals) and per vertex (faces weighted by their angle at
+    the vertex). Returns (face (k,3), edge (n_edges,3), vertex (n,3), edge id of each
+    triangle's edges (k,3) ordered 01, 12, 20); ``topology`` = edge_topology(tris)."""
+    p = x[tris]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    fn = n / np.linalg.norm(n, axis=1, keepdims=True)
+    n_edges, edge_of = topology if topology is not None else edge_topology(tris)
+    inv = edge_of.ravel()
+    en = np.zeros((n_edges, 3))
     np.add.at(en, inv, np.repeat(fn, 3, axis=0))
     vn = np.zeros((len(x), 3))
     for k in range(3):
@@ -179,7 +185,7 @@ def pseudo_normals(x: np.ndarray, tris: np.ndarray):
         ang = np.arccos(np.clip(np.einsum("ij,ij->i", u, v) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1)),
                                 -1.0, 1.0))
         np.add.at(vn, tris[:, k], ang[:, None] * fn)
-    return fn, en, vn, inv.reshape(-1, 3)
+    return fn, en, vn, edge_of
 
 
 @njit(cache=True)
@@ -253,7 +259,10 @@ class NodeSurfaceContact(Term):
         self.kappa = float(penalty)
         self._active = None
         self._active_x = None
+        self._frozen_kmap = None
         self.frozen = False
+        self._topology = edge_topology(self.tris)
+        self._found = (None, None)  # (positions, result) of the last search
 
     def node_pairs(self):
         k = np.repeat(np.arange(len(self.nodes)), np.diff(self.cand_ptr))
@@ -263,10 +272,17 @@ class NodeSurfaceContact(Term):
 
     def bind(self, pattern):
         self.pattern = pattern
+        self._frozen_kmap = None
 
     def _find(self, x):
-        fn, en, vn, edge_of = pseudo_normals(x, self.tris)
-        return find_active(x, self.nodes, self.areas, self.cand_ptr, self.cand_tri, self.tris, fn, en, vn, edge_of)
+        """Active set at x (cached for the last positions searched)."""
+        last_x, last = self._found
+        if last_x is not None and last_x.shape == x.shape and np.array_equal(last_x, x):
+            return last
+        fn, en, vn, edge_of = pseudo_normals(x, self.tris, self._topology)
+        found = find_active(x, self.nodes, self.cand_ptr, self.cand_tri, self.tris, fn, en, vn, edge_of)
+        self._found = (x.copy(), found)
+        return found
 
     def freeze(self, x) -> None:
         """Take the active set (penetrating nodes, closest features, pseudo-normals) at x
@@ -276,6 +292,7 @@ class NodeSurfaceContact(Term):
         differs (a frozen node pulled outside leaves it, a new penetrating node joins)."""
         self._active = self._find(x)
         self.frozen = True
+        self._frozen_kmap = None  # built at the first tangent of this set
 
     def active_set_changed(self, x) -> bool:
         """Whether the (node, triangle, feature) set at x differs from the frozen one."""
@@ -306,8 +323,12 @@ class NodeSurfaceContact(Term):
         an, at, af, nr, tp = self.active(x)
         if len(an) == 0:
             return
-        elems = np.column_stack([self.nodes[an], self.tris[at]])
-        kmap = self.pattern.element_map(elems)
+        if self.frozen and self._frozen_kmap is not None:
+            kmap = self._frozen_kmap
+        else:
+            kmap = self.pattern.element_map(np.column_stack([self.nodes[an], self.tris[at]]))
+            if self.frozen:
+                self._frozen_kmap = kmap
         contact_tangent(x, self.nodes, self.areas, self.tris, an, at, af, nr, tp, self.kappa, vals, kmap,
                         not self.frozen)
 

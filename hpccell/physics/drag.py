@@ -25,26 +25,28 @@ class Drag(Term):
         self.dt = 1.0
         self.x_prev = None
         self.diag = None
+        self._set_c()
 
     def update(self, ctx):
         self.dt = ctx.dt
         self.x_prev = None if ctx.x_prev is None else np.array(ctx.x_prev, copy=True)
+        self._set_c()
 
     def bind(self, pattern):
         self.pattern = pattern
-        d = pattern.diagonal_map(np.arange(len(self.w))).reshape(-1, 3, 3)
-        self.diag = np.stack([d[:, 0, 0], d[:, 1, 1], d[:, 2, 2]], axis=1)
+        self.diag = pattern.dof_diagonal().reshape(-1, 3)
 
-    def _c(self):
-        return self.eta / self.dt * self.w
+    def _set_c(self):
+        self.c = self.eta / self.dt * self.w  # per node
+        self.c3 = np.repeat(self.c, 3).reshape(-1, 3)  # per DOF, for the tangent
 
     def energy(self, x):
         d = x - self.x_prev
-        return 0.5 * float(np.dot(self._c(), np.einsum("ij,ij->i", d, d)))
+        return 0.5 * float(np.dot(self.c, np.einsum("ij,ij->i", d, d)))
 
     def add_residual(self, x, r):
-        r += self._c()[:, None] * (x - self.x_prev)
+        r += self.c[:, None] * (x - self.x_prev)
         return True
 
     def add_tangent(self, x, vals):
-        scatter_add(vals, self.diag, np.repeat(self._c(), 3).reshape(-1, 3))
+        scatter_add(vals, self.diag, self.c3)

@@ -155,8 +155,7 @@ def min_jacobian(x, tet, G, g):
     out = np.inf
     for e in range(tet.shape[0]):
         _deformation(x, tet, G, e, 1.0 / g[e], F)
-        J = F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]) - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0]) \
-            + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0])
+        J = _det_inv(F, Finv)
         if J < out:
             out = J
     return out
@@ -181,6 +180,7 @@ class NeoHookeanGrowth(Term):
             raise ValueError("neo-Hookean constants must be positive")
         self.g = np.ones(m)
         self.kmap = None
+        self._no_map = np.empty((0, 144), dtype=np.int64)
 
     def set_growth(self, g_per_tet: np.ndarray) -> None:
         self.g[:] = g_per_tet
@@ -198,10 +198,8 @@ class NeoHookeanGrowth(Term):
         return energy_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu)
 
     def add_residual(self, x, r):
-        dummy = np.empty(0)
-        kmap = self.kmap if self.kmap is not None else np.empty((0, 144), dtype=np.int64)
         return residual_tangent_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu,
-                                       r, dummy, kmap, False) == 0
+                                       r, np.empty(0), self._no_map, False) == 0
 
     def add_tangent(self, x, vals):
         bad = residual_tangent_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu,

@@ -30,6 +30,7 @@ class Plates(Term):
             raise ValueError("plate penalty must be > 0")
         self.kappa = float(penalty)
         self.diag = None
+        self._nn = np.einsum("pi,pj->pij", self.normals, self.normals).reshape(-1, 9)
 
     def set_points(self, points) -> None:
         self.points[:] = np.asarray(points, dtype=float).reshape(-1, 3)
@@ -60,6 +61,5 @@ class Plates(Term):
 
     def add_tangent(self, x, vals):
         active = (self.penetration(x) > 0).astype(float)  # (p, n)
-        nn = np.einsum("pi,pj->pij", self.normals, self.normals).reshape(-1, 9)
-        blocks = self.kappa * (active * self.areas).T @ nn  # (n, 9)
+        blocks = self.kappa * (active * self.areas).T @ self._nn  # (n, 9)
         scatter_add(vals, self.diag, blocks)
