@@ -24,12 +24,12 @@ from hpccell import mesh as meshmod
 from hpccell.analytic import young_poisson
 from hpccell.cells import CellStore
 from hpccell.io.series import CSVSeries
-from hpccell.neighbours import VerletList, node_triangle_candidates, triangle_pair_candidates
+from hpccell.neighbours import VerletList, cluster_node_triangle_candidates, triangle_pair_candidates
 from hpccell.parallel import Log
 from hpccell.petsc import Layout, event
 from hpccell.physics.adhesion import Adhesion
 from hpccell.physics.base import TermContext
-from hpccell.physics.contact import NodeSurfaceContact
+from hpccell.physics.contact import NodeSurfaceContact, edge_topology
 from hpccell.physics.dirichlet import Dirichlet
 from hpccell.physics.drag import Drag
 from hpccell.physics.elastic import NeoHookeanGrowth
@@ -99,6 +99,7 @@ class TwoCellRun(QuasiStaticRun):
         self.contacts: list[NodeSurfaceContact] = []
         self.adhesions: list[Adhesion] = []
         self._areas = st.reference_nodal_areas()
+        self._topology: dict[int, tuple] = {}
         self.problem = Problem(st.n_nodes, self.base_terms, self._constraints(0.0), node_offset=self.layout.start)
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=prefix)
         self.records: list[TwoCellRecord] = []
@@ -165,16 +166,28 @@ class TwoCellRun(QuasiStaticRun):
         st, sc = self.store, self.scene
         skin = sc.contact.skin
         self.contacts, self.adhesions = [], []
-        for i, j in (self.verlet.pairs if self.verlet else []):
+        # node-triangle candidates of the whole cluster in one pass, then one contact
+        # term per directed cell pair (nodes of a against the full surface of b)
+        cand_nodes, cand_tris = cluster_node_triangle_candidates(x, st.tris, st.tri_ptr, skin)
+        cell_n = np.searchsorted(st.node_ptr, cand_nodes, side="right") - 1
+        cell_t = np.searchsorted(st.tri_ptr, cand_tris, side="right") - 1
+        key = cell_n * st.n_cells + cell_t
+        order = np.argsort(key, kind="stable")  # keeps the (node, triangle) order within a pair
+        key, cand_nodes, cand_tris = key[order], cand_nodes[order], cand_tris[order]
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.empty(0, np.int64)
+        for s0, s1 in zip(starts, np.r_[starts[1:], len(key)].astype(np.int64)):
+            a, b = divmod(int(key[s0]), st.n_cells)
+            nodes, ni = np.unique(cand_nodes[s0:s1], return_inverse=True)
+            ti = cand_tris[s0:s1] - st.tri_ptr[b]
+            ptr = np.zeros(len(nodes) + 1, dtype=np.int64)
+            np.cumsum(np.bincount(ni, minlength=len(nodes)), out=ptr[1:])
+            tris_b = st.tris[st.tri_ptr[b]:st.tri_ptr[b + 1]]
+            if b not in self._topology:  # a cell's surface connectivity never changes
+                self._topology[b] = edge_topology(tris_b)
+            self.contacts.append(NodeSurfaceContact(nodes, self._areas[nodes], tris_b, ptr, ti, self.kappa_p,
+                                                    topology=self._topology[b]))
+        for i, j in (self.verlet.pairs if self.verlet and self.with_adhesion else []):
             tri = [st.tris[st.tri_ptr[c]:st.tri_ptr[c + 1]] for c in (i, j)]
-            for a, b in ((0, 1), (1, 0)):
-                nodes = np.unique(tri[a])
-                ni, ti = node_triangle_candidates(x, nodes, tri[b], skin)
-                order = np.lexsort((ti, ni))
-                ni, ti = ni[order], ti[order]
-                ptr = np.zeros(len(nodes) + 1, dtype=np.int64)
-                np.cumsum(np.bincount(ni, minlength=len(nodes)), out=ptr[1:])
-                self.contacts.append(NodeSurfaceContact(nodes, self._areas[nodes], tri[b], ptr, ti, self.kappa_p))
             if self.with_adhesion:
                 pairs = triangle_pair_candidates(x, tri[0], tri[1], sc.adhesion.delta0 + skin)
                 if len(pairs):

@@ -248,7 +248,7 @@ class NodeSurfaceContact(Term):
 
     name = "contact"
 
-    def __init__(self, nodes, areas, tris, cand_ptr, cand_tri, penalty: float):
+    def __init__(self, nodes, areas, tris, cand_ptr, cand_tri, penalty: float, topology=None):
         if penalty <= 0:
             raise ValueError("contact penalty must be > 0")
         self.nodes = np.asarray(nodes, dtype=np.int64)
@@ -261,7 +261,7 @@ class NodeSurfaceContact(Term):
         self._active_x = None
         self._frozen_kmap = None
         self.frozen = False
-        self._topology = edge_topology(self.tris)
+        self._topology = topology if topology is not None else edge_topology(self.tris)
         self._found = (None, None)  # (positions, result) of the last search
 
     def node_pairs(self):
