@@ -1,6 +1,7 @@
 """The interface every physical term implements, and the state it reads."""
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +24,7 @@ class TermContext:
     x_prev: np.ndarray | None = None
 
 
-class Term:
+class Term(ABC):
     """One contribution to the total potential.
 
     Subclasses set ``name`` and implement ``energy``, ``add_residual`` and
@@ -38,19 +39,21 @@ class Term:
         """(k, 2) local node pairs (i, j) whose 3x3 blocks the tangent fills."""
         return np.empty((0, 2), dtype=np.int64)
 
-    def bind(self, pattern) -> None:  # pragma: no cover - trivial default
+    def bind(self, pattern) -> None:
+        """Receive the assembled pattern (terms with off-diagonal blocks build maps here)."""
         self.pattern = pattern
 
     def update(self, ctx: TermContext) -> None:
         """Take the step's time, Δt and anchor; default: nothing depends on them."""
 
+    @abstractmethod
     def energy(self, x: np.ndarray) -> float:
-        raise NotImplementedError(f"{type(self).__name__}.energy")
+        """The term's energy at x (nN·µm); +inf outside its domain."""
 
+    @abstractmethod
     def add_residual(self, x: np.ndarray, r: np.ndarray) -> bool:
         """Add the gradient into r (n, 3); return False on a domain error."""
-        raise NotImplementedError(f"{type(self).__name__}.add_residual")
 
+    @abstractmethod
     def add_tangent(self, x: np.ndarray, vals: np.ndarray) -> None:
         """Add the Hessian into the CSR values array of ``self.pattern``."""
-        raise NotImplementedError(f"{type(self).__name__}.add_tangent")
