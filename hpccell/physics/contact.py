@@ -113,7 +113,7 @@ def _signed_distance_grad(p, feature, nrm, tpar, g):
 
 
 @njit(cache=True)
-def find_active(x, nodes, cand_ptr, cand_tri, tris, pseudo_face, pseudo_edge, pseudo_vert, edge_of):
+def find_active(x, nodes, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert, edge_of):
     """For each node: closest candidate triangle, feature and sign; returns the active
     (penetrating) ones as (node index, triangle, feature, unit pseudo-normal, edge
     parameter)."""
@@ -142,7 +142,7 @@ def find_active(x, nodes, cand_ptr, cand_tri, tris, pseudo_face, pseudo_edge, ps
         if bf == FACE:
             nrm = pseudo_face[bt]
         elif bf >= VERT0:
-            nrm = pseudo_vert[tris[bt, bf - VERT0]]
+            nrm = pseudo_vert[tris_local[bt, bf - VERT0]]
         else:
             nrm = pseudo_edge[edge_of[bt, bf - EDGE01]]
         s = 1.0 if (xa - bp) @ nrm >= 0.0 else -1.0
@@ -158,33 +158,37 @@ def find_active(x, nodes, cand_ptr, cand_tri, tris, pseudo_face, pseudo_edge, ps
     return act_node[:m], act_tri[:m], act_feat[:m], act_nrm[:m], act_t[:m]
 
 
-def edge_topology(tris: np.ndarray) -> tuple[int, np.ndarray]:
-    """(number of edges, edge id of each triangle's edges (k, 3) ordered 01, 12, 20)."""
+def edge_topology(tris: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """Connectivity of a surface: (number of edges, edge id of each triangle's edges
+    (k, 3) ordered 01, 12, 20, the surface's vertices (v,), the triangles in vertex-local
+    ids (k, 3))."""
     e = np.stack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]], axis=1)  # (k, 3, 2)
     key = np.sort(e, axis=2).reshape(-1, 2)
     uniq, inv = np.unique(key, axis=0, return_inverse=True)
-    return len(uniq), inv.reshape(-1, 3)
+    verts, local = np.unique(tris, return_inverse=True)
+    return len(uniq), inv.reshape(-1, 3), verts, local.reshape(-1, 3)
 
 
 def pseudo_normals(x: np.ndarray, tris: np.ndarray, topology=None):
     """Angle-weighted pseudo-normals of a closed outward triangulation: per face, per
     edge (sum of the two face normals) and per vertex (faces weighted by their angle at
     the vertex). Returns (face (k,3), edge (n_edges,3), vertex (n,3), edge id of each
-    triangle's edges (k,3) ordered 01, 12, 20); ``topology`` = edge_topology(tris)."""
+    triangle's edges (k,3) ordered 01, 12, 20); ``topology`` = edge_topology(tris).
+    Vertex normals are indexed by the surface's local vertex ids (topology[3])."""
     p = x[tris]
     n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     fn = n / np.linalg.norm(n, axis=1, keepdims=True)
-    n_edges, edge_of = topology if topology is not None else edge_topology(tris)
+    n_edges, edge_of, verts, local = topology if topology is not None else edge_topology(tris)
     inv = edge_of.ravel()
     en = np.zeros((n_edges, 3))
     np.add.at(en, inv, np.repeat(fn, 3, axis=0))
-    vn = np.zeros((len(x), 3))
+    vn = np.zeros((len(verts), 3))
     for k in range(3):
         u = p[:, (k + 1) % 3] - p[:, k]
         v = p[:, (k + 2) % 3] - p[:, k]
         ang = np.arccos(np.clip(np.einsum("ij,ij->i", u, v) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1)),
                                 -1.0, 1.0))
-        np.add.at(vn, tris[:, k], ang[:, None] * fn)
+        np.add.at(vn, local[:, k], ang[:, None] * fn)
     return fn, en, vn, edge_of
 
 
@@ -258,11 +262,13 @@ class NodeSurfaceContact(Term):
         self.cand_tri = np.asarray(cand_tri, dtype=np.int64)
         self.kappa = float(penalty)
         self._active = None
-        self._active_x = None
         self._frozen_kmap = None
         self.frozen = False
         self._topology = topology if topology is not None else edge_topology(self.tris)
-        self._found = (None, None)  # (positions, result) of the last search
+        # the positions this term reads (its nodes and the other surface); caches compare
+        # only these, so a term costs O(its size), not O(all nodes), per check
+        self._dep = np.unique(np.concatenate([self.nodes, self.tris.ravel()]))
+        self._found = (None, None)  # (dependent positions, result) of the last search
 
     def node_pairs(self):
         k = np.repeat(np.arange(len(self.nodes)), np.diff(self.cand_ptr))
@@ -276,12 +282,14 @@ class NodeSurfaceContact(Term):
 
     def _find(self, x):
         """Active set at x (cached for the last positions searched)."""
+        xd = x[self._dep]
         last_x, last = self._found
-        if last_x is not None and last_x.shape == x.shape and np.array_equal(last_x, x):
+        if last_x is not None and np.array_equal(last_x, xd):
             return last
         fn, en, vn, edge_of = pseudo_normals(x, self.tris, self._topology)
-        found = find_active(x, self.nodes, self.cand_ptr, self.cand_tri, self.tris, fn, en, vn, edge_of)
-        self._found = (x.copy(), found)
+        found = find_active(x, self.nodes, self.cand_ptr, self.cand_tri, self.tris, self._topology[3],
+                            fn, en, vn, edge_of)
+        self._found = (xd, found)
         return found
 
     def freeze(self, x) -> None:
@@ -303,10 +311,7 @@ class NodeSurfaceContact(Term):
     def active(self, x):
         if self.frozen:
             return self._active
-        if self._active_x is None or self._active_x.shape != x.shape or not np.array_equal(self._active_x, x):
-            self._active = self._find(x)
-            self._active_x = x.copy()
-        return self._active
+        return self._find(x)
 
     def energy(self, x):
         an, at, af, nr, tp = self.active(x)
