@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
 from hpccell import mesh as meshmod
+from hpccell.analytic import young_poisson
 from hpccell.physics.growth import LAWS
 
 NODE_SETS = ("centre", "surface", "top", "bottom")
@@ -66,11 +67,11 @@ class Material:
 
     @property
     def young(self) -> float:
-        return self.mu * (3 * self.lam + 2 * self.mu) / (self.lam + self.mu)
+        return young_poisson(self.lam, self.mu)[0]
 
     @property
     def poisson(self) -> float:
-        return self.lam / (2 * (self.lam + self.mu))
+        return young_poisson(self.lam, self.mu)[1]
 
 
 @dataclass(frozen=True)

@@ -75,6 +75,24 @@ class QuasiStaticRun:
     _last = None  # (positions before, Δt) of the last accepted step: the predictor
     max_resolves = 6  # re-solves of a step whose candidate/active set changed at the solution
 
+    def _scene_constraints(self, target: np.ndarray) -> list[Dirichlet]:
+        """The scene's Dirichlet constraints: named node sets held at ``target`` (n, 3),
+        ``constraints.fixed`` in all components, ``constraints.fixed_xy`` in x and y."""
+        st, sc = self.store, self.scene
+        cons = [Dirichlet(st.node_sets[name], target[st.node_sets[name]]) for name in sc.constraints.fixed]
+        cons += [Dirichlet(st.node_sets[name], target[st.node_sets[name]], components=(0, 1))
+                 for name in sc.constraints.fixed_xy]
+        return cons
+
+    def _apply_growth(self, t: float) -> None:
+        """Every cell at age t: its growth stretch g(t) from the scene's law, into the store
+        and the elastic term."""
+        sc = self.scene
+        g = growth_factor(sc.growth.law, np.full(self.store.n_cells, t), sc.growth.final, sc.growth.duration)
+        self.store.age[:] = t
+        self.store.g[:] = g
+        self.elastic.set_growth(self.store.per_tet(g))
+
     def _before_solve(self, x: np.ndarray) -> None:
         """Hook: refresh position-dependent candidates before a solve from x."""
 
@@ -223,14 +241,7 @@ class CompressionRun(QuasiStaticRun):
         areas = st.reference_nodal_areas()[surf]
         self.plates = Plates(surf, areas, [(0, 0, -1), (0, 0, 1)], self._plate_points(0.0), self.kappa)
         terms.append(self.plates)
-        cons = []
-        for name in sc.constraints.fixed:
-            nodes = st.node_sets[name]
-            cons.append(Dirichlet(nodes, st.X[nodes]))
-        for name in sc.constraints.fixed_xy:
-            nodes = st.node_sets[name]
-            cons.append(Dirichlet(nodes, st.X[nodes], components=(0, 1)))
-        self.problem = Problem(st.n_nodes, terms, cons, node_offset=self.layout.start)
+        self.problem = Problem(st.n_nodes, terms, self._scene_constraints(st.X), node_offset=self.layout.start)
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=prefix)
         self.records: list[StepRecord] = []
         self.quality = meshmod.quality(self.mesh.nodes, self.mesh.tets)
@@ -263,12 +274,8 @@ class CompressionRun(QuasiStaticRun):
         return [(0.0, 0.0, z), (0.0, 0.0, -z)]
 
     def _set_state(self, t: float, dt: float, x_prev: np.ndarray) -> None:
-        sc = self.scene
         self.plates.set_points(self._plate_points(t))
-        g = growth_factor(sc.growth.law, np.full(self.store.n_cells, t), sc.growth.final, sc.growth.duration)
-        self.store.age[:] = t
-        self.store.g[:] = g
-        self.elastic.set_growth(self.store.per_tet(g))
+        self._apply_growth(t)
         self.problem.update(TermContext(time=t, dt=dt, x_prev=x_prev))
 
     # -- the step loop ---------------------------------------------------------------------

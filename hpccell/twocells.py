@@ -33,7 +33,6 @@ from hpccell.physics.contact import NodeSurfaceContact, edge_topology
 from hpccell.physics.dirichlet import Dirichlet
 from hpccell.physics.drag import Drag
 from hpccell.physics.elastic import NeoHookeanGrowth
-from hpccell.physics.growth import growth_factor
 from hpccell.problem import Problem
 from hpccell.scene import Scene
 from hpccell.simulation import QuasiStaticRun
@@ -120,22 +119,11 @@ class TwoCellRun(QuasiStaticRun):
         if self.pulled is not None:
             c = self.pulled
             shift[st.node_ptr[c]:st.node_ptr[c + 1], 2] = self.distance_at(t) - sc.pulling.distance
-        target = st.X + shift  # rigid placement of the prescribed nodes; growth scales about the centre
-        cons = []
-        for name in sc.constraints.fixed:
-            nodes = st.node_sets[name]
-            cons.append(Dirichlet(nodes, target[nodes]))
-        for name in sc.constraints.fixed_xy:
-            nodes = st.node_sets[name]
-            cons.append(Dirichlet(nodes, target[nodes], components=(0, 1)))
-        return cons
+        # rigid placement of the prescribed nodes; growth scales about the centre
+        return self._scene_constraints(st.X + shift)
 
     def _set_state(self, t: float, dt: float, x_prev: np.ndarray) -> None:
-        sc = self.scene
-        g = growth_factor(sc.growth.law, np.full(self.store.n_cells, t), sc.growth.final, sc.growth.duration)
-        self.store.age[:] = t
-        self.store.g[:] = g
-        self.elastic.set_growth(self.store.per_tet(g))
+        self._apply_growth(t)
         self.problem.set_constraints(self._constraints(t))
         self.problem.update(TermContext(time=t, dt=dt, x_prev=x_prev))
 

@@ -95,18 +95,23 @@ def _beyond_cutoff(x, ti, tj, d0):
     return dd >= d0 * d0
 
 
+@njit(cache=True, inline="always")
+def _gather(x, ti, tj, p):
+    """p (6, 3) = the positions of triangle i's then triangle j's nodes."""
+    for a in range(3):
+        p[a] = x[ti[a]]
+        p[3 + a] = x[tj[a]]
+
+
 @njit(cache=True)
 def adhesion_energy(x, tri_i, tri_j, kappa, d0, w):
     p = np.empty((6, 3))
     g = np.empty((6, 3))
     e = 0.0
     for k in range(len(tri_i)):
-        if _beyond_cutoff(x, tri_i[k], tri_j[k], d0):
-            continue
-        for a in range(3):
-            p[a] = x[tri_i[k, a]]
-            p[3 + a] = x[tri_j[k, a]]
-        e += _pair_grad(p, kappa, d0, w, g)
+        if not _beyond_cutoff(x, tri_i[k], tri_j[k], d0):
+            _gather(x, tri_i[k], tri_j[k], p)
+            e += _pair_grad(p, kappa, d0, w, g)
     return e
 
 
@@ -117,9 +122,7 @@ def adhesion_residual(x, tri_i, tri_j, kappa, d0, w, r):
     for k in range(len(tri_i)):
         if _beyond_cutoff(x, tri_i[k], tri_j[k], d0):
             continue
-        for a in range(3):
-            p[a] = x[tri_i[k, a]]
-            p[3 + a] = x[tri_j[k, a]]
+        _gather(x, tri_i[k], tri_j[k], p)
         _pair_grad(p, kappa, d0, w, g)
         for a in range(3):
             for c in range(3):
