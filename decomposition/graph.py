@@ -80,7 +80,7 @@ def cell_graph(n_cells: int, pairs, pair_weights=None, vertex_weights=None) -> C
     lo = _int_array("pairs[:, 0]", p[:, 0])
     hi = _int_array("pairs[:, 1]", p[:, 1])
     m = len(lo)
-    for name, col in (("pairs[:, 0]", lo), ("pairs[:, 1]", hi)):
+    for col in (lo, hi):
         bad = np.flatnonzero((col < 0) | (col >= n_cells))
         if bad.size:
             k = int(bad[0])

@@ -19,7 +19,8 @@ def partition(graph: CellGraph, n_parts: int, seed: int = 0, imbalance_tol: floa
     """Part of each cell, (n_cells,) int64 in [0, n_parts): METIS minimising the edge cut
     with max part weight / mean part weight <= imbalance_tol as the target.
 
-    Deterministic for a given (graph, n_parts, seed). Recursive bisection for n_parts <= 8,
+    Deterministic for a given (graph, n_parts, seed) and METIS build (seeds 0 and 1 give
+    the same partition with the bundled METIS). Recursive bisection for n_parts <= 8,
     k-way above; if the result misses imbalance_tol the other scheme is tried and the
     better-balanced result kept (METIS does not guarantee the target, e.g. when one cell
     outweighs a part's share). Special cases, without METIS: n_parts == 1 -> all zeros;
