@@ -96,6 +96,7 @@ class TwoCellRun(QuasiStaticRun):
         reach = sc.adhesion.delta0 if self.with_adhesion else 0.0
         self.verlet = VerletList(interaction_range=reach, skin=sc.contact.skin) if st.n_cells >= 2 else None
         self.contacts: list[NodeSurfaceContact] = []
+        self.freeze_margin = sc.contact.freeze_margin if sc.contact.freeze_margin >= 0 else None
         self.adhesions: list[Adhesion] = []
         self._areas = st.reference_nodal_areas()
         self._topology: dict[int, tuple] = {}
@@ -185,7 +186,7 @@ class TwoCellRun(QuasiStaticRun):
     def _before_solve(self, x: np.ndarray) -> None:
         self._refresh(x)
         for t in self.contacts:
-            t.freeze(x)
+            t.freeze(x, self.freeze_margin)
 
     def _after_solve(self, x_new: np.ndarray) -> bool:
         """A converged solve counts when its nodes stayed within the skin and its active
@@ -194,13 +195,13 @@ class TwoCellRun(QuasiStaticRun):
         if self.comm.allreduce(int(moved), op=MPI.MAX):
             self._refresh(x_new, force=True)
             for t in self.contacts:
-                t.freeze(x_new)
+                t.freeze(x_new, self.freeze_margin)
             return False
         changed = any([t.active_set_changed(x_new) for t in self.contacts])
         if self.comm.allreduce(int(changed), op=MPI.MAX):
             self.active_set_resolves += 1
             for t in self.contacts:
-                t.freeze(x_new)
+                t.freeze(x_new, self.freeze_margin)
             return False
         return True
 

@@ -51,16 +51,34 @@ def test_penetration_found_and_signed():
 
 
 @pytest.mark.parametrize("direction", [(0, 1), (1, 0)])
-@pytest.mark.parametrize("frozen", [False, True])
+@pytest.mark.parametrize("frozen", ["no", "bilateral", "unilateral"])
 def test_contact_gradient_and_tangent(direction, frozen):
     st = pressed_pair()
     t = contact_of(st, *direction)
     x = st.x + 0.01 * np.random.default_rng(5).standard_normal(st.x.shape)
     assert (t.penetration(x) > 0).sum() >= 3
-    if frozen:  # the active set and features of a nearby state, as in a Newton solve
-        t.freeze(st.x)
+    if frozen != "no":  # the active set and features of a nearby state, as in a Newton solve
+        t.freeze(st.x, 0.3 if frozen == "unilateral" else None)
         assert t.frozen and len(t.active(x)[0]) >= 3
     _check_term(t, x, h=1e-8)
+
+
+def test_unilateral_frozen_set_keeps_near_nodes_and_feels_new_contact():
+    st = pressed_pair(overlap=-0.2)  # a 0.2 µm gap: nothing penetrates yet
+    t = contact_of(st, 0, 1)
+    t.freeze(st.x)  # bilateral: the empty penetrating set
+    x = st.x.copy()
+    x[st.node_ptr[1]:st.node_ptr[2], 0] -= 0.5  # push cell 2 into cell 1
+    r = np.zeros_like(x)
+    t.add_residual(x, r)
+    assert not r.any() and t.active_set_changed(x)  # blind to the new contact
+    t.freeze(st.x, 0.6)  # unilateral: the near nodes keep their features
+    n_near = len(t.active(st.x)[0])
+    assert n_near >= 3 and t.energy(st.x) == 0.0  # near but not in contact: no energy
+    assert not t.active_set_changed(st.x)
+    r = np.zeros_like(x)
+    t.add_residual(x, r)
+    assert np.abs(r).max() > 0 and t.energy(x) > 0  # the contact that started is felt
 
 
 def test_frozen_set_change_is_detected():

@@ -113,10 +113,11 @@ def _signed_distance_grad(p, feature, nrm, tpar, g):
 
 
 @njit(cache=True)
-def find_active(x, nodes, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert, edge_of):
+def find_active(x, nodes, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert, edge_of,
+                margin=0.0):
     """For each node: closest candidate triangle, feature and sign; returns the active
-    (penetrating) ones as (node index, triangle, feature, unit pseudo-normal, edge
-    parameter)."""
+    ones (penetrating, or with margin > 0 closer than margin outside) as (node index,
+    triangle, feature, unit pseudo-normal, edge parameter)."""
     n = len(nodes)
     act_node = np.empty(n, dtype=np.int64)
     act_tri = np.empty(n, dtype=np.int64)
@@ -146,7 +147,7 @@ def find_active(x, nodes, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pse
         else:
             nrm = pseudo_edge[edge_of[bt, bf - EDGE01]]
         s = 1.0 if (xa - bp) @ nrm >= 0.0 else -1.0
-        if s < 0.0:
+        if s < 0.0 or (margin > 0.0 and best < margin * margin):
             act_node[m], act_tri[m], act_feat[m] = k, bt, bf
             act_nrm[m] = nrm / np.sqrt(nrm @ nrm)
             if bf >= EDGE01 and bf <= EDGE20:
@@ -218,6 +219,20 @@ def contact_energy_grad(x, nodes, areas, tris, act_node, act_tri, act_feat, act_
 
 
 @njit(cache=True)
+def active_distances(x, nodes, tris, act_node, act_tri, act_feat, act_nrm, act_t):
+    """Signed distance Δ of every entry of an active set at x, with its features fixed."""
+    p = np.empty((4, 3))
+    g = np.empty((4, 3))
+    out = np.empty(len(act_node))
+    for m in range(len(act_node)):
+        p[0] = x[nodes[act_node[m]]]
+        for k in range(3):
+            p[1 + k] = x[tris[act_tri[m], k]]
+        out[m] = _signed_distance_grad(p, act_feat[m], act_nrm[m], act_t[m], g)
+    return out
+
+
+@njit(cache=True)
 def contact_tangent(x, nodes, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, kmap, clip=True):
     pc = np.empty((4, 3), dtype=np.complex128)
     gc = np.empty((4, 3), dtype=np.complex128)
@@ -264,6 +279,7 @@ class NodeSurfaceContact(Term):
         self._active = None
         self._frozen_kmap = None
         self.frozen = False
+        self.unilateral = False
         self._topology = topology if topology is not None else edge_topology(self.tris)
         # the positions this term reads (its nodes and the other surface); caches compare
         # only these, so a term costs O(its size), not O(all nodes), per check
@@ -292,20 +308,38 @@ class NodeSurfaceContact(Term):
         self._found = (xd, found)
         return found
 
-    def freeze(self, x) -> None:
-        """Take the active set (penetrating nodes, closest features, pseudo-normals) at x
-        and keep it until the next freeze, as bilateral penalty springs: within a Newton
-        solve the contact energy is then smooth (no Macaulay kink, no feature flips) and
-        Newton converges quadratically; the run re-solves when the set at the solution
-        differs (a frozen node pulled outside leaves it, a new penetrating node joins)."""
-        self._active = self._find(x)
+    def freeze(self, x, margin: float | None = None) -> None:
+        """Take the active set at x and keep it until the next freeze.
+
+        ``margin=None``: the penetrating nodes, their closest features and pseudo-normals,
+        as bilateral penalty springs: within a Newton solve the contact energy is smooth
+        (no Macaulay kink, no feature flips). ``margin`` ≥ 0: every node closer than
+        ``margin`` outside (or inside) keeps its closest feature, and the penalty stays
+        unilateral (⟨−Δ⟩ on the frozen features): contact that starts within the solve is
+        felt, which a free cell pulled in by adhesion needs. Either way the run re-solves
+        when the set at the solution differs from the frozen one."""
+        if margin is None:
+            self._active = self._find(x)
+        else:
+            fn, en, vn, edge_of = pseudo_normals(x, self.tris, self._topology)
+            self._active = find_active(x, self.nodes, self.cand_ptr, self.cand_tri, self.tris, self._topology[3],
+                                       fn, en, vn, edge_of, float(margin))
         self.frozen = True
+        self.unilateral = margin is not None
         self._frozen_kmap = None  # built at the first tangent of this set
 
+    @property
+    def _clip(self) -> bool:
+        return not self.frozen or self.unilateral
+
     def active_set_changed(self, x) -> bool:
-        """Whether the (node, triangle, feature) set at x differs from the frozen one."""
+        """Whether the penetrating (node, triangle, feature) set at x differs from the
+        frozen one (for a unilateral set: from its entries that penetrate at x)."""
         new = self._find(x)
         old = self._active
+        if self.unilateral:
+            d = active_distances(x, self.nodes, self.tris, *old)
+            old = tuple(a[d < 0.0] for a in old)
         return not (len(new[0]) == len(old[0]) and all(np.array_equal(a, b) for a, b in zip(new[:3], old[:3])))
 
     def active(self, x):
@@ -316,12 +350,12 @@ class NodeSurfaceContact(Term):
     def energy(self, x):
         an, at, af, nr, tp = self.active(x)
         return contact_energy_grad(x, self.nodes, self.areas, self.tris, an, at, af, nr, tp, self.kappa,
-                                   np.empty((0, 3)), False, not self.frozen)
+                                   np.empty((0, 3)), False, self._clip)
 
     def add_residual(self, x, r):
         an, at, af, nr, tp = self.active(x)
         contact_energy_grad(x, self.nodes, self.areas, self.tris, an, at, af, nr, tp, self.kappa, r, True,
-                            not self.frozen)
+                            self._clip)
         return True
 
     def add_tangent(self, x, vals):
@@ -335,7 +369,7 @@ class NodeSurfaceContact(Term):
             if self.frozen:
                 self._frozen_kmap = kmap
         contact_tangent(x, self.nodes, self.areas, self.tris, an, at, af, nr, tp, self.kappa, vals, kmap,
-                        not self.frozen)
+                        self._clip)
 
     def penetration(self, x) -> np.ndarray:
         """Penetration π of every node (µm; 0 where not in contact), measured afresh."""
