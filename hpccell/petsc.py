@@ -59,20 +59,31 @@ class Layout:
         return v
 
     def create_matrix(self, pattern) -> PETSc.Mat:
-        """Collective. An AIJ matrix with block size 3 on ``pattern``'s rows (owned DOFs)."""
+        """Collective. An AIJ matrix with block size 3 on ``pattern``'s own rows (the first
+        ``n_local`` row nodes; ghost rows are added into their owners at assembly)."""
         n = 3 * self.n_local
         N = 3 * self.n_global
-        ensure_petsc_arrays(pattern)
+        ensure_petsc_arrays(pattern, self.n_local)
         A = PETSc.Mat().createAIJ(size=((n, N), (n, N)), bsize=3,
-                                  csr=(pattern.indptr_petsc, pattern.indices_petsc, np.zeros(pattern.nnz)),
+                                  csr=(pattern.indptr_petsc, pattern.indices_petsc,
+                                       np.zeros(len(pattern.indices_petsc))),
                                   comm=self.petsc_comm)
         A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         A.assemble()
         return A
 
     def set_matrix_values(self, A: PETSc.Mat, pattern, vals: np.ndarray) -> None:
-        """Collective. Overwrite the matrix values on the fixed pattern and assemble."""
-        A.setValuesCSR(pattern.indptr_petsc, pattern.indices_petsc, vals)
+        """Collective. Overwrite the own rows' values on the fixed pattern, add the ghost
+        rows' values into their owners' rows, and assemble."""
+        ensure_petsc_arrays(pattern, self.n_local)
+        own = len(pattern.indices_petsc)
+        A.setValuesCSR(pattern.indptr_petsc, pattern.indices_petsc, vals[:own])
+        if self.mpi.size > 1:  # insert and add may not mix within one assembly
+            A.assemblyBegin(PETSc.Mat.AssemblyType.FLUSH)
+            A.assemblyEnd(PETSc.Mat.AssemblyType.FLUSH)
+            if pattern.ghost_rows_petsc is not None:
+                A.setValuesRCV(pattern.ghost_rows_petsc, pattern.ghost_cols_petsc, vals[own:].reshape(-1, 1),
+                               addv=PETSc.InsertMode.ADD_VALUES)
         A.assemble()
 
     def rigid_body_modes(self, x_local: np.ndarray) -> PETSc.NullSpace:
@@ -82,11 +93,23 @@ class Layout:
         return PETSc.NullSpace().createRigidBody(c)
 
 
-def ensure_petsc_arrays(pattern) -> None:
-    """Cache PETSc-integer copies of a pattern's CSR arrays."""
-    if not hasattr(pattern, "indptr_petsc"):
-        pattern.indptr_petsc = pattern.indptr.astype(IntType)
-        pattern.indices_petsc = pattern.indices.astype(IntType)
+def ensure_petsc_arrays(pattern, n_own: int | None = None) -> None:
+    """Cache PETSc-integer copies of a pattern's CSR arrays: the own rows (the first
+    ``n_own`` row nodes, all by default) as CSR, the ghost rows as (row, column) lists."""
+    if hasattr(pattern, "petsc_own") and pattern.petsc_own == n_own:
+        return
+    n = pattern.n_nodes if n_own is None else n_own
+    indptr, indices = pattern.rows_of(n)
+    pattern.indptr_petsc = indptr.astype(IntType)
+    pattern.indices_petsc = indices.astype(IntType)
+    if n < pattern.n_nodes:
+        rows = np.repeat(np.arange(3 * n, 3 * pattern.n_nodes), np.diff(pattern.indptr[3 * n:]))
+        dof = 3 * pattern.col_map[rows // 3] + rows % 3
+        pattern.ghost_rows_petsc = dof.astype(IntType).reshape(-1, 1)
+        pattern.ghost_cols_petsc = pattern.indices[len(indices):].astype(IntType).reshape(-1, 1)
+    else:
+        pattern.ghost_rows_petsc = pattern.ghost_cols_petsc = None
+    pattern.petsc_own = n_own
 
 
 @lru_cache(maxsize=1)

@@ -13,31 +13,72 @@ from hpccell.sparsity import Pattern
 
 
 class Problem:
+    """``n_nodes`` local nodes: the rank's ``n_own`` own nodes first, then its ghost nodes
+    (surface nodes of halo cells; none on one rank). ``col_map`` (local → global node,
+    default ``node_offset + i``) and ``extra`` (couplings other ranks add into own rows)
+    go to the :class:`Pattern`. Constraints are on own nodes; ``set_ghost_fixed`` tells
+    which ghost DOFs their owners prescribe, so the rows and columns this rank adds for
+    them stay zero."""
+
     def __init__(self, n_nodes: int, terms: list[Term], constraints: list[Dirichlet] = (),
-                 node_offset: int = 0):
+                 node_offset: int = 0, n_own: int | None = None, col_map: np.ndarray | None = None,
+                 extra: np.ndarray | None = None):
         self.n_nodes = n_nodes
+        self.n_own = n_nodes if n_own is None else int(n_own)
         self.terms = list(terms)
         self.node_offset = node_offset
+        self.col_map = col_map
+        self.extra = extra
         self.pattern_builds = 0
+        self.ghost_fixed = np.empty(0, np.int64)
         self._constraints = list(constraints)
         self.rebuild_pattern()
         self.counts = {t.name: {"energy": 0, "residual": 0, "tangent": 0} for t in self.terms}
 
-    def rebuild_pattern(self) -> None:
+    def rebuild_pattern(self, col_map: np.ndarray | None = None, extra: np.ndarray | None = None,
+                        n_nodes: int | None = None) -> None:
         """Sparsity pattern from the terms' current couplings; terms rebind their maps.
 
         Called at construction and whenever a term's candidate set changed (contact and
-        adhesion pairs); the solver then needs ``NonlinearSolver.reset_pattern``.
+        adhesion pairs) or the ghost nodes did (new ``n_nodes``, ``col_map``, ``extra``);
+        the solver then needs ``NonlinearSolver.reset_pattern``.
         """
+        if n_nodes is not None:
+            self.n_nodes = int(n_nodes)
+        if col_map is not None:
+            self.col_map = col_map
+        if extra is not None:
+            self.extra = extra
         pairs = [t.node_pairs() for t in self.terms]
         pairs = np.concatenate(pairs) if pairs else np.empty((0, 2), np.int64)
-        self.pattern = Pattern(self.n_nodes, pairs, col_offset=self.node_offset)
+        self.pattern = Pattern(self.n_nodes, pairs, col_offset=self.node_offset, col_map=self.col_map,
+                               extra=self.extra)
         for t in self.terms:
             t.bind(self.pattern)
+        self._mask_key = None
+        self.ghost_fixed = np.empty(0, np.int64)  # for the new ghosts: set again by the run
         self.set_constraints(self._constraints)
         self.pattern_builds += 1
 
+    def ghost_row_pairs(self) -> np.ndarray:
+        """(k, 2) global (row node, column node) couplings of the ghost rows: what the
+        owners of the ghost nodes must add to their patterns."""
+        pat = self.pattern
+        a = np.arange(self.n_own, self.n_nodes)
+        deg = pat.node_ptr[a + 1] - pat.node_ptr[a]
+        rows = np.repeat(pat.col_map[a], deg)
+        cols = pat.node_cols[pat.node_ptr[self.n_own]:pat.node_ptr[self.n_nodes]]
+        return np.column_stack([rows, cols])
+
     # -- constraints ---------------------------------------------------------------
+    def set_ghost_fixed(self, dofs: np.ndarray) -> None:
+        """Local DOFs (3·ghost node + component) their owners prescribe."""
+        dofs = np.asarray(dofs, dtype=np.int64)
+        if not np.array_equal(dofs, self.ghost_fixed):
+            self.ghost_fixed = dofs
+            self._mask_key = None
+            self.set_constraints(self._constraints)
+
     def set_constraints(self, constraints: list[Dirichlet]) -> None:
         """Prescribed values; the matrix masks are rebuilt only when the set of fixed DOFs
         (or the pattern) changed, so moving prescribed nodes each step is cheap."""
@@ -49,13 +90,14 @@ class Problem:
         self.fixed_dofs = dofs
         self._mask_key = (id(self.pattern), dofs.tobytes())
         pat = self.pattern
-        if len(self.fixed_dofs):
+        every = np.concatenate([dofs, self.ghost_fixed])
+        if len(every):
             rows = np.repeat(np.arange(3 * self.n_nodes), np.diff(pat.indptr))
-            fixed_global = self.fixed_dofs + 3 * self.node_offset
-            in_row = np.isin(rows, self.fixed_dofs)
+            fixed_global = 3 * pat.col_map[every // 3] + every % 3
+            in_row = np.isin(rows, every)
             in_col = np.isin(pat.indices, fixed_global)
             self._zero_pos = np.nonzero(in_row | in_col)[0]
-            self._diag_pos = pat.dof_diagonal()[self.fixed_dofs]
+            self._diag_pos = pat.dof_diagonal()[dofs]
         else:
             self._zero_pos = np.empty(0, np.int64)
             self._diag_pos = np.empty(0, np.int64)
@@ -88,6 +130,7 @@ class Problem:
                 return False
         flat = r.reshape(-1)
         flat[self.fixed_dofs] = x.reshape(-1)[self.fixed_dofs] - self.fixed_values
+        flat[self.ghost_fixed] = 0.0  # the owner's row: x − x̄ there
         return True
 
     def tangent(self, x: np.ndarray, vals: np.ndarray) -> None:

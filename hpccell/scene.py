@@ -24,7 +24,7 @@ from hpccell.analytic import young_poisson
 from hpccell.physics.growth import LAWS
 
 NODE_SETS = ("centre", "surface", "top", "bottom")
-KINDS = ("compression", "two_cells")
+KINDS = ("compression", "two_cells", "lattice")
 
 
 class SceneError(ValueError):
@@ -121,6 +121,18 @@ class AdhesionSpec:
 
 
 @dataclass(frozen=True)
+class LatticeSpec:
+    n: int = param(3, ge=1, le=64, doc="cells per side of the cubic lattice (lattice scene)")
+    spacing: float = param(1.0, gt=0.5, le=2.0, doc="centre spacing / cell diameter (< 1: pressed together)")
+
+
+@dataclass(frozen=True)
+class Balance:
+    threshold: float = param(1.2, ge=1.0, doc="repartition when max/mean rank DOFs exceeds this")
+    every: int = param(0, ge=0, doc="also repartition every N steps (0 = only on imbalance)")
+
+
+@dataclass(frozen=True)
 class Pulling:
     distance: float = param(5.6, unit="µm", gt=0.0, doc="initial centre distance (two_cells)")
     start: float = param(10.0, unit="h", ge=0.0, doc="time the centres start moving apart")
@@ -160,6 +172,8 @@ class Scene:
     contact: ContactSpec = field(default_factory=ContactSpec)
     adhesion: AdhesionSpec = field(default_factory=AdhesionSpec)
     pulling: Pulling = field(default_factory=Pulling)
+    lattice: LatticeSpec = field(default_factory=LatticeSpec)
+    balance: Balance = field(default_factory=Balance)
     loading: Loading = field(default_factory=Loading)
     constraints: Constraints = field(default_factory=Constraints)
     output: Output = field(default_factory=Output)
@@ -415,7 +429,8 @@ def _check_scene(scene: Scene, label: str) -> None:
     if s > 12:
         raise SceneError(label, "mesh.surface_level", f"expected at most 12, got {s}")
     nodes, _ = meshmod.estimate_counts(s, r, scene.mesh.pole_refinement)
-    need = estimate_run_bytes(nodes)
+    n_cells = {"two_cells": 2, "lattice": scene.lattice.n ** 3}.get(scene.scene.kind, 1)
+    need = estimate_run_bytes(nodes * n_cells)
     have = machine_memory_bytes()
     if need > 0.8 * have:
         top = max((lvl for lvl in range(0, 13)

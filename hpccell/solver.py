@@ -50,17 +50,20 @@ class NonlinearSolver:
     Collective (construction and :meth:`solve`).
     """
 
-    def __init__(self, problem: Problem, layout: Layout, prefix: str = "", near_null_space: bool = True):
+    def __init__(self, problem: Problem, layout: Layout, prefix: str = "", near_null_space: bool = True,
+                 exchange=None):
         self.problem = problem
         self.layout = layout
+        self.exchange = exchange  # hpccell.halo.GhostExchange when the problem has ghost nodes
         self.mpi = layout.mpi
         pat = problem.pattern
-        ensure_petsc_arrays(pat)
+        ensure_petsc_arrays(pat, layout.n_local)
         self.vals = np.zeros(pat.nnz)
         self.A = layout.create_matrix(pat)
         self.x = layout.create_vec()
         self.r = layout.create_vec()
         self._x_loc = np.empty((problem.n_nodes, 3))
+        self._r_loc = np.empty((problem.n_nodes, 3))
         self._domain_error = False
         self.snes = PETSc.SNES().create(comm=layout.petsc_comm)
         self.snes.setOptionsPrefix(prefix)
@@ -122,7 +125,11 @@ class NonlinearSolver:
 
     # -- callbacks (collective) -------------------------------------------------------
     def _local(self, X: PETSc.Vec) -> np.ndarray:
-        self._x_loc.reshape(-1)[:] = X.getArray(readonly=True)
+        """Own and ghost positions (n_nodes, 3) at X (collective with ghosts)."""
+        if self.exchange is not None:
+            self._x_loc[:] = self.exchange.forward(X.getArray(readonly=True))
+        else:
+            self._x_loc.reshape(-1)[:] = X.getArray(readonly=True)
         return self._x_loc
 
     def _objective(self, snes, X) -> float:
@@ -135,8 +142,11 @@ class NonlinearSolver:
     def _function(self, snes, X, F) -> None:
         with _Event("Residual"):
             x = self._local(X)
-            r = F.getArray().reshape(-1, 3)
-            ok = self.problem.residual(x, r)
+            if self.exchange is not None:  # ghost rows go to their owners
+                ok = self.problem.residual(x, self._r_loc)
+                self.exchange.reverse(self._r_loc, F.getArray())
+            else:
+                ok = self.problem.residual(x, F.getArray().reshape(-1, 3))
         bad = self.mpi.allreduce(0 if ok else 1)
         self._domain_error = bad > 0
         if bad:
@@ -184,10 +194,15 @@ class NonlinearSolver:
             tau *= 10.0
         return False
 
-    def reset_pattern(self) -> None:
-        """Collective. A new Jacobian matrix for the problem's rebuilt pattern."""
+    def reset_pattern(self, exchange=None) -> None:
+        """Collective. A new Jacobian matrix for the problem's rebuilt pattern (and the
+        ghost exchange that goes with its ghost nodes, when they changed)."""
+        if exchange is not None:
+            self.exchange = exchange
+        self._x_loc = np.empty((self.problem.n_nodes, 3))
+        self._r_loc = np.empty((self.problem.n_nodes, 3))
         pat = self.problem.pattern
-        ensure_petsc_arrays(pat)
+        ensure_petsc_arrays(pat, self.layout.n_local)
         self.vals = np.zeros(pat.nnz)
         old = self.A
         self.A = self.layout.create_matrix(pat)

@@ -3,6 +3,11 @@
 Pure numpy/numba (no PETSc): the plumbing turns a :class:`Pattern` into a PETSc AIJ
 matrix with block size 3, the terms use its maps to add their tangents straight into the
 values array. Rows are the local nodes' DOFs ``3*a + i``; columns are global DOFs.
+
+On more than one rank the local nodes are a rank's own nodes followed by its ghost
+nodes (the surface nodes of halo cells, :mod:`hpccell.halo`): ``col_map`` gives every
+local node's global id, the rows of the ghost nodes are added into their owners' rows
+at assembly, and ``extra`` declares the couplings other ranks add into this rank's rows.
 """
 from __future__ import annotations
 
@@ -13,42 +18,63 @@ from numba import njit
 class Pattern:
     """Scalar CSR pattern of a matrix with 3x3 node blocks.
 
-    ``node_ptr``/``node_cols`` describe the node adjacency (local row node → sorted
-    local column nodes, diagonal included). The scalar CSR (``indptr``, ``indices``)
-    has, for local node ``a`` and component ``i``, the row ``3a+i`` listing columns
-    ``3b+j`` for every neighbour b and j = 0..2.
+    Rows are the ``n_nodes`` local nodes; columns are global nodes: local node ``b`` is
+    global ``col_map[b]`` (default ``col_offset + b``). ``pairs`` (local, local) are the
+    couplings of the local terms; ``extra`` (local row, global column) those another rank
+    adds into this rank's rows. ``node_ptr``/``node_cols`` describe the node adjacency
+    (row node → sorted global column nodes, diagonal included). The scalar CSR
+    (``indptr``, ``indices``) has, for row node ``a`` and component ``i``, the row
+    ``3a+i`` listing global columns ``3b+j`` for every neighbour b and j = 0..2.
     """
 
-    def __init__(self, n_nodes: int, pairs: np.ndarray, col_offset: int = 0):
+    def __init__(self, n_nodes: int, pairs: np.ndarray, col_offset: int = 0, col_map: np.ndarray | None = None,
+                 extra: np.ndarray | None = None):
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        cmap = (np.arange(n_nodes, dtype=np.int64) + col_offset if col_map is None
+                else np.asarray(col_map, dtype=np.int64))
+        if len(cmap) != n_nodes:
+            raise ValueError(f"col_map has {len(cmap)} entries for {n_nodes} nodes")
         diag = np.arange(n_nodes, dtype=np.int64)
         rows = np.concatenate([pairs[:, 0], pairs[:, 1], diag])
-        cols = np.concatenate([pairs[:, 1], pairs[:, 0], diag])
-        key = np.unique(rows * n_nodes + cols)
-        rows, cols = key // n_nodes, key % n_nodes
+        cols = cmap[np.concatenate([pairs[:, 1], pairs[:, 0], diag])]
+        if extra is not None and len(extra):
+            extra = np.asarray(extra, dtype=np.int64).reshape(-1, 2)
+            rows = np.concatenate([rows, extra[:, 0]])
+            cols = np.concatenate([cols, extra[:, 1]])
+        width = int(cols.max()) + 1 if len(cols) else 1
+        key = np.unique(rows * width + cols)
+        rows, cols = key // width, key % width
         self.n_nodes = n_nodes
+        self.col_map = cmap
         self.node_ptr = np.zeros(n_nodes + 1, dtype=np.int64)
         np.cumsum(np.bincount(rows, minlength=n_nodes), out=self.node_ptr[1:])
-        self.node_cols = cols
+        self.node_cols = cols  # global column nodes, sorted within each row
         deg = np.diff(self.node_ptr)
         # scalar CSR
         row_len = np.repeat(3 * deg, 3)
         self.indptr = np.zeros(3 * n_nodes + 1, dtype=np.int64)
         np.cumsum(row_len, out=self.indptr[1:])
-        self.indices = _scalar_columns(self.node_ptr, self.node_cols, self.indptr) + 3 * col_offset
+        self.indices = _scalar_columns(self.node_ptr, self.node_cols, self.indptr)
         self.nnz = int(self.indptr[-1])
         self.col_offset = col_offset
 
     def block_positions(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Position in ``vals`` of entry (3a+0, 3b+0) of each node block (a, b)."""
+        """Position in ``vals`` of entry (3a+0, 3b+0) of each node block (a, b), a and b
+        local nodes."""
         a = np.asarray(a, dtype=np.int64)
         b = np.asarray(b, dtype=np.int64)
         start, stop = self.node_ptr[a], self.node_ptr[a + 1]
-        # search b in node_cols[start:stop]; rows are sorted
-        k = _search_sorted_rows(self.node_cols, start.ravel(), stop.ravel(), b.ravel()).reshape(a.shape)
+        # search global b in node_cols[start:stop]; rows are sorted
+        k = _search_sorted_rows(self.node_cols, start.ravel(), stop.ravel(),
+                                self.col_map[b].ravel()).reshape(a.shape)
         if (k < 0).any():
             raise ValueError("node block outside the sparsity pattern (a term did not declare its pairs)")
         return self.indptr[3 * a] + 3 * (k - start)
+
+    def rows_of(self, n_rows_nodes: int):
+        """(indptr, indices) of the first ``n_rows_nodes`` row nodes (a rank's own rows)."""
+        end = self.indptr[3 * n_rows_nodes]
+        return self.indptr[:3 * n_rows_nodes + 1], self.indices[:end]
 
     def element_map(self, elems: np.ndarray) -> np.ndarray:
         """(m, (3k)^2) positions of every entry of each element's (3k x 3k) matrix.

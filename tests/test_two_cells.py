@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from hpccell import mesh as M
 from hpccell.scene import load_scene
 from hpccell.simulation import CompressionRun
 from hpccell.twocells import TwoCellRun
@@ -65,7 +66,13 @@ def test_scene_pays_only_for_what_it_declares():
     one.destroy()
     run, _ = run_two(["adhesion.kappa=0", "loading.steps=3", "loading.duration=3.0", "output.every=0"])
     assert "adhesion" not in run.problem.counts and not run.adhesions
-    assert run.problem.counts["contact"]["residual"] > 0 and run.verlet.builds >= 1
+    assert run.problem.counts["contact"]["residual"] > 0 and run.list_builds >= 1
+    sc = load_scene("two_cells", ["loading.steps=2", "loading.duration=2.0", "output.every=0",
+                                  "constraints.fixed=[]", "constraints.fixed_xy=[]"])
+    lone = TwoCellRun(sc, SELF, meshes=[M.ellipsoid_mesh(sc.semi_axes(), 1, 1)])  # one cell: no search
+    lone.run(writers=False)
+    assert lone.list_builds == 0 and set(lone.problem.counts) == {"elastic", "drag"}
+    lone.destroy()
     no_drag = CompressionRun(load_scene("compression", ["loading.steps=2", "drag.eta=0"]), SELF)
     assert "drag" not in no_drag.problem.counts
     no_drag.destroy()

@@ -34,18 +34,19 @@ class Drag(Term):
 
     def bind(self, pattern):
         self.pattern = pattern
-        self.diag = pattern.dof_diagonal().reshape(-1, 3)
+        self.diag = pattern.dof_diagonal().reshape(-1, 3)[:len(self.w)]  # own nodes come first
 
     def _set_c(self):
         self.c = self.eta / self.dt * self.w  # per node
         self.c3 = np.repeat(self.c, 3).reshape(-1, 3)  # per DOF, for the tangent
 
     def energy(self, x):
-        d = x - self.x_prev
+        d = x[:len(self.w)] - self.x_prev
         return 0.5 * float(np.dot(self.c, np.einsum("ij,ij->i", d, d)))
 
     def add_residual(self, x, r):
-        r += self.c[:, None] * (x - self.x_prev)
+        n = len(self.w)
+        r[:n] += self.c[:, None] * (x[:n] - self.x_prev)
         return True
 
     def add_tangent(self, x, vals):

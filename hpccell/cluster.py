@@ -1,0 +1,440 @@
+"""Cells in contact and adhesion, distributed over the ranks (scene kinds ``two_cells``
+and ``lattice``).
+
+Every cell is owned by one rank (METIS on the cell graph at the start, and again when
+the load imbalance passes ``balance.threshold`` or every ``balance.every`` steps; whole
+cells migrate with their state). A rank's local arrays are its own nodes followed by the
+ghost nodes: the surface nodes of its halo cells (:mod:`hpccell.halo`). A pair of cells
+is computed once, by the owner of the lower id: its contact terms (both directions) and
+its adhesion term live there, read the ghost positions, and add their rows for the
+ghost nodes into the owners' rows (the residual through the ghost exchange, the tangent
+through PETSc's assembly). Candidates come from a Verlet list (rebuilt when a node has
+moved more than half the skin, on every rank at once); a converged step whose nodes
+moved farther, or whose contact set changed, is solved again with fresh candidates.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from decomposition import cell_graph, imbalance, migration_plan, partition
+from hpccell import mesh as meshmod
+from hpccell.analytic import young_poisson
+from hpccell.cells import CellStore
+from hpccell.halo import GhostExchange, HaloCells, exchange_spheres, owner_pattern_extra, request_halo
+from hpccell.neighbours import (BoundingSpheres, bounding_spheres, candidate_pairs, cluster_node_triangle_candidates,
+                                triangle_pair_candidates)
+from hpccell.parallel import Log
+from hpccell.petsc import Layout, event
+from hpccell.physics.adhesion import Adhesion
+from hpccell.physics.base import TermContext
+from hpccell.physics.contact import NodeSurfaceContact, edge_topology
+from hpccell.physics.dirichlet import Dirichlet
+from hpccell.physics.drag import Drag
+from hpccell.physics.elastic import NeoHookeanGrowth
+from hpccell.problem import Problem
+from hpccell.scene import Scene
+from hpccell.simulation import QuasiStaticRun
+from hpccell.solver import NonlinearSolver
+
+
+def initial_parts(comm, centres: np.ndarray, radii: np.ndarray, weights: np.ndarray, reach: float) -> np.ndarray:
+    """Collective. Owner rank of every cell (ids 0..n-1) from METIS on the graph of
+    candidate pairs (their bounding spheres within ``reach``), computed on rank 0."""
+    parts = None
+    if comm.rank == 0:
+        pairs = candidate_pairs(BoundingSpheres(np.asarray(centres, float), np.asarray(radii, float)), reach)
+        graph = cell_graph(len(centres), pairs, vertex_weights=np.asarray(weights, np.int64))
+        parts = partition(graph, comm.size)
+    return comm.bcast(parts, root=0)
+
+
+class ClusterRun(QuasiStaticRun):
+    """Collective. ``cells``: this rank's own cells as (global id, mesh) pairs. The
+    scene's constraints apply to every cell's named node sets; subclasses add loads
+    (``_constraints``) and measurements."""
+
+    def __init__(self, scene: Scene, comm, cells: list, out_dir: str | Path | None = None, prefix: str = "",
+                 log: Log | None = None):
+        self.scene = sc = scene
+        self.comm = comm
+        self.out = Path(out_dir) if out_dir is not None else None
+        self.log = log or Log(comm, quiet=True)
+        self.prefix = prefix
+        cells = sorted(cells, key=lambda c: c[0])
+        self.n_cells_total = int(comm.allreduce(len(cells)))
+        first = cells[0][1] if cells else None
+        h = meshmod.mean_surface_edge(first.nodes, first.tris) if first is not None else 0.0
+        self.h = float(comm.allreduce(h, op=MPI.MAX))
+        E, _ = young_poisson(sc.material.lam, sc.material.mu)
+        self.kappa_p = sc.contact.penalty if sc.contact.penalty > 0 else sc.contact.penalty_factor * E / self.h
+        self.with_adhesion = sc.adhesion.kappa > 0
+        self.reach = (sc.adhesion.delta0 if self.with_adhesion else 0.0) + sc.contact.skin
+        self.freeze_margin = sc.contact.freeze_margin if sc.contact.freeze_margin >= 0 else None
+        self.search_time = 0.0
+        self.active_set_resolves = 0
+        self.list_builds = 0
+        self.migrations = 0
+        self.cells_moved = 0
+        self.halo_bytes = 0  # received per forward exchange, this rank
+        self._topology: dict[int, tuple] = {}
+        qm = first if first is not None else meshmod.ellipsoid_mesh((1.0, 1.0, 1.0), 0, 1)
+        self.quality = meshmod.quality(qm.nodes, qm.tets)
+        self.exchange = None
+        self.solver = None
+        self._build(CellStore.from_meshes([c[0] for c in cells], [c[1] for c in cells], sc.material.lam,
+                                          sc.material.mu))
+
+    # -- set-up on the current ownership ------------------------------------------------
+    def _build(self, store: CellStore, x_last: np.ndarray | None = None) -> None:
+        """Collective. Layout, terms, problem and solver for the cells in ``store``."""
+        sc = self.scene
+        self.store = st = store
+        self.layout = Layout(self.comm, st.n_nodes)
+        self.elastic = NeoHookeanGrowth(st.X, st.tets, st.per_tet(st.lam), st.per_tet(st.mu))
+        self.elastic.set_growth(st.per_tet(st.g))
+        self.base_terms = [self.elastic]
+        if sc.drag.eta > 0:
+            self.base_terms.append(Drag(st.reference_nodal_volumes(), sc.drag.eta))
+        self.contacts: list[NodeSurfaceContact] = []
+        self.adhesions: list[Adhesion] = []
+        self._areas = st.reference_nodal_areas()
+        self._topology = {}
+        self.halo = HaloCells.empty()
+        self._x_built = None
+        if self.exchange is not None:
+            self.exchange.destroy()
+        self.exchange = GhostExchange(self.layout, np.empty(0, np.int64)) if self.comm.size > 1 else None
+        self.problem = Problem(st.n_nodes, self.base_terms, self._constraints(0.0), node_offset=self.layout.start)
+        if self.solver is not None:
+            self.solver.destroy()
+        self.solver = NonlinearSolver(self.problem, self.layout, prefix=self.prefix, exchange=self.exchange)
+        self._last = None if x_last is None else (x_last, self._last[1])
+
+    def _constraints(self, t: float) -> list[Dirichlet]:
+        st = self.store
+        return self._scene_constraints(st.X) if st.n_cells else []
+
+    def _set_state(self, t: float, dt: float, x_prev: np.ndarray) -> None:
+        self._apply_growth(t)
+        self.problem.set_constraints(self._constraints(t))
+        self.problem.update(TermContext(time=t, dt=dt, x_prev=x_prev))
+
+    # -- halo and candidates ------------------------------------------------------------
+    def _surface_of(self, cell_id: int):
+        """(global surface node ids, triangles over them, reference areas) of an own cell."""
+        st = self.store
+        c = int(np.searchsorted(st.ids, cell_id))
+        tris = st.tris[st.tri_ptr[c]:st.tri_ptr[c + 1]]
+        nodes, inv = np.unique(tris, return_inverse=True)
+        return nodes + self.layout.start, inv.reshape(-1, 3), self._areas[nodes]
+
+    def _needs_rebuild(self, x: np.ndarray) -> bool:
+        if self._x_built is None or self._x_built.shape != x.shape:
+            return True
+        d = x - self._x_built
+        moved = np.einsum("ij,ij->i", d, d)
+        return bool(moved.size and moved.max() > (0.5 * self.scene.contact.skin) ** 2)
+
+    def ext_positions(self, x_own: np.ndarray) -> np.ndarray:
+        """Collective. Own positions followed by the ghost positions."""
+        return x_own if self.exchange is None else self.exchange.forward(x_own).copy()
+
+    def _refresh(self, x: np.ndarray, force: bool = False) -> bool:
+        """Collective. Rebuild halo, candidates and terms if some node moved > skin/2."""
+        t0 = time.perf_counter()
+        mpi = self.layout.mpi
+        rebuilt = bool(mpi.allreduce(int(force or self._needs_rebuild(x)), op=MPI.MAX))
+        if self.n_cells_total < 2:  # one cell: no neighbour search at all
+            rebuilt = False
+        if rebuilt:
+            ev = event("ContactSearch")
+            ev.begin()
+            self._build_halo_and_terms(x)
+            ev.end()
+            ev = event("PatternRebuild")
+            ev.begin()
+            self._rebuild_pattern()
+            ev.end()
+            self._x_built = x.copy()
+            self.list_builds += 1
+        self.search_time += time.perf_counter() - t0
+        return rebuilt
+
+    def _build_halo_and_terms(self, x: np.ndarray) -> None:
+        st, sc = self.store, self.scene
+        mpi = self.layout.mpi
+        spheres = bounding_spheres(x, st.tris, st.tri_ptr) if st.n_cells else BoundingSpheres(
+            np.empty((0, 3)), np.empty(0))
+        table = exchange_spheres(mpi, st.ids, spheres, self.reach)
+        pairs = table.pairs(self.reach)
+        owner = dict(zip(table.ids.tolist(), table.owners.tolist()))
+        me = mpi.rank
+        mine = pairs[[owner[int(i)] == me for i in pairs[:, 0]]] if len(pairs) else pairs
+        self.pairs = mine
+        foreign = np.unique(mine[:, 1][[owner[int(j)] != me for j in mine[:, 1]]]) if len(mine) else np.empty(0, np.int64)
+        self.halo = halo = request_halo(mpi, foreign, np.array([owner[int(j)] for j in foreign], np.int64),
+                                        self._surface_of)
+        n_own = st.n_nodes
+        # extended (own + ghost) arrays
+        self.n_ext = n_own + halo.n_nodes
+        self.col_map = np.concatenate([self.layout.start + np.arange(n_own, dtype=np.int64), halo.nodes])
+        self.ext_ids = np.concatenate([st.ids, halo.ids])
+        self.ext_node_ptr = np.concatenate([st.node_ptr, n_own + halo.node_ptr[1:]])
+        self.ext_tri_ptr = np.concatenate([st.tri_ptr, st.tri_ptr[-1] + halo.tri_ptr[1:]])
+        self.ext_tris = np.concatenate([st.tris, halo.tris + n_own]) if len(halo.tris) else st.tris
+        self.ext_areas = np.concatenate([self._areas, halo.areas])
+        if self.exchange is not None:
+            self.exchange.destroy()
+            self.exchange = GhostExchange(self.layout, halo.nodes)
+            self.halo_bytes = self.exchange.bytes_forward
+        xe = self.ext_positions(x)
+        self._build_terms(xe, mine)
+        self.problem.terms = self.base_terms + self.contacts + self.adhesions
+        for t in self.problem.terms:
+            self.problem.counts.setdefault(t.name, {"energy": 0, "residual": 0, "tangent": 0})
+
+    def _build_terms(self, xe: np.ndarray, mine: np.ndarray) -> None:
+        sc = self.scene
+        skin = sc.contact.skin
+        self.contacts, self.adhesions = [], []
+        if len(mine) == 0:
+            return
+        n_cells = len(self.ext_ids)
+        pos = {int(i): k for k, i in enumerate(self.ext_ids)}
+        wanted = set((pos[int(i)], pos[int(j)]) for i, j in mine)
+        # node-triangle candidates over own + halo cells in one pass, kept for the pairs
+        # this rank computes; one contact term per directed pair (nodes of a against the
+        # surface of b)
+        cand_nodes, cand_tris = cluster_node_triangle_candidates(xe, self.ext_tris, self.ext_tri_ptr, skin)
+        cell_n = np.searchsorted(self.ext_node_ptr, cand_nodes, side="right") - 1
+        cell_t = np.searchsorted(self.ext_tri_ptr, cand_tris, side="right") - 1
+        lo, hi = np.minimum(cell_n, cell_t), np.maximum(cell_n, cell_t)
+        keep = np.array([(int(a), int(b)) in wanted for a, b in zip(lo, hi)], dtype=bool)
+        cand_nodes, cand_tris, cell_n, cell_t = cand_nodes[keep], cand_tris[keep], cell_n[keep], cell_t[keep]
+        # order by (global id of a, global id of b): the same term order on any rank count
+        key = self.ext_ids[cell_n] * (int(self.ext_ids.max()) + 1) + self.ext_ids[cell_t]
+        order = np.lexsort((cand_tris, cand_nodes, key))
+        key, cand_nodes, cand_tris, cell_n, cell_t = key[order], cand_nodes[order], cand_tris[order], cell_n[order], \
+            cell_t[order]
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.empty(0, np.int64)
+        for s0, s1 in zip(starts, np.r_[starts[1:], len(key)].astype(np.int64)):
+            b = int(cell_t[s0])
+            nodes, ni = np.unique(cand_nodes[s0:s1], return_inverse=True)
+            ti = cand_tris[s0:s1] - self.ext_tri_ptr[b]
+            ptr = np.zeros(len(nodes) + 1, dtype=np.int64)
+            np.cumsum(np.bincount(ni, minlength=len(nodes)), out=ptr[1:])
+            tris_b = self.ext_tris[self.ext_tri_ptr[b]:self.ext_tri_ptr[b + 1]]
+            cid = int(self.ext_ids[b])
+            if cid not in self._topology:  # a cell's surface connectivity never changes
+                self._topology[cid] = edge_topology(tris_b)
+            self.contacts.append(NodeSurfaceContact(nodes, self.ext_areas[nodes], tris_b, ptr, ti, self.kappa_p,
+                                                    topology=self._topology[cid]))
+        if self.with_adhesion:
+            for i, j in mine:
+                a, b = pos[int(i)], pos[int(j)]
+                tri = [self.ext_tris[self.ext_tri_ptr[c]:self.ext_tri_ptr[c + 1]] for c in (a, b)]
+                pairs = triangle_pair_candidates(xe, tri[0], tri[1], sc.adhesion.delta0 + skin)
+                if len(pairs):
+                    self.adhesions.append(Adhesion(tri[0][pairs[:, 0]], tri[1][pairs[:, 1]], sc.adhesion.kappa,
+                                                   sc.adhesion.delta0, sc.adhesion.smoothing))
+
+    def _rebuild_pattern(self) -> None:
+        """Collective. The pattern over own + ghost nodes, with the couplings other ranks
+        add into own rows; the ghost DOFs their owners prescribe; a new Jacobian."""
+        pb = self.problem
+        n_own = self.store.n_nodes
+        pairs = [t.node_pairs() for t in pb.terms]
+        pairs = np.concatenate(pairs) if pairs else np.empty((0, 2), np.int64)
+        extra = None
+        if self.comm.size > 1:
+            g = np.arange(n_own, self.n_ext)
+            rows = np.concatenate([pairs[:, 0], pairs[:, 1], g])
+            cols = np.concatenate([pairs[:, 1], pairs[:, 0], g])
+            ghost = rows >= n_own
+            gp = np.unique(np.column_stack([self.col_map[rows[ghost]], self.col_map[cols[ghost]]]), axis=0) \
+                if ghost.any() else np.empty((0, 2), np.int64)
+            extra = owner_pattern_extra(self.layout.mpi, self.layout, gp)
+        pb.n_own = n_own
+        pb.rebuild_pattern(n_nodes=self.n_ext, col_map=self.col_map, extra=extra)
+        if self.exchange is not None:  # which ghost DOFs their owners prescribe
+            mask = np.zeros((n_own, 3))
+            mask.reshape(-1)[pb.fixed_dofs] = 1.0
+            me = self.exchange.forward(mask)
+            ghost_dofs = np.flatnonzero(me[n_own:].reshape(-1) > 0.5) + 3 * n_own
+            pb.set_ghost_fixed(ghost_dofs)
+        self.solver.reset_pattern(self.exchange)
+
+    def _before_solve(self, x: np.ndarray) -> None:
+        self._refresh(x)
+        xe = self.ext_positions(x)
+        for t in self.contacts:
+            t.freeze(xe, self.freeze_margin)
+
+    def _after_solve(self, x_new: np.ndarray) -> bool:
+        """A converged solve counts when its nodes stayed within the skin and its active
+        contact set is the one it was solved with; otherwise refresh at x_new and re-solve."""
+        mpi = self.layout.mpi
+        if mpi.allreduce(int(self._needs_rebuild(x_new)) if self.n_cells_total > 1 else 0, op=MPI.MAX):
+            self._refresh(x_new, force=True)
+            xe = self.ext_positions(x_new)
+            for t in self.contacts:
+                t.freeze(xe, self.freeze_margin)
+            return False
+        xe = self.ext_positions(x_new)
+        changed = any([t.active_set_changed(xe) for t in self.contacts])
+        if mpi.allreduce(int(changed), op=MPI.MAX):
+            self.active_set_resolves += 1
+            for t in self.contacts:
+                t.freeze(xe, self.freeze_margin)
+            return False
+        return True
+
+    # -- measurements ---------------------------------------------------------------------
+    def cell_rows(self, cell_id: int) -> np.ndarray:
+        """Local (own or ghost) node rows of a cell on this rank (ghost: surface only)."""
+        k = np.flatnonzero(self.ext_ids == cell_id) if hasattr(self, "ext_ids") else np.flatnonzero(
+            self.store.ids == cell_id)
+        if len(k) == 0:
+            return np.empty(0, np.int64)
+        ptr = self.ext_node_ptr if hasattr(self, "ext_ids") else self.store.node_ptr
+        return np.arange(ptr[k[0]], ptr[k[0] + 1])
+
+    def interaction_forces(self, cell_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """Collective. Total contact and adhesion force vectors on a cell (nN)."""
+        xe = self.ext_positions(self.store.x)
+        rows = self.cell_rows(cell_id)
+        out = []
+        for terms in (self.contacts, self.adhesions):
+            r = np.zeros_like(xe)
+            for t in terms:
+                t.add_residual(xe, r)
+            out.append(-r[rows].sum(axis=0) if len(rows) else np.zeros(3))
+        fc, fa = self.comm.allreduce(np.array(out), op=MPI.SUM)
+        return fc, fa
+
+    def owned_positions(self) -> dict[int, np.ndarray]:
+        """This rank's cells' current positions by id."""
+        st = self.store
+        return {int(i): st.x[st.node_ptr[c]:st.node_ptr[c + 1]] for c, i in enumerate(st.ids)}
+
+    def gather_positions(self) -> dict[int, np.ndarray] | None:
+        """Collective. Every cell's positions by id, on rank 0 (None elsewhere)."""
+        parts = self.comm.gather(self.owned_positions(), root=0)
+        if self.comm.rank != 0:
+            return None
+        out = {}
+        for p in parts:
+            out.update(p)
+        return out
+
+    # -- load balance --------------------------------------------------------------------
+    def cell_weights(self) -> np.ndarray:
+        """DOFs of each own cell (the graph's vertex weights)."""
+        return 3 * np.diff(self.store.node_ptr)
+
+    def load_imbalance(self) -> float:
+        """Collective. max rank DOFs / mean rank DOFs."""
+        w = np.array(self.layout.mpi.allgather(int(self.cell_weights().sum())), float)
+        return float(w.max() / w.mean()) if w.mean() > 0 else 1.0
+
+    def repartition(self, force: bool = False) -> int:
+        """Collective. METIS on the current cell graph; migrate the cells whose part
+        changed (relabelled to keep moves few). Returns the number of cells moved."""
+        mpi = self.layout.mpi
+        st = self.store
+        x = st.x
+        spheres = bounding_spheres(x, st.tris, st.tri_ptr) if st.n_cells else BoundingSpheres(np.empty((0, 3)),
+                                                                                            np.empty(0))
+        table = exchange_spheres(mpi, st.ids, spheres, self.reach)
+        pairs = table.pairs(self.reach)
+        owner = dict(zip(table.ids.tolist(), table.owners.tolist()))
+        own_pairs = pairs[[owner[int(i)] == mpi.rank for i in pairs[:, 0]]] if len(pairs) else pairs
+        everything = mpi.gather((st.ids, self.cell_weights(), own_pairs), root=0)
+        new_parts = None
+        if mpi.rank == 0:
+            ids = np.concatenate([e[0] for e in everything])
+            w = np.concatenate([e[1] for e in everything])
+            old = np.concatenate([np.full(len(e[0]), q, np.int64) for q, e in enumerate(everything)])
+            pr = np.concatenate([e[2] for e in everything]) if everything else np.empty((0, 2), np.int64)
+            order = np.argsort(ids)
+            ids, w, old = ids[order], w[order], old[order]
+            idx = np.searchsorted(ids, pr) if len(pr) else np.empty((0, 2), np.int64)
+            graph = cell_graph(len(ids), idx.reshape(-1, 2), vertex_weights=w.astype(np.int64))
+            from decomposition import repartition as metis_repartition
+            new, _ = metis_repartition(graph, old, mpi.size, threshold=1.0 if force else None)
+            new_parts = dict(zip(ids.tolist(), np.asarray(new).tolist()))
+        new_parts = mpi.bcast(new_parts, root=0)
+        dest = np.array([new_parts[int(i)] for i in st.ids], np.int64)
+        return self.migrate(dest)
+
+    def migrate(self, dest: np.ndarray) -> int:
+        """Collective. Send own cell c to rank ``dest[c]`` with its whole state (reference
+        and current nodes, predictor history, tets, surface, node sets, age, g, phase,
+        material); rebuild layout, terms and solver. Returns the cells moved (all ranks)."""
+        mpi = self.layout.mpi
+        st = self.store
+        dest = np.asarray(dest, np.int64)
+        moved = int(mpi.allreduce(int((dest != mpi.rank).sum())))
+        if moved == 0:
+            return 0
+        ev = event("Migration")
+        ev.begin()
+        x_last = self._last[0] if self._last is not None else None
+        packs = [[] for _ in range(mpi.size)]
+        keep = []
+        for c in range(st.n_cells):
+            pack = self._pack(c, x_last)
+            (keep if dest[c] == mpi.rank else packs[dest[c]]).append(pack)
+        got = mpi.alltoall(packs)
+        cells = keep + [p for q in got for p in q]
+        cells.sort(key=lambda p: p["id"])
+        store = _store_from_packs(cells, self.scene)
+        xl = np.concatenate([p["x_last"] for p in cells]) if cells and self._last is not None else (
+            np.empty((0, 3)) if self._last is not None else None)
+        self._build(store, xl)
+        self.migrations += 1
+        self.cells_moved += moved
+        ev.end()
+        return moved
+
+    def _pack(self, c: int, x_last: np.ndarray | None) -> dict:
+        st = self.store
+        n0, n1 = st.node_ptr[c], st.node_ptr[c + 1]
+        sl = slice(n0, n1)
+        sets = {k: v[(v >= n0) & (v < n1)] - n0 for k, v in st.node_sets.items()}
+        return {"id": int(st.ids[c]), "X": st.X[sl].copy(), "x": st.x[sl].copy(),
+                "x_last": None if x_last is None else x_last[sl].copy(),
+                "tets": st.tets[st.tet_ptr[c]:st.tet_ptr[c + 1]] - n0, "tris": st.tris[st.tri_ptr[c]:st.tri_ptr[c + 1]] - n0,
+                "sets": sets, "age": float(st.age[c]), "g": float(st.g[c]), "phase": int(st.phase[c]),
+                "lam": float(st.lam[c]), "mu": float(st.mu[c])}
+
+    # -- the run ------------------------------------------------------------------------
+    def maybe_rebalance(self, k: int) -> None:
+        """Collective. Repartition after step k when the scene asks for it."""
+        b = self.scene.balance
+        if self.comm.size == 1:
+            return
+        if (b.every > 0 and k % b.every == 0) or self.load_imbalance() > b.threshold:
+            self.repartition(force=b.every > 0 and k % b.every == 0)
+
+    def destroy(self) -> None:
+        if self.exchange is not None:
+            self.exchange.destroy()
+        super().destroy()
+
+
+def _store_from_packs(cells: list[dict], scene: Scene) -> CellStore:
+    meshes = [meshmod.Mesh(p["X"], p["tets"], p["tris"], p["sets"]) for p in cells]
+    st = CellStore.from_meshes([p["id"] for p in cells], meshes, scene.material.lam, scene.material.mu)
+    if cells:
+        st.x[:] = np.concatenate([p["x"] for p in cells])
+        st.age[:] = [p["age"] for p in cells]
+        st.g[:] = [p["g"] for p in cells]
+        st.phase[:] = [p["phase"] for p in cells]
+        st.lam[:] = [p["lam"] for p in cells]
+        st.mu[:] = [p["mu"] for p in cells]
+    return st
