@@ -142,6 +142,9 @@ def _run(scene, args, comm, log) -> int:
     if scene.scene.kind == "two_cells":
         from hpccell.twocells import TwoCellRun
         run = TwoCellRun(scene, comm, out, log=log)
+    elif scene.scene.kind == "lattice":
+        from hpccell.lattice import LatticeRun
+        run = LatticeRun(scene, comm, out, log=log)
     else:
         run = CompressionRun(scene, comm, out, log=log)
     status = 0
@@ -153,6 +156,11 @@ def _run(scene, args, comm, log) -> int:
         status = EXIT_STEP
     run.write_summary()
     two = scene.scene.kind == "two_cells"
+    if scene.scene.kind == "lattice":
+        run.destroy()
+        log(f"results in {out}/ (lattice.csv, summary.json{', paraview/cells.xmf' if scene.output.every else ''}, "
+            f"scene.toml)")
+        return status
     if scene.output.plot and run.records:
         on_root(comm, _plot_two_cells if two else _plot_compression, run, out)
     run.destroy()

@@ -111,7 +111,12 @@ class ClusterRun(QuasiStaticRun):
         self.problem = Problem(st.n_nodes, self.base_terms, self._constraints(0.0), node_offset=self.layout.start)
         if self.solver is not None:
             self.solver.destroy()
-        self.solver = NonlinearSolver(self.problem, self.layout, prefix=self.prefix, exchange=self.exchange)
+        # Newton steps longer than a quarter of the skin are shortened (a Levenberg-Marquardt
+        # shift, see NonlinearSolver._precheck): free cells roll and slide along weakly
+        # dragged modes, and unbounded steps there cost cuts and make the path depend on
+        # round-off (docs/parallel.md); -newton_max_step overrides
+        self.solver = NonlinearSolver(self.problem, self.layout, prefix=self.prefix, exchange=self.exchange,
+                                      max_step=0.25 * sc.contact.skin)
         self._last = None if x_last is None else (x_last, self._last[1])
 
     def _constraints(self, t: float) -> list[Dirichlet]:

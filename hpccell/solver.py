@@ -51,7 +51,7 @@ class NonlinearSolver:
     """
 
     def __init__(self, problem: Problem, layout: Layout, prefix: str = "", near_null_space: bool = True,
-                 exchange=None):
+                 exchange=None, max_step: float = np.inf):
         self.problem = problem
         self.layout = layout
         self.exchange = exchange  # hpccell.halo.GhostExchange when the problem has ghost nodes
@@ -93,7 +93,7 @@ class NonlinearSolver:
         self._y = self.x.duplicate()
         self.n_shifted = 0
         self._line_energies: list[float] = []
-        self.max_step = PETSc.Options(prefix).getReal("newton_max_step", np.inf)
+        self.max_step = PETSc.Options(prefix).getReal("newton_max_step", max_step)
 
     # -- defaults -------------------------------------------------------------------
     def _set_default_linear_solver(self, ksp: PETSc.KSP) -> None:
@@ -241,6 +241,9 @@ class NonlinearSolver:
         if reason == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH and fnorm <= FLOOR_FACTOR * atol \
                 and self._at_energy_floor():
             reason, name = 1, "CONVERGED_ENERGY_FLOOR"
+        if reason == PETSc.SNES.ConvergedReason.CONVERGED_SNORM_RELATIVE and fnorm > FLOOR_FACTOR * atol:
+            # a line search creeping by tiny steps far from equilibrium: a stall, not a solution
+            reason, name = -1, "DIVERGED_STALLED_STEP"
         result = SolveResult(reason > 0, name, its,
                              self.snes.getLinearSolveIterations(),
                              self._domain_error or reason == PETSc.SNES.ConvergedReason.DIVERGED_FUNCTION_DOMAIN,

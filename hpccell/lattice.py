@@ -1,0 +1,121 @@
+"""The lattice scene (kind ``lattice``): ``lattice.n``³ cells on a cubic lattice, spaced
+``lattice.spacing`` diameters apart, growing by the scene's growth law, pressing on and
+sticking to their neighbours; no constraint holds them (the drag keeps the rigid motions
+well posed). The workhorse of the rank-count-independence test and the strong-scaling
+benchmark: every rank computes the lattice's centres, METIS assigns the cells, and each
+rank meshes only its own.
+
+Outputs: ``lattice.csv`` (one row per step), ParaView surfaces (``output.every``),
+``summary.json``.
+"""
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from hpccell import mesh as meshmod
+from hpccell.cluster import ClusterRun, initial_parts
+from hpccell.io.series import CSVSeries
+from hpccell.parallel import Log
+from hpccell.scene import Scene
+
+LATTICE_COLUMNS = ("step", "time_h", "n_cells", "mean_pressure_kPa", "max_pressure_kPa", "newton_its", "step_cuts",
+                   "active_set_resolves", "imbalance", "halo_kB_max", "wall_s")
+
+
+@dataclass
+class LatticeRecord:
+    step: int
+    time: float
+    n_cells: int
+    mean_pressure: float
+    max_pressure: float
+    newton_its: int
+    cuts: int
+    resolves: int
+    imbalance: float
+    halo_kb: float
+    wall: float
+
+    def row(self):
+        return (self.step, self.time, self.n_cells, self.mean_pressure, self.max_pressure, self.newton_its, self.cuts,
+                self.resolves, self.imbalance, self.halo_kb, self.wall)
+
+
+def lattice_centres(scene: Scene) -> np.ndarray:
+    """(n³, 3) cell centres, id = lexicographic (i, j, k) index."""
+    n = scene.lattice.n
+    d = 2.0 * scene.radius * scene.lattice.spacing
+    return np.array(list(itertools.product(range(n), repeat=3)), float) * d
+
+
+class LatticeRun(ClusterRun):
+    def __init__(self, scene: Scene, comm, out_dir: str | Path | None = None, prefix: str = "",
+                 log: Log | None = None):
+        sc = scene
+        template = meshmod.ellipsoid_mesh(sc.semi_axes(), sc.mesh.surface_level, sc.mesh.layers,
+                                          pole_refinement=sc.mesh.pole_refinement)
+        centres = lattice_centres(sc)
+        reach = (sc.adhesion.delta0 if sc.adhesion.kappa > 0 else 0.0) + sc.contact.skin
+        radii = np.full(len(centres), float(np.linalg.norm(template.nodes, axis=1).max()))
+        parts = initial_parts(comm, centres, radii, np.full(len(centres), 3 * template.n_nodes), reach) \
+            if comm.size > 1 else np.zeros(len(centres), np.int64)
+        cells = [(i, meshmod.Mesh(template.nodes + centres[i], template.tets, template.tris, template.node_sets))
+                 for i in np.flatnonzero(parts == comm.rank)]
+        super().__init__(scene, comm, cells, out_dir=out_dir, prefix=prefix, log=log)
+        self.records: list[LatticeRecord] = []
+
+    def run(self, writers: bool = True) -> list[LatticeRecord]:
+        """Collective. ``loading.steps`` equal steps over ``loading.duration`` hours."""
+        sc = self.scene
+        L = sc.loading
+        series = surfaces = None
+        if writers and self.out is not None:
+            series = CSVSeries(self.comm, self.out / "lattice.csv", LATTICE_COLUMNS)
+            if sc.output.every > 0:
+                surfaces = self.open_surfaces()
+        self.log(f"{sc.scene.name}: {self.n_cells_total} cells ({sc.lattice.n}³, spacing {sc.lattice.spacing:g} "
+                 f"diameters) of {self.quality}; κ_p = {self.kappa_p:.4g} kPa/µm; adhesion "
+                 f"{'κ_a = %g' % sc.adhesion.kappa if self.with_adhesion else 'off'}; {self.comm.size} rank(s); "
+                 f"{L.steps} steps over {L.duration:g} h")
+        wall0 = time.perf_counter()
+        t, dt = 0.0, L.duration / L.steps
+        try:
+            for k in range(1, L.steps + 1):
+                r0 = self.active_set_resolves
+                t, its, _, cuts = self.advance(k, t, k * dt, L.max_cuts, lambda t1: f"t = {t1:.4g} h")
+                _, cell_p = self.pressures()
+                vals = self.comm.gather(cell_p, root=0)
+                allp = np.concatenate(vals) if self.comm.rank == 0 else None
+                stats = self.comm.bcast((float(allp.mean()), float(allp.max())) if self.comm.rank == 0 else None)
+                halo = self.comm.allreduce(self.halo_bytes, op=MPI.MAX) / 1e3
+                rec = LatticeRecord(k, t, self.n_cells_total, stats[0], stats[1], its, cuts,
+                                    self.active_set_resolves - r0, self.load_imbalance(), halo,
+                                    time.perf_counter() - wall0)
+                self.records.append(rec)
+                if series is not None:
+                    series.append(rec.row())
+                if surfaces is not None and (k % sc.output.every == 0 or k == L.steps):
+                    self.write_surfaces(surfaces, t)
+                self.log(f"step {k:4d}/{L.steps}  t = {t:6.2f} h  p mean {rec.mean_pressure:7.3f} max "
+                         f"{rec.max_pressure:7.3f} kPa  its {its:3d}  cuts {cuts}  wall {rec.wall:7.1f} s")
+                self.maybe_rebalance(k)
+        finally:
+            if series is not None:
+                series.close()
+        return self.records
+
+    def summary(self) -> dict:
+        return {"scene": self.scene.scene.name, "ranks": self.comm.size, "cells": self.n_cells_total,
+                "nodes_per_cell": self.quality.n_nodes, "penalty_kPa_per_um": self.kappa_p,
+                "steps": len(self.records), "newton_its": int(sum(r.newton_its for r in self.records)),
+                "newton_its_per_step": [r.newton_its for r in self.records],
+                "step_cuts": int(sum(r.cuts for r in self.records)), "neighbour_list_builds": self.list_builds,
+                "active_set_resolves": self.active_set_resolves, "migrations": self.migrations,
+                "cells_moved": self.cells_moved, "search_s": self.search_time,
+                "wall_s": self.records[-1].wall if self.records else 0.0}

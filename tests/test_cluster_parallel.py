@@ -1,0 +1,106 @@
+"""Distributed cells under MPI (run by scripts/test at 2 and 3 ranks; marked 'parallel'):
+a cross-rank pair gives the one-rank forces, a rank may own nothing, a cell may migrate
+mid-run, and the lattice gives the same positions and Newton counts on any rank count."""
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from hpccell.lattice import LatticeRun
+from hpccell.scene import load_scene
+from hpccell.twocells import TwoCellRun
+
+pytestmark = pytest.mark.parallel
+WORLD = MPI.COMM_WORLD
+
+
+def _serial(fn):
+    """fn(MPI.COMM_SELF) on rank 0, its result on every rank."""
+    out = fn(MPI.COMM_SELF) if WORLD.rank == 0 else None
+    return WORLD.bcast(out, root=0)
+
+
+def _positions(run):
+    pos = run.gather_positions()
+    out = np.concatenate([pos[i] for i in sorted(pos)]) if WORLD.rank == 0 or run.comm.size == 1 else None
+    return out if run.comm.size == 1 else WORLD.bcast(out, root=0)
+
+
+def _two_cells(comm):
+    run = TwoCellRun(load_scene("two_cells", ["loading.steps=20", "output.every=0"]), comm)
+    try:
+        recs = run.run(writers=False)
+        owners = comm.allgather(run.store.ids.tolist())
+        return (np.array([[r.contact, r.adhesion, r.max_pressure, r.area, r.newton_its] for r in recs]),
+                _positions(run), owners)
+    finally:
+        run.destroy()
+
+
+def test_pair_split_across_ranks_gives_the_one_rank_forces():
+    par, x_par, owners = _two_cells(WORLD)
+    assert owners[0] != owners[1] and all(len(o) <= 1 for o in owners)  # the pair spans two ranks
+    if WORLD.size > 2:
+        assert any(len(o) == 0 for o in owners)  # and some rank owns no cell
+    ser, x_ser, _ = _serial(_two_cells)
+    assert (ser[:, 0] > 0).any() and (ser[:, 1] > 0).any()  # contact and adhesion both acted
+    assert np.allclose(par[:, :4], ser[:, :4], rtol=1e-8, atol=1e-10)
+    assert np.array_equal(par[:, 4], ser[:, 4])
+    assert np.abs(x_par - x_ser).max() <= 1e-8 * np.abs(x_ser).max()
+
+
+LATTICE = ["lattice.n=3", "loading.steps=8", "loading.duration=8.0", "output.every=0"]
+
+
+def _lattice(comm, overrides=(), migrate_after=None):
+    run = LatticeRun(load_scene("lattice", LATTICE + list(overrides)), comm)
+    try:
+        if migrate_after is None:
+            recs = run.run(writers=False)
+        else:  # stop after some steps, move cells, and go on: the step loop of run(), by hand
+            L = run.scene.loading
+            dt = L.duration / L.steps
+            recs, t = [], 0.0
+            for k in range(1, L.steps + 1):
+                t, its, _, _ = run.advance(k, t, k * dt, L.max_cuts, str)
+                recs.append(its)
+                if k == migrate_after:
+                    # every rank hands its lowest-id cell to the next rank
+                    dest = np.full(run.store.n_cells, comm.rank)
+                    if run.store.n_cells:
+                        dest[0] = (comm.rank + 1) % comm.size
+                    moved = run.migrate(dest)
+                    assert moved == comm.allreduce(1 if len(dest) else 0)
+            return np.array(recs), _positions(run), run.migrations
+        return np.array([r.newton_its for r in recs]), _positions(run), run.migrations
+    finally:
+        run.destroy()
+
+
+def test_lattice_same_positions_and_newton_counts_on_any_rank_count():
+    its_par, x_par, _ = _lattice(WORLD)
+    its_ser, x_ser, _ = _serial(_lattice)
+    assert its_ser.sum() > len(its_ser)  # real work: contact and adhesion on every face
+    assert np.array_equal(its_par, its_ser), f"Newton its {its_par.tolist()} vs one rank {its_ser.tolist()}"
+    assert np.abs(x_par - x_ser).max() <= 1e-8 * np.abs(x_ser).max()
+
+
+def test_cell_migrating_mid_run_changes_nothing():
+    its_mig, x_mig, migrations = _lattice(WORLD, migrate_after=3)
+    assert migrations == 1
+    its_ser, x_ser, _ = _serial(_lattice)
+    assert np.array_equal(its_mig, its_ser)
+    assert np.abs(x_mig - x_ser).max() <= 1e-8 * np.abs(x_ser).max()
+
+
+def test_repartition_restores_balance_after_a_pile_up():
+    run = LatticeRun(load_scene("lattice", ["lattice.n=2", "loading.steps=1", "output.every=0"]), WORLD)
+    try:
+        run.migrate(np.zeros(run.store.n_cells, np.int64))  # everything onto rank 0
+        assert WORLD.allgather(run.store.n_cells)[1:] == [0] * (WORLD.size - 1)
+        assert run.load_imbalance() == pytest.approx(WORLD.size)
+        moved = run.repartition()
+        assert moved > 0 and run.load_imbalance() < 1.6
+        run.run(writers=False)  # and the run goes on on the new partition
+        assert run.records and run.records[-1].newton_its > 0
+    finally:
+        run.destroy()
