@@ -162,9 +162,12 @@ class GhostExchange:
                                            size=(3 * layout.n_local, 3 * layout.n_global), bsize=3,
                                            comm=layout.petsc_comm)
         self._ext = np.empty((self.n_own + self.n_ghost, 3))
+        self.n_forward = 0  # exchanges so far (ghost positions in)
+        self.n_reverse = 0  # (ghost rows out)
 
     def forward_begin(self, own: np.ndarray) -> None:
         event("HaloExchange").begin()
+        self.n_forward += 1
         self.vec.getArray()[:] = np.asarray(own).ravel()
         self.vec.ghostUpdateBegin(PETSc.InsertMode.INSERT_VALUES, PETSc.ScatterMode.FORWARD)
 
@@ -183,6 +186,7 @@ class GhostExchange:
     def reverse(self, ext: np.ndarray, out: np.ndarray) -> None:
         """out (own DOFs, flat) = own rows of ext + the ghost rows other ranks computed."""
         event("HaloExchange").begin()
+        self.n_reverse += 1
         with self.vec.localForm() as loc:
             loc.getArray()[:] = np.asarray(ext).ravel()
         self.vec.ghostUpdateBegin(PETSc.InsertMode.ADD_VALUES, PETSc.ScatterMode.REVERSE)

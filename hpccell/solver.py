@@ -94,6 +94,13 @@ class NonlinearSolver:
         self.n_shifted = 0
         self._line_energies: list[float] = []
         self.max_step = PETSc.Options(prefix).getReal("newton_max_step", max_step)
+        # a descent step longer than max_step: "scale" it down, or "shift" (solve again
+        # with the Levenberg-Marquardt shift, one factorisation per try)
+        self.step_mode = PETSc.Options(prefix).getString("newton_max_step_mode", "shift")
+        if self.step_mode not in ("scale", "shift"):
+            raise ValueError(f"-{prefix}newton_max_step_mode: expected scale or shift, got {self.step_mode!r}")
+        self.n_scaled = 0
+        self._last_tau = 1e-3
 
     # -- defaults -------------------------------------------------------------------
     def _set_default_linear_solver(self, ksp: PETSc.KSP) -> None:
@@ -173,13 +180,21 @@ class NonlinearSolver:
         """
         self._line_energies = []  # the line search that follows evaluates E(X), then trials
         F = self.r
-        if Y.dot(F) > 0.0 and Y.norm(PETSc.NormType.NORM_INFINITY) <= self.max_step:
+        descent = Y.dot(F) > 0.0
+        longest = Y.norm(PETSc.NormType.NORM_INFINITY)
+        if descent and longest <= self.max_step:
             return False
+        if descent and self.step_mode == "scale":  # a descent direction, only too long: shorten it
+            Y.scale(self.max_step / longest)
+            self.n_scaled += 1
+            return True
         if self._shifted is None:
             self._shifted = self.A.duplicate(copy=False)
         d = self.A.getDiagonal()
         d.abs()
-        tau = 1e-3
+        # start a decade below the shift that worked last (a trust region remembers its
+        # radius): fewer factorisations when every step of a solve needs one
+        tau = max(1e-3, 0.1 * self._last_tau) if self.n_shifted else 1e-3
         for _ in range(14):
             self.A.copy(self._shifted, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
             dd = d.copy()
@@ -190,6 +205,7 @@ class NonlinearSolver:
             if self._y.dot(F) > 0.0 and self._y.norm(PETSc.NormType.NORM_INFINITY) <= self.max_step:
                 self._y.copy(Y)
                 self.n_shifted += 1
+                self._last_tau = tau
                 return True
             tau *= 10.0
         return False
