@@ -11,5 +11,13 @@ export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 [ "$(id -u)" -eq 0 ] && export OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1
 SCENE=${SCENE:-compression}
 OUT=${OUT:-out/slurm-${SLURM_JOB_ID:-local}}
+BIND=${BIND:-core}
+mkdir -p "$OUT"
+if [ "${BENCH:-}" = "scaling" ]; then
+  # strong scaling of one lattice at 1 rank and at this job's rank count (jobs/README.md)
+  .venv/bin/python scripts/bench_scaling.py --ranks 1 "${SLURM_NTASKS:-1}" --oversubscribed --n "${LATTICE_N:-10}" \
+      --bind "$BIND" --json "$OUT/bench_scaling.json" ${BENCH_ARGS:-}
+  exit 0
+fi
 # shellcheck disable=SC2086
-mpirun -n "${SLURM_NTASKS:-1}" --bind-to core .venv/bin/hpccell run "$SCENE" --out "$OUT" ${HPCCELL_ARGS:-} ${PETSC_ARGS:-}
+mpirun -n "${SLURM_NTASKS:-1}" --bind-to "$BIND" .venv/bin/hpccell run "$SCENE" --out "$OUT" ${HPCCELL_ARGS:-} ${PETSC_ARGS:-}

@@ -67,7 +67,8 @@ def stack(spec, strain, steps):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--single", nargs="*", default=["4,8,2", "4,12,3", "4,16,2", "4,16,3", "4,24,3", "5,8,2"])
+    ap.add_argument("--single", nargs="*", default=["4,8,2", "4,8,3", "4,8,4", "5,8,2", "4,12,3", "4,16,2", "4,16,3",
+                                                    "4,24,3"])
     ap.add_argument("--stack", nargs="*", default=["3,4,1", "4,8,2", "4,16,2"])
     ap.add_argument("--strain", type=float, default=0.02)
     ap.add_argument("--steps", type=int, default=2)

@@ -75,6 +75,7 @@ def main():
     ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--oversubscribed", type=int, nargs="*", default=[4])
     ap.add_argument("--timeout", type=int, default=3000)
+    ap.add_argument("--bind", default="none", help="mpirun --bind-to (core on a cluster)")
     ap.add_argument("--petsc", default="", help="PETSc options for the runs (one string)")
     ap.add_argument("--json")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -88,7 +89,7 @@ def main():
     for p in a.ranks + a.oversubscribed:
         with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
             tmp = f.name
-        cmd = ["mpirun", "-n", str(p), "--oversubscribe", "--bind-to", "none", "--mca",
+        cmd = ["mpirun", "-n", str(p), "--oversubscribe", "--bind-to", a.bind if p not in a.oversubscribed else "none", "--mca",
                "btl_vader_single_copy_mechanism", "none", sys.executable, str(Path(__file__).resolve()),
                "--worker", tmp, "--n", str(a.n), "--its", str(a.its), "--dt", str(a.dt), f"--petsc={a.petsc}"]
         subprocess.run(cmd, env=env, check=True, timeout=a.timeout)
