@@ -145,6 +145,9 @@ def _run(scene, args, comm, log) -> int:
     elif scene.scene.kind == "lattice":
         from hpccell.lattice import LatticeRun
         run = LatticeRun(scene, comm, out, log=log)
+    elif scene.scene.kind == "cluster":
+        from hpccell.growing import GrowingClusterRun
+        run = GrowingClusterRun(scene, comm, out, log=log)
     else:
         run = CompressionRun(scene, comm, out, log=log)
     status = 0
@@ -156,6 +159,15 @@ def _run(scene, args, comm, log) -> int:
         status = EXIT_STEP
     run.write_summary()
     two = scene.scene.kind == "two_cells"
+    if scene.scene.kind == "cluster":
+        _, cell_p = run.pressures()
+        stats = run.cluster_stats(cell_p)
+        if scene.output.plot and run.series_rows:
+            on_root(comm, _plot_growth, run, out, stats)
+        run.destroy()
+        log(f"results in {out}/ (series.csv, lineage.csv, summary.json{', growth.png' if scene.output.plot else ''}"
+            f"{', paraview/cells.xmf' if scene.output.every else ''}, scene.toml)")
+        return status
     if scene.scene.kind == "lattice":
         run.destroy()
         log(f"results in {out}/ (lattice.csv, summary.json{', paraview/cells.xmf' if scene.output.every else ''}, "
@@ -194,6 +206,14 @@ def _plot_compression(run, out: Path) -> None:
                      f"{sc.scene.name}: s={sc.mesh.surface_level}, r={sc.mesh.layers} "
                      f"({run.quality.n_nodes} nodes), λ={sc.material.lam:g}, μ={sc.material.mu:g} kPa",
                      reference=ref if abs(sc.cell.volume - 2520.0) < 1e-9 else None)
+
+
+def _plot_growth(run, out: Path, stats) -> None:
+    from hpccell.io.plots import growth_plot
+    rows = run.series_rows
+    growth_plot(out / "growth.png", [0.0] + [r[0] for r in rows],
+                [run.scene.cluster.initial_cells] + [r[1] for r in rows], run.rates.growth_rate(), stats[5], stats[4],
+                f"{run.scene.scene.name}: {rows[-1][1]} cells at t = {rows[-1][0]:g} h, {run.comm.size} rank(s)")
 
 
 def _plot_two_cells(run, out: Path) -> None:

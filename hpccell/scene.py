@@ -24,7 +24,7 @@ from hpccell.analytic import young_poisson
 from hpccell.physics.growth import LAWS
 
 NODE_SETS = ("centre", "surface", "top", "bottom")
-KINDS = ("compression", "two_cells", "lattice")
+KINDS = ("compression", "two_cells", "lattice", "cluster")
 
 
 class SceneError(ValueError):
@@ -127,6 +127,38 @@ class LatticeSpec:
 
 
 @dataclass(frozen=True)
+class Lifecycle:
+    seed: int = param(1, ge=0, doc="seed of the counter-based random streams")
+    min_age: float = param(10.0, unit="h", ge=0.0, doc="a_min, no division below this age")
+    cycle: str = param("exponential", choices=("exponential", "gamma"),
+                       doc="division hazard above a_min: constant rate, or a gamma-distributed cycle time")
+    division_rate: float = param(0.2, unit="1/h", ge=0.0, doc="k_div for cycle = exponential")
+    gamma_shape: float = param(8.0, gt=0.0, doc="shape of the gamma cycle time")
+    gamma_mean: float = param(15.0, unit="h", gt=0.0, doc="mean of the gamma cycle time")
+    quiescence_pressure: float = param(1e6, unit="kPa", doc="p_q: above it a cell stops growing and ageing")
+    death_rate: float = param(0.0, unit="1/h", ge=0.0, doc="base death hazard")
+    death_pressure: float = param(1e6, unit="kPa", doc="p_d: the death hazard rises above it")
+    death_slope: float = param(0.0, unit="1/(h·kPa)", ge=0.0, doc="added death hazard per kPa above p_d")
+    interval: float = param(0.5, unit="h", gt=0.0,
+                            doc="decisions are taken every this many hours (steps end on these times)")
+
+
+@dataclass(frozen=True)
+class TimeSpec:
+    end: float = param(48.0, unit="h", gt=0.0, doc="simulated time of the run (cluster)")
+    dt: float = param(0.5, unit="h", gt=0.0, doc="initial step")
+    dt_min: float = param(1e-4, unit="h", gt=0.0, doc="the run stops cleanly when a step fails at this Δt")
+    dt_max: float = param(1.0, unit="h", gt=0.0, doc="largest step")
+    grow: float = param(1.5, gt=1.0, le=4.0, doc="Δt factor after an easy step")
+    easy_its: int = param(8, ge=1, doc="a step with at most this many Newton iterations is easy")
+
+
+@dataclass(frozen=True)
+class ClusterSpec:
+    initial_cells: int = param(1, ge=1, le=64, doc="cells at the start, on a line along x, touching")
+
+
+@dataclass(frozen=True)
 class Balance:
     threshold: float = param(1.2, ge=1.0, doc="repartition when max/mean rank DOFs exceeds this")
     every: int = param(0, ge=0, doc="also repartition every N steps (0 = only on imbalance)")
@@ -174,6 +206,9 @@ class Scene:
     pulling: Pulling = field(default_factory=Pulling)
     lattice: LatticeSpec = field(default_factory=LatticeSpec)
     balance: Balance = field(default_factory=Balance)
+    lifecycle: Lifecycle = field(default_factory=Lifecycle)
+    time: TimeSpec = field(default_factory=TimeSpec)
+    cluster: ClusterSpec = field(default_factory=ClusterSpec)
     loading: Loading = field(default_factory=Loading)
     constraints: Constraints = field(default_factory=Constraints)
     output: Output = field(default_factory=Output)

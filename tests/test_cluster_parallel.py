@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from hpccell.growing import GrowingClusterRun
 from hpccell.lattice import LatticeRun
 from hpccell.scene import load_scene
 from hpccell.twocells import TwoCellRun
@@ -104,3 +105,22 @@ def test_repartition_restores_balance_after_a_pile_up():
         assert run.records and run.records[-1].newton_its > 0
     finally:
         run.destroy()
+
+
+def _growing(comm):
+    sc = load_scene("cluster", ["time.end=30", "cluster.initial_cells=2", "lifecycle.min_age=6",
+                                "growth.duration=6", "output.every=0"])
+    run = GrowingClusterRun(sc, comm)
+    try:
+        events = run.run(writers=False)
+        return events, [r[1] for r in run.series_rows], sorted(run.lineage.values())
+    finally:
+        run.destroy()
+
+
+def test_growing_cluster_event_history_is_the_same_on_any_rank_count():
+    events, counts, lineage = _growing(WORLD)
+    s_events, s_counts, s_lineage = _serial(_growing)
+    assert len(s_events) >= 3  # cells divided
+    assert events == s_events and lineage == s_lineage
+    assert counts[-1] == s_counts[-1]

@@ -80,3 +80,30 @@ def two_cells_plot(path: Path, records, pull_start: float, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def growth_plot(path: Path, time, n_cells, rate: float, distance, pressure, title: str) -> None:
+    """Cell count against time (log scale, with the exponential the hazards imply) and
+    the cells' mean pressure against their distance from the cluster's centre at the end."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10.5, 4.4), dpi=120)
+    t = np.asarray(time, float)
+    n = np.asarray(n_cells, float)
+    a.semilogy(t, n, "o-", ms=2, label="cells")
+    if len(t) and rate > 0:
+        n0 = n[0] if n[0] > 0 else 1.0
+        a.semilogy(t, n0 * np.exp(rate * t), "--", label=f"exp(r t), r = {rate:.3f}/h (hazards)")
+    a.set_xlabel("time (h)")
+    a.set_ylabel("cells")
+    a.grid(alpha=0.3, which="both")
+    a.legend()
+    b.plot(distance, pressure, "o", ms=3)
+    b.set_xlabel("distance from the cluster centre (µm)")
+    b.set_ylabel("mean cell pressure (kPa)")
+    b.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
