@@ -257,8 +257,9 @@ class NonlinearSolver:
         if reason == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH and fnorm <= FLOOR_FACTOR * atol \
                 and self._at_energy_floor():
             reason, name = 1, "CONVERGED_ENERGY_FLOOR"
-        if reason == PETSc.SNES.ConvergedReason.CONVERGED_SNORM_RELATIVE and fnorm > FLOOR_FACTOR * atol:
-            # a line search creeping by tiny steps far from equilibrium: a stall, not a solution
+        if reason == PETSc.SNES.ConvergedReason.CONVERGED_SNORM_RELATIVE and fnorm > max(FLOOR_FACTOR * atol, ATOL):
+            # a line search creeping by tiny steps far from equilibrium (residual above the
+            # default tolerance, the energy's floor): a stall, not a solution
             reason, name = -1, "DIVERGED_STALLED_STEP"
         result = SolveResult(reason > 0, name, its,
                              self.snes.getLinearSolveIterations(),

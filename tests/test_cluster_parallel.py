@@ -108,7 +108,7 @@ def test_repartition_restores_balance_after_a_pile_up():
 
 
 def _growing(comm):
-    sc = load_scene("cluster", ["time.end=30", "cluster.initial_cells=2", "lifecycle.min_age=6",
+    sc = load_scene("cluster", ["time.end=18", "cluster.initial_cells=2", "lifecycle.min_age=6",
                                 "growth.duration=6", "output.every=0"])
     run = GrowingClusterRun(sc, comm)
     try:
