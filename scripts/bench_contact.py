@@ -83,15 +83,15 @@ def main():
         search = ev["ContactSearch"] + ev["PatternRebuild"]
         linear = ev["KSPSolve"] + ev["PCSetUp"]
         total = ev["SNESSolve"] + search
-        pairs = len(run.verlet.pairs) if run.verlet else 0
+        pairs = len(getattr(run, "pairs", ()))
         n_contact = sum(len(t.cand_tri) for t in run.contacts)
         rows.append({"cells": len(meshes), "dofs": 3 * run.store.n_nodes, "candidate_pairs": pairs,
                      "node_triangle_candidates": n_contact, "newton_its": its, "setup_s": t_setup, "wall_s": wall,
-                     "search_s": ev["ContactSearch"], "pattern_s": ev["PatternRebuild"], "searches": run.verlet.builds,
+                     "search_s": ev["ContactSearch"], "pattern_s": ev["PatternRebuild"], "searches": run.list_builds,
                      "residual_s": ev["Residual"], "energy_s": ev["Energy"], "assembly_s": ev["Assembly"],
                      "linear_s": linear, "snes_s": ev["SNESSolve"],
                      "per_newton_it_s": ev["SNESSolve"] / n_it,
-                     "per_search_s": search / max(1, run.verlet.builds),
+                     "per_search_s": search / max(1, run.list_builds),
                      "share_search": search / total, "share_assembly": ev["Assembly"] / total,
                      "share_solve": linear / total})
         run.destroy()
