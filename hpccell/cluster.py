@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from decomposition import cell_graph, imbalance, migration_plan, partition
+from decomposition import cell_graph, partition
 from hpccell import mesh as meshmod
 from hpccell.analytic import young_poisson
 from hpccell.cells import CellStore

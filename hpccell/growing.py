@@ -23,12 +23,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from mpi4py import MPI
 
 from hpccell import lifecycle as lc
 from hpccell import mesh as meshmod
 from hpccell.cluster import ClusterRun, _store_from_packs, initial_parts
-from hpccell.io.series import CSVSeries
 from hpccell.parallel import Log, on_root
 from hpccell.physics.base import TermContext
 from hpccell.physics.growth import growth_factor
@@ -167,11 +165,7 @@ class GrowingClusterRun(ClusterRun):
         """Collective. From t = 0 to ``time.end``; raises StepFailure at Δt_min."""
         sc = self.scene
         T = sc.time
-        series = surfaces = None
-        if writers and self.out is not None:
-            series = CSVSeries(self.comm, self.out / "series.csv", SERIES_COLUMNS)
-            if sc.output.every > 0:
-                surfaces = self.open_surfaces()
+        series, surfaces = self.open_writers(writers, "series.csv", SERIES_COLUMNS)
         self.log(f"{sc.scene.name}: {self.n_cells_total} cell(s) of {self.quality}; division hazard above "
                  f"a_min = {self.rates.min_age:g} h ({self.rates.cycle}), implied doubling time "
                  f"{np.log(2) / self.rates.growth_rate():.1f} h; {self.comm.size} rank(s); to t = {T.end:g} h")

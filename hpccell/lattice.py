@@ -20,7 +20,6 @@ from mpi4py import MPI
 
 from hpccell import mesh as meshmod
 from hpccell.cluster import ClusterRun, initial_parts
-from hpccell.io.series import CSVSeries
 from hpccell.parallel import Log
 from hpccell.scene import Scene
 
@@ -74,11 +73,7 @@ class LatticeRun(ClusterRun):
         """Collective. ``loading.steps`` equal steps over ``loading.duration`` hours."""
         sc = self.scene
         L = sc.loading
-        series = surfaces = None
-        if writers and self.out is not None:
-            series = CSVSeries(self.comm, self.out / "lattice.csv", LATTICE_COLUMNS)
-            if sc.output.every > 0:
-                surfaces = self.open_surfaces()
+        series, surfaces = self.open_writers(writers, "lattice.csv", LATTICE_COLUMNS)
         self.log(f"{sc.scene.name}: {self.n_cells_total} cells ({sc.lattice.n}³, spacing {sc.lattice.spacing:g} "
                  f"diameters) of {self.quality}; κ_p = {self.kappa_p:.4g} kPa/µm; adhesion "
                  f"{'κ_a = %g' % sc.adhesion.kappa if self.with_adhesion else 'off'}; {self.comm.size} rank(s); "

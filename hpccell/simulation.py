@@ -183,6 +183,14 @@ class QuasiStaticRun:
                                                                                        minlength=st.n_cells)
         return node_p / np.maximum(node_w, 1e-300), cell_p
 
+    def open_writers(self, writers: bool, csv_name: str, columns) -> tuple:
+        """Collective. (the run's CSV series, its ParaView series or None), both None when
+        ``writers`` is off or the run has no output folder."""
+        if not writers or self.out is None:
+            return None, None
+        series = CSVSeries(self.comm, self.out / csv_name, columns)
+        return series, (self.open_surfaces() if self.scene.output.every > 0 else None)
+
     def open_surfaces(self) -> SurfaceSeries:
         """Collective. The ParaView series in OUT/paraview/, with the initial state."""
         on_root(self.comm, lambda: (self.out / "paraview").mkdir(exist_ok=True))

@@ -18,7 +18,6 @@ from mpi4py import MPI
 
 from hpccell import mesh as meshmod
 from hpccell.cluster import ClusterRun, initial_parts
-from hpccell.io.series import CSVSeries
 from hpccell.parallel import Log
 from hpccell.physics.dirichlet import Dirichlet
 from hpccell.scene import Scene
@@ -127,11 +126,7 @@ class TwoCellRun(ClusterRun):
     def run(self, writers: bool = True) -> list[TwoCellRecord]:
         sc = self.scene
         L = sc.loading
-        series = surfaces = None
-        if writers and self.out is not None:
-            series = CSVSeries(self.comm, self.out / "two_cells.csv", TWO_CELL_COLUMNS)
-            if sc.output.every > 0:
-                surfaces = self.open_surfaces()
+        series, surfaces = self.open_writers(writers, "two_cells.csv", TWO_CELL_COLUMNS)
         self.log(f"{sc.scene.name}: 2 cells of {self.quality}; κ_p = {self.kappa_p:.4g} kPa/µm, adhesion "
                  f"{'κ_a = %g nN/µm⁴, δ₀ = %g µm, w = %g µm' % (sc.adhesion.kappa, sc.adhesion.delta0, sc.adhesion.smoothing) if self.with_adhesion else 'off'}; "
                  f"{L.steps} steps over {L.duration:g} h")

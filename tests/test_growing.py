@@ -1,0 +1,40 @@
+"""The cluster scene from the command line, one rank: a few divisions, the outputs and a
+consistent lineage."""
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from hpccell.growing import SERIES_COLUMNS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_cli_cluster_run_divides_and_writes_its_outputs(tmp_path):
+    out = tmp_path / "clu"
+    r = subprocess.run([sys.executable, "-m", "hpccell.cli", "run", "cluster", "--out", str(out),
+                        "--set", "time.end=10", "--set", "cluster.initial_cells=2", "--set", "lifecycle.min_age=3",
+                        "--set", "growth.duration=3", "--set", "output.every=5"],
+                       capture_output=True, text=True, timeout=300, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 0, r.stderr
+    assert "ETA" in r.stderr  # the progress line
+    rows = list(csv.DictReader((out / "series.csv").open()))
+    assert tuple(rows[0]) == SERIES_COLUMNS
+    n = [int(row["n_cells"]) for row in rows]
+    divisions = [int(row["n_divisions"]) for row in rows]
+    assert n[-1] > 2 and n[-1] == 2 + divisions[-1]  # no deaths: each division adds a cell
+    assert float(rows[-1]["time"]) == 10.0
+    lineage = {int(row["id"]): row for row in csv.DictReader((out / "lineage.csv").open())}
+    assert len(lineage) == 2 + 2 * divisions[-1]
+    for i, row in lineage.items():
+        parent = int(row["parent"])
+        if parent < 0:
+            assert i < 2 and float(row["birth_time"]) == 0.0
+        else:
+            assert parent in lineage and parent < i  # daughters get ids after their mothers
+            assert float(row["birth_time"]) > float(lineage[parent]["birth_time"])
+    s = json.loads((out / "summary.json").read_text())
+    assert s["cells"] == n[-1] and s["divisions"] == divisions[-1]
+    assert (out / "growth.png").stat().st_size > 10_000 and (out / "paraview" / "cells.xmf").exists()
