@@ -99,6 +99,7 @@ class ClusterRun(QuasiStaticRun):
         self.base_terms = [self.elastic]
         if sc.drag.eta > 0:
             self.base_terms.append(Drag(st.reference_nodal_volumes(), sc.drag.eta))
+        self.base_terms += self._extra_terms(st)
         self.contacts: list[NodeSurfaceContact] = []
         self.adhesions: list[Adhesion] = []
         self._areas = st.reference_nodal_areas()
@@ -118,6 +119,10 @@ class ClusterRun(QuasiStaticRun):
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=self.prefix, exchange=self.exchange,
                                       max_step=0.25 * sc.contact.skin)
         self._last = None if x_last is None else (x_last, self._last[1])
+
+    def _extra_terms(self, store: CellStore) -> list:
+        """Hook: more terms on the own cells (rebuilt with them, e.g. after a migration)."""
+        return []
 
     def _constraints(self, t: float) -> list[Dirichlet]:
         st = self.store

@@ -61,6 +61,26 @@ class GrowingClusterRun(ClusterRun):
         self.events: list[tuple] = []  # (step, time, kind, cell id, daughters)
         self.series_rows: list[tuple] = []
 
+    def _extra_terms(self, store) -> list:
+        """The confining shell (``confinement.shell_radius`` > 0) on every own surface node."""
+        sc = self.scene
+        if sc.confinement.shell_radius <= 0:
+            self.shell = None
+            return []
+        from hpccell.physics.shell import Shell
+        surf = store.node_sets["surface"]
+        n0 = sc.cluster.initial_cells
+        self.shell = Shell(surf, store.reference_nodal_areas()[surf], ((n0 - 1) * sc.radius, 0.0, 0.0),
+                           sc.confinement.shell_radius, self.kappa_p)
+        return [self.shell]
+
+    def shell_pressure(self) -> float:
+        """Collective. Pressure of the cells on the confining shell (kPa; 0 without one)."""
+        f = self.shell.force(self.store.x) if getattr(self, "shell", None) is not None else 0.0
+        f = self.comm.allreduce(f)
+        R = self.scene.confinement.shell_radius
+        return f / (4.0 * np.pi * R * R) if R > 0 else 0.0
+
     def _initial_age(self, cell_id: int) -> float:
         return float(lc.uniform(self.rates.seed, [cell_id], 0, "initial_age")[0]) * self.rates.min_age
 
@@ -213,8 +233,10 @@ class GrowingClusterRun(ClusterRun):
                 if surfaces is not None and k % sc.output.every == 0:
                     self.write_surfaces(surfaces, t)
                 eta = wall / t * (T.end - t)
+                shell = f"  shell {self.shell_pressure():6.3f} kPa" if sc.confinement.shell_radius > 0 else ""
                 self.log(f"step {k:5d}  cells {self.n_cells_total:5d}  t = {t:7.2f} h  Δt = {dt:.3g} h  "
-                         f"its {its:3d}  p max {max_p:6.2f} kPa  wall {wall:7.1f} s  ETA {eta:6.0f} s")
+                         f"its {its:3d}  p max {max_p:6.2f} kPa{shell}  quiescent {n_q:4d}  wall {wall:7.1f} s  "
+                         f"ETA {eta:6.0f} s")
                 if its <= T.easy_its:
                     dt *= T.grow
                 self.maybe_rebalance(k)
@@ -240,4 +262,5 @@ class GrowingClusterRun(ClusterRun):
                 "divisions": self.n_divisions, "deaths": self.n_deaths, "steps": len(rows),
                 "newton_its": int(sum(r[8] for r in rows)), "time_h": rows[-1][0] if rows else 0.0,
                 "implied_doubling_time_h": float(np.log(2) / self.rates.growth_rate()),
-                "wall_s": rows[-1][-1] if rows else 0.0, "migrations": self.migrations}
+                "wall_s": rows[-1][-1] if rows else 0.0, "migrations": self.migrations,
+                "shell_pressure_kPa": self.shell_pressure()}

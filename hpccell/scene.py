@@ -159,6 +159,12 @@ class ClusterSpec:
 
 
 @dataclass(frozen=True)
+class Confinement:
+    shell_radius: float = param(0.0, unit="µm", ge=0.0,
+                                doc="rigid spherical shell around the cluster's start (0 = none; cluster)")
+
+
+@dataclass(frozen=True)
 class Balance:
     threshold: float = param(1.2, ge=1.0, doc="repartition when max/mean rank DOFs exceeds this")
     every: int = param(0, ge=0, doc="also repartition every N steps (0 = only on imbalance)")
@@ -209,6 +215,7 @@ class Scene:
     lifecycle: Lifecycle = field(default_factory=Lifecycle)
     time: TimeSpec = field(default_factory=TimeSpec)
     cluster: ClusterSpec = field(default_factory=ClusterSpec)
+    confinement: Confinement = field(default_factory=Confinement)
     loading: Loading = field(default_factory=Loading)
     constraints: Constraints = field(default_factory=Constraints)
     output: Output = field(default_factory=Output)

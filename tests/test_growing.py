@@ -38,3 +38,25 @@ def test_cli_cluster_run_divides_and_writes_its_outputs(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["cells"] == n[-1] and s["divisions"] == divisions[-1]
     assert (out / "growth.png").stat().st_size > 10_000 and (out / "paraview" / "cells.xmf").exists()
+
+
+def test_a_confining_shell_stops_growth_through_quiescence():
+    from mpi4py import MPI
+
+    from hpccell.growing import GrowingClusterRun
+    from hpccell.scene import load_scene
+    base = ["time.end=20", "cluster.initial_cells=2", "lifecycle.min_age=5", "growth.duration=5",
+            "lifecycle.quiescence_pressure=0.3", "output.every=0"]
+    out = {}
+    for label, extra in (("free", []), ("shell", ["confinement.shell_radius=6"])):
+        run = GrowingClusterRun(load_scene("cluster", base + extra), MPI.COMM_SELF)
+        try:
+            run.run(writers=False)
+            out[label] = (run.n_cells_total, run.series_rows[-1][4], run.shell_pressure(),
+                          run.series_rows[-1][7])
+        finally:
+            run.destroy()
+    (n_free, q_free, _, p_free), (n_shell, q_shell, p_on_shell, p_max) = out["free"], out["shell"]
+    assert q_free == 0 and p_free < 0.3  # free cells: no pressure to speak of, all growing
+    assert p_on_shell > 0.1 and p_max > 0.3  # the shell presses back ...
+    assert q_shell >= n_shell // 2 and n_shell < n_free  # ... and growth stops: cells quiescent

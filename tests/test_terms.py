@@ -144,3 +144,17 @@ def test_pattern_element_map_places_blocks():
                     assert pat.indices[pos] == 3 * m.tets[e, q] + j
     with pytest.raises(ValueError):
         Pattern(3, np.array([[0, 1]])).block_positions(np.array([0]), np.array([2]))
+
+
+def test_shell_gradient_tangent_and_pressure():
+    from hpccell.physics.shell import Shell
+    m = _cell()
+    surf = m.surface_nodes
+    areas = M.nodal_areas(m.nodes, m.tris, len(m.nodes))[surf]
+    sh = Shell(surf, areas, centre=(0.2, -0.1, 0.3), radius=6.0, penalty=50.0)
+    x = m.nodes * 1.05 + 0.01 * RNG.standard_normal(m.nodes.shape)
+    pen = sh.penetration(x)
+    assert 0 < (pen > 0).sum() < len(surf)  # some nodes outside, some inside: the kink is crossed
+    _check_term(sh, x, h=1e-7)
+    assert sh.pressure(x) == pytest.approx(sh.force(x) / (4 * np.pi * 36.0))
+    assert Shell(surf, areas, (0, 0, 0), 100.0, 50.0).energy(x) == 0.0  # a wide shell: no contact
