@@ -181,8 +181,9 @@ class GrowingClusterRun(ClusterRun):
                         "owner_rank": np.full(st.n_cells, self.comm.rank, dtype=np.int64)})
 
     # -- the run ------------------------------------------------------------------------
-    def run(self, writers: bool = True) -> list[tuple]:
-        """Collective. From t = 0 to ``time.end``; raises StepFailure at Δt_min."""
+    def run(self, writers: bool = True, stop_cells: int | None = None) -> list[tuple]:
+        """Collective. From t = 0 to ``time.end`` (or until ``stop_cells`` cells); raises
+        StepFailure at Δt_min."""
         sc = self.scene
         T = sc.time
         series, surfaces = self.open_writers(writers, "series.csv", SERIES_COLUMNS)
@@ -240,6 +241,8 @@ class GrowingClusterRun(ClusterRun):
                 if its <= T.easy_its:
                     dt *= T.grow
                 self.maybe_rebalance(k)
+                if stop_cells is not None and self.n_cells_total >= stop_cells:
+                    break
         finally:
             if series is not None:
                 series.close()
