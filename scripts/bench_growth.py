@@ -64,15 +64,14 @@ def main():
     a = ap.parse_args()
     if a.worker:
         return worker(a)
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    if os.geteuid() == 0:
-        env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    sys.path.insert(0, str(HERE))
+    from _benchlib import mpirun_cmd, mpirun_env
+    env = mpirun_env()
     rows = []
     for p in a.ranks:
         with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
             tmp = f.name
-        cmd = ["mpirun", "-n", str(p), "--oversubscribe", "--bind-to", "none", "--mca",
-               "btl_vader_single_copy_mechanism", "none", sys.executable, str(Path(__file__).resolve()),
+        cmd = mpirun_cmd(p) + [sys.executable, str(Path(__file__).resolve()),
                "--worker", tmp, "--targets", *map(str, a.targets)] + [x for s in a.set for x in ("--set", s)]
         try:
             subprocess.run(cmd, env=env, check=True, timeout=a.timeout)
