@@ -207,7 +207,7 @@ def _encode_meta(meta: dict, step: int) -> dict:
         elif isinstance(v, np.ndarray):
             if v.dtype.kind not in "biuf":
                 raise TypeError(f"meta {k!r}: array dtype {v.dtype} (bool, int, uint or float only)")
-            out[k] = ("array", np.ascontiguousarray(v, v.dtype.newbyteorder("=")))
+            out[k] = ("array", np.array(v, v.dtype.newbyteorder("="), order="C"))  # ascontiguousarray makes 0-d 1-d
         elif isinstance(v, (list, tuple, dict)):
             try:
                 text = json.dumps(v, default=_json_default, sort_keys=True, allow_nan=True)
