@@ -261,52 +261,33 @@ def _index_crc(ids, node_ptr, tet_ptr, tri_ptr, centroid, radius, crc) -> int:
     return c & 0xFFFFFFFF
 
 
-# -- low-level row I/O ---------------------------------------------------------------------
-def _runs(pos: np.ndarray) -> list[tuple[int, int]]:
-    """Sorted unique positions -> maximal runs [(start, stop)] of consecutive positions."""
-    if len(pos) == 0:
-        return []
-    br = np.flatnonzero(np.diff(pos) != 1) + 1
-    starts = np.concatenate([[0], br])
-    stops = np.concatenate([br, [len(pos)]])
-    return [(int(pos[a]), int(pos[b - 1]) + 1) for a, b in zip(starts, stops)]
-
-
-def _row_blocks(runs, ptr=None) -> list[tuple[int, int]]:
-    """Cell runs -> row blocks (start, count) of a dataset indexed by ``ptr`` (None: by cell)."""
-    if ptr is None:
-        return [(a, b - a) for a, b in runs]
-    return [(int(ptr[a]), int(ptr[b] - ptr[a])) for a, b in runs]
-
-
-def _space(dset, blocks):
+# -- low-level I/O: one contiguous block (start, count) of rows per dataset and rank ------
+def _space(dset, start: int, count: int):
     fs = dset.id.get_space()
     fs.select_none()
-    rest = tuple(dset.shape[1:])
-    for s, c in blocks:
-        if c > 0:
-            fs.select_hyperslab((s,) + (0,) * len(rest), (c,) + rest, op=h5s.SELECT_OR)
+    if count > 0:
+        rest = tuple(dset.shape[1:])
+        fs.select_hyperslab((start,) + (0,) * len(rest), (count,) + rest)
     return fs
 
 
-def _put(dset, blocks, buf, dxpl) -> None:
-    """Write ``buf`` (the rows of ``blocks``, concatenated) into dset. Collective when dxpl
-    is collective: every rank calls it for every dataset, with its own (maybe no) rows."""
+def _put(dset, start: int, buf, dxpl) -> None:
+    """Write ``buf`` into rows ``start:start+len(buf)`` of dset. Collective when dxpl is:
+    then every rank calls it for every dataset, with its own (maybe no) rows."""
     if dset.size == 0:
-        return  # same on every rank: HDF5 cannot select in an empty dataset
+        return  # the same on every rank: HDF5 cannot select in an empty dataset
     buf = np.ascontiguousarray(buf, dset.dtype)
     if dxpl is None and buf.size == 0:
         return
-    dset.id.write(h5s.create_simple(buf.shape), _space(dset, blocks), buf, dxpl=dxpl)
+    dset.id.write(h5s.create_simple(buf.shape), _space(dset, start, len(buf)), buf, dxpl=dxpl)
 
 
-def _get(dset, blocks, dxpl) -> np.ndarray:
-    """The rows of ``blocks`` of dset, concatenated (collective when dxpl is collective)."""
-    rest = tuple(dset.shape[1:])
-    buf = np.empty((sum(c for _, c in blocks),) + rest, dset.dtype)
-    if dset.size == 0 or (dxpl is None and buf.size == 0):
+def _get(dset, start: int, count: int, dxpl) -> np.ndarray:
+    """Rows ``start:start+count`` of dset (collective when dxpl is)."""
+    buf = np.empty((count,) + tuple(dset.shape[1:]), dset.dtype)
+    if dset.size == 0 or (dxpl is None and count == 0):
         return buf
-    dset.id.read(h5s.create_simple(buf.shape), _space(dset, blocks), buf, dxpl=dxpl)
+    dset.id.read(h5s.create_simple(buf.shape), _space(dset, start, count), buf, dxpl=dxpl)
     return buf
 
 
@@ -323,133 +304,81 @@ def _create(group, name, shape, dtype):
     return group.create_dataset(name, shape=shape, dtype=dtype, dcpl=dcpl)
 
 
+def _split(n_nodes: np.ndarray, parts: int) -> np.ndarray:
+    """Bounds 0 = b_0 <= ... <= b_parts = n: part r takes the cells b_r:b_{r+1} of the id
+    order, balanced by nodes + 1 per cell."""
+    cum = np.concatenate([[0], np.cumsum(np.asarray(n_nodes, np.int64) + 1)])
+    b = np.searchsorted(cum, cum[-1] * np.arange(parts + 1) / max(parts, 1), side="left")
+    b = np.minimum(b, len(cum) - 1)
+    b[0], b[-1] = 0, len(cum) - 1
+    return b.astype(np.int64)
+
+
+def _exchange(comm, send: list) -> list:
+    """alltoall of Python objects (send[r] goes to rank r); identity on one process."""
+    return send if comm is None or comm.size == 1 else comm.alltoall(send)
+
+
 # -- writing -------------------------------------------------------------------------------
-def _local_index(packs):
-    """Per-rank records: ids, int table (n_nodes, n_tets, n_tris, has_x_last), set sizes
-    (-1: absent) over the rank's set names, and the root-only columns."""
-    n = len(packs)
-    ids = np.array([p["id"] for p in packs], np.int64)
-    counts = np.array([[len(p["X"]), len(p["tets"]), len(p["tris"]), p["x_last"] is not None]
-                       for p in packs], np.int64).reshape(n, 4)
-    names = sorted({k for p in packs for k in p["sets"]})
-    sizes = np.array([[len(p["sets"][k]) if k in p["sets"] else -1 for k in names] for p in packs],
-                     np.int64).reshape(n, len(names))
-    geo = [_geometry(p["x"]) for p in packs]
-    floats = np.array([[p[k] for k in _FLOATS] + list(c) + [r] for p, (c, r) in zip(packs, geo)],
-                      np.float64).reshape(n, len(_FLOATS) + 4)
-    ints = np.array([[p[k] for k in _INTS] for p in packs], np.int64).reshape(n, len(_INTS))
-    crc = np.array([cell_crc(p) for p in packs], np.uint32)
-    return (ids, counts, names, sizes), (floats, ints, crc)
-
-
-def _global_index(parts):
-    """Every rank's (ids, counts, names, sizes) -> the global layout, cells by id."""
-    ids = np.concatenate([q[0] for q in parts]) if parts else np.empty(0, np.int64)
-    order = np.argsort(ids, kind="stable")
-    sids = ids[order]
-    dup = np.flatnonzero(np.diff(sids) == 0)
-    if len(dup):
-        owner = np.concatenate([np.full(len(q[0]), r) for r, q in enumerate(parts)])[order]
-        i = dup[0]
-        raise ValueError(f"cell id {sids[i]} given twice (ranks {owner[i]} and {owner[i + 1]})")
-    counts = np.concatenate([q[1] for q in parts])[order]
-    names = sorted({k for q in parts for k in q[2]})
-    sizes = np.full((len(ids), len(names)), -1, np.int64)
-    at = 0
-    for q in parts:
-        cols = [names.index(k) for k in q[2]]
-        sizes[at:at + len(q[0]), cols] = q[3]
-        at += len(q[0])
-    sizes = sizes[order]
-    ptr = lambda c: np.concatenate([[0], np.cumsum(c)]).astype(np.int64)  # noqa: E731
-    rank_of = np.concatenate([np.full(len(q[0]), r, np.int64) for r, q in enumerate(parts)])
-    pos = np.empty(len(ids), np.int64)
-    pos[order] = np.arange(len(ids))
-    starts = np.cumsum([0] + [len(q[0]) for q in parts])
-    return {"ids": sids, "order": order, "rank_of": rank_of[order],
-            "local_pos": [pos[starts[r]:starts[r + 1]] for r in range(len(parts))],
-            "node_ptr": ptr(counts[:, 0]), "tet_ptr": ptr(counts[:, 1]), "tri_ptr": ptr(counts[:, 2]),
-            "has_x_last": counts[:, 3].astype(np.uint8), "set_names": names,
-            "set_present": (sizes >= 0).astype(np.uint8),
-            "set_ptr": [ptr(np.maximum(sizes[:, j], 0)) for j in range(len(names))]}
-
-
-def _write_body(f, G, packs, pos, root_cols, enc, header, dxpl, is_root) -> None:
-    """Create every object and write this process's share: its cells' rows (``packs`` at
-    global positions ``pos``) and, on the root, the per-cell and run tables."""
-    n = len(G["ids"])
-    N, M, K = int(G["node_ptr"][-1]), int(G["tet_ptr"][-1]), int(G["tri_ptr"][-1])
+def _write_body(f, lay, rng, enc, header, dxpl, is_root) -> None:
+    """Create every object of the file and write this rank's part: the cells ``rng``
+    (the id-order range lay["lo"]:lay["hi"]) and, on the root, the run group."""
+    n = lay["n"]
     for k, v in header.items():
         f.attrs[k] = v
     run = f.create_group("run")
     cells = f.create_group("cells")
     nodes = f.create_group("nodes")
     sets = f.create_group("sets")
-    types = {}
-    run_data = {}
+    types, run_data = {}, []
     for k in sorted(enc):
         tag, v = enc[k]
         types[k] = tag
-        if tag in ("int", "float", "str", "json") and not (tag in ("str", "json") and len(v.encode()) > _BIG_TEXT):
+        if tag in ("int", "float") or (tag in ("str", "json") and len(v.encode()) <= _BIG_TEXT):
             run.attrs[k] = v
         elif tag == "bool":
             run.attrs[k] = np.int8(v)
-        elif tag == "none":
-            pass
-        else:
+        elif tag != "none":
             data = np.frombuffer(v.encode(), np.uint8) if tag in ("str", "json") else v
-            run_data[k] = (_create(run, k, data.shape, data.dtype), data)
+            run_data.append((_create(run, k, data.shape, data.dtype), data))
     run.attrs["_types"] = json.dumps(types, sort_keys=True)
-
-    cd = {k: _create(cells, k, (n,), dt) for k, dt in
-          [("id", "<i8"), ("has_x_last", "u1"), ("radius", "<f8"), ("crc32", "<u4")]
-          + [(k, "<f8") for k in _FLOATS] + [(k, "<i8") for k in _INTS]}
-    for k in ("node_ptr", "tet_ptr", "tri_ptr"):
-        cd[k] = _create(cells, k, (n + 1,), "<i8")
-    cd["centroid"] = _create(cells, "centroid", (n, 3), "<f8")
-    nd = {k: _create(nodes, k, (N, 3), "<f8") for k in ("X", "x", "x_last")}
-    tets = _create(f, "tets", (M, 4), "<i4")
-    tris = _create(f, "tris", (K, 3), "<i4")
-    sd = []
-    for j, name in enumerate(G["set_names"]):
-        g = sets.create_group(name)
-        sd.append((name, _create(g, "ptr", (n + 1,), "<i8"), _create(g, "present", (n,), "u1"),
-                   _create(g, "idx", (int(G["set_ptr"][j][-1]),), "<i4")))
-
-    # the root: run datasets and the per-cell tables (independent writes)
     if is_root:
-        for d, data in run_data.values():
+        for d, data in run_data:
             if data.size:
                 d[...] = data
-        floats, ints, crc = root_cols
-        cols = {"id": G["ids"], "has_x_last": G["has_x_last"], "node_ptr": G["node_ptr"],
-                "tet_ptr": G["tet_ptr"], "tri_ptr": G["tri_ptr"], "crc32": crc,
-                "centroid": floats[:, len(_FLOATS):len(_FLOATS) + 3], "radius": floats[:, -1]}
-        cols.update({k: floats[:, i] for i, k in enumerate(_FLOATS)})
-        cols.update({k: ints[:, i] for i, k in enumerate(_INTS)})
-        for k, v in cols.items():
-            if len(v):
-                cd[k][...] = v
-        for j, (name, dptr, dpres, _) in enumerate(sd):
-            dptr[...] = G["set_ptr"][j]
-            if n:
-                dpres[...] = G["set_present"][:, j]
 
-    # every rank: its cells' rows, in global order (collective writes under mpio)
-    o = np.argsort(pos, kind="stable")
-    packs = [packs[i] for i in o]
-    runs = _runs(np.asarray(pos)[o])
-    nb = _row_blocks(runs, G["node_ptr"])
+    lo = lay["lo"]
     cat = lambda arrs, shape: np.concatenate(arrs) if arrs else np.empty(shape)  # noqa: E731
-    _put(nd["X"], nb, cat([p["X"] for p in packs], (0, 3)), dxpl)
-    _put(nd["x"], nb, cat([p["x"] for p in packs], (0, 3)), dxpl)
-    _put(nd["x_last"], nb, cat([p["x_last"] if p["x_last"] is not None else np.full(p["X"].shape, np.nan)
-                                for p in packs], (0, 3)), dxpl)
-    _put(tets, _row_blocks(runs, G["tet_ptr"]), cat([p["tets"] for p in packs], (0, 4)), dxpl)
-    _put(tris, _row_blocks(runs, G["tri_ptr"]), cat([p["tris"] for p in packs], (0, 3)), dxpl)
-    for j, (name, _, _, didx) in enumerate(sd):
-        _put(didx, _row_blocks(runs, G["set_ptr"][j]),
-             cat([p["sets"][name] for p in packs if name in p["sets"]], (0,)), dxpl)
+    per_cell = {"id": ("<i8", [p["id"] for p in rng]), "has_x_last": ("u1", [p["x_last"] is not None for p in rng]),
+                "centroid": ("<f8", lay["centroid"].reshape(-1, 3)), "radius": ("<f8", lay["radius"]),
+                "crc32": ("<u4", lay["crc"])}
+    per_cell.update({k: ("<f8", [p[k] for p in rng]) for k in _FLOATS})
+    per_cell.update({k: ("<i8", [p[k] for p in rng]) for k in _INTS})
+    for k, (dt, v) in per_cell.items():
+        _put(_create(cells, k, (n, 3) if k == "centroid" else (n,), dt), lo,
+             np.asarray(v, dt).reshape((-1, 3) if k == "centroid" else (-1,)), dxpl)
+
+    def ptr(group, name, ends):  # entries lo+1..hi (the root also writes entry 0)
+        d = _create(group, name, (n + 1,), "<i8")
+        _put(d, 0, np.concatenate([[0], ends]), dxpl) if is_root else _put(d, lo + 1, ends, dxpl)
+
+    ptr(cells, "node_ptr", lay["node_ends"])
+    ptr(cells, "tet_ptr", lay["tet_ends"])
+    ptr(cells, "tri_ptr", lay["tri_ends"])
+    (N, M, K), (n0, m0, k0) = lay["totals"][:3], lay["offsets"][:3]
+    _put(_create(nodes, "X", (N, 3), "<f8"), n0, cat([p["X"] for p in rng], (0, 3)), dxpl)
+    _put(_create(nodes, "x", (N, 3), "<f8"), n0, cat([p["x"] for p in rng], (0, 3)), dxpl)
+    _put(_create(nodes, "x_last", (N, 3), "<f8"), n0,
+         cat([p["x_last"] if p["x_last"] is not None else np.full(p["X"].shape, np.nan) for p in rng], (0, 3)), dxpl)
+    _put(_create(f, "tets", (M, 4), "<i4"), m0, cat([p["tets"] for p in rng], (0, 4)), dxpl)
+    _put(_create(f, "tris", (K, 3), "<i4"), k0, cat([p["tris"] for p in rng], (0, 3)), dxpl)
+    for j, name in enumerate(lay["set_names"]):
+        g = sets.create_group(name)
+        have = [name in p["sets"] for p in rng]
+        ptr(g, "ptr", lay["set_ends"][j])
+        _put(_create(g, "present", (n,), "u1"), lo, np.asarray(have, np.uint8), dxpl)
+        _put(_create(g, "idx", (int(lay["totals"][3 + j]),), "<i4"), int(lay["offsets"][3 + j]),
+             cat([p["sets"][name] for p in rng if name in p["sets"]], (0,)), dxpl)
 
 
 def _fsync(path) -> None:
@@ -460,9 +389,60 @@ def _fsync(path) -> None:
         os.close(fd)
 
 
+def _layout(comm, mine: list[dict], writers: int) -> tuple[dict, list[dict]]:
+    """Collective. Order every cell by id, split the order into ``writers`` contiguous
+    ranges balanced by nodes, move each cell to the rank of its range; the layout of this
+    rank's range (offsets into every dataset) and its cells, in id order."""
+    size = 1 if comm is None else comm.size
+    rank = 0 if comm is None else comm.rank
+    ids_l = np.array([p["id"] for p in mine], np.int64)
+    nn_l = np.array([len(p["X"]) for p in mine], np.int64)
+    allg = [(ids_l, nn_l)] if size == 1 else comm.allgather((ids_l, nn_l))
+    ids = np.concatenate([q[0] for q in allg])
+    order = np.argsort(ids, kind="stable")
+    sids = ids[order]
+    dup = np.flatnonzero(np.diff(sids) == 0)
+    if len(dup):  # every rank sees the same, so every rank raises the same
+        owner = np.concatenate([np.full(len(q[0]), r) for r, q in enumerate(allg)])[order]
+        i = dup[0]
+        raise ValueError(f"cell id {sids[i]} given twice (ranks {owner[i]} and {owner[i + 1]})")
+    n = len(ids)
+    bounds = _split(np.concatenate([q[1] for q in allg])[order], writers)
+    pos = np.empty(n, np.int64)
+    pos[order] = np.arange(n)
+    start = sum(len(q[0]) for q in allg[:rank])
+    dest = np.searchsorted(bounds, pos[start:start + len(mine)], side="right") - 1
+    send = [[] for _ in range(size)]
+    for p, d in zip(mine, dest):
+        send[int(d)].append(p)
+    rng = sorted((p for q in _exchange(comm, send) for p in q), key=lambda p: p["id"])
+    lo, hi = (int(bounds[rank]), int(bounds[rank + 1])) if rank < writers else (n, n)
+    assert len(rng) == hi - lo
+    names_l = sorted({k for p in rng for k in p["sets"]})
+    names = sorted({k for q in ([names_l] if size == 1 else comm.allgather(names_l)) for k in q})
+    counts = np.array([[len(p["X"]), len(p["tets"]), len(p["tris"])] + [len(p["sets"].get(k, ())) for k in names]
+                       for p in rng], np.int64).reshape(len(rng), 3 + len(names))
+    sums = counts.sum(axis=0)
+    allsums = np.array([sums] if size == 1 else comm.allgather(sums)).reshape(size, -1)
+    offsets = allsums[:rank].sum(axis=0)
+    ends = offsets + np.cumsum(counts, axis=0)
+    geo = [_geometry(p["x"]) for p in rng]
+    lay = {"n": n, "lo": lo, "hi": hi, "set_names": names, "totals": allsums.sum(axis=0), "offsets": offsets,
+           "node_ends": ends[:, 0], "tet_ends": ends[:, 1], "tri_ends": ends[:, 2],
+           "set_ends": [ends[:, 3 + j] for j in range(len(names))],
+           "centroid": np.array([c for c, _ in geo], np.float64).reshape(-1, 3),
+           "radius": np.array([r for _, r in geo], np.float64), "crc": np.array([cell_crc(p) for p in rng], np.uint32)}
+    return lay, rng
+
+
 def write(directory, comm, step: int, meta: dict, packs: list[dict], keep: int | None = 3) -> Path:
     """Collective. Write the cells ``packs`` (this rank's own; ranks owning none pass [])
     and the run metadata ``meta`` (rank 0's is used) to ``directory/ckpt_{step:08d}.h5``.
+
+    The cells are ordered by id and the order cut into one contiguous range per rank
+    (balanced by nodes); each cell travels to the rank of its range, which writes it (one
+    contiguous block per dataset, collective mpio writes). Without parallel h5py, rank 0
+    holds the one range and writes alone.
 
     The file is written under a temporary name in ``directory`` (made if missing), flagged
     complete as the last write, flushed and closed, then renamed by rank 0 and the
@@ -482,10 +462,9 @@ def write(directory, comm, step: int, meta: dict, packs: list[dict], keep: int |
     directory = Path(directory)
     size = 1 if comm is None else comm.size
     rank = 0 if comm is None else comm.rank
-    err, mine = None, None
+    err, mine = None, []
     try:
         mine = [normalise_pack(p) for p in packs]
-        index, root_cols = _local_index(mine)
     except (ValueError, TypeError, KeyError) as exc:
         err = f"{type(exc).__name__}: {exc}"
     _raise_any(comm, err, ValueError)
@@ -495,54 +474,40 @@ def write(directory, comm, step: int, meta: dict, packs: list[dict], keep: int |
         enc = _encode_meta(meta, step)
         from hpccell import __version__
         code = enc["code_version"][1] if "code_version" in enc else __version__
-        created = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-        return enc, code, created
+        return enc, code, datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
     enc, code, created = _on_root(comm, prepare)
     par = parallel_io(comm)
-    if par or size == 1:
-        parts = [index] if size == 1 else comm.allgather(index)
-        cols = [root_cols] if size == 1 else comm.gather(root_cols, root=0)
-    else:  # h5py without MPI: rank 0 gathers the packs and writes alone
-        got = comm.gather(mine, root=0)
-        if rank == 0:
-            mine = [p for q in got for p in q]
-            index, root_cols = _local_index(mine)
-        parts, cols = [index], [root_cols]
-    try:
-        G = _global_index(parts)
-        err = None
-    except ValueError as exc:
-        err = str(exc)
-    _raise_any(comm, err, ValueError)
-    n = len(G["ids"])
+    lay, rng = _layout(comm, mine, size if par else 1)
+    n = lay["n"]
+    # the index CRC needs every cell's index entries, in id order: gather them to the root
+    mine_ix = (np.array([p["id"] for p in rng], np.int64), lay["node_ends"], lay["tet_ends"], lay["tri_ends"],
+               lay["centroid"], lay["radius"], lay["crc"])
+    allix = [mine_ix] if size == 1 else comm.gather(mine_ix, root=0)
+    icrc = None
+    if rank == 0:
+        cols = [np.concatenate([q[j] for q in allix]) for j in range(7)]
+        for j in (1, 2, 3):
+            cols[j] = np.concatenate([[0], cols[j]])
+        icrc = _index_crc(*cols)
+    if size > 1:
+        icrc = comm.bcast(icrc, root=0)
+    header = {"format": FORMAT, "schema_version": SCHEMA_VERSION, "n_ranks_written": size, "code_version": code,
+              "created_utc": created, "step": step, "n_cells": n, "meta_crc32": np.uint32(_meta_crc(enc, step, n)),
+              "index_crc32": np.uint32(icrc)}
     final = checkpoint_path(directory, step)
     tmp = directory / f".{final.name}.tmp"
-    root_cols = None
-    header = {"format": FORMAT, "schema_version": SCHEMA_VERSION, "n_ranks_written": size,
-              "code_version": code, "created_utc": created, "step": step, "n_cells": n,
-              "meta_crc32": np.uint32(_meta_crc(enc, step, n))}
-    if rank == 0:
-        floats = np.concatenate([c[0] for c in cols])[G["order"]]
-        ints = np.concatenate([c[1] for c in cols])[G["order"]]
-        crc = np.concatenate([c[2] for c in cols])[G["order"]]
-        root_cols = (floats, ints, crc)
-        header["index_crc32"] = np.uint32(_index_crc(G["ids"], G["node_ptr"], G["tet_ptr"], G["tri_ptr"],
-                                                     floats[:, len(_FLOATS):len(_FLOATS) + 3], floats[:, -1], crc))
-    if size > 1 and par:
-        header["index_crc32"] = comm.bcast(header.get("index_crc32"), root=0)
+    if par:
         with h5py.File(tmp, "w", driver="mpio", comm=comm) as f:
-            _write_body(f, G, mine, G["local_pos"][rank], root_cols, enc, header, _collective_dxpl(), rank == 0)
+            _write_body(f, lay, rng, enc, header, _collective_dxpl(), rank == 0)
             f.flush()
             f.attrs["complete"] = np.int8(1)
         comm.Barrier()
-    elif rank == 0:
-        pass  # written below, inside _on_root's error handling
 
     def finish():
-        if not par or size == 1:
+        if not par:
             with h5py.File(tmp, "w") as f:
-                _write_body(f, G, mine, G["local_pos"][0], root_cols, enc, header, None, True)
+                _write_body(f, lay, rng, enc, header, None, True)
                 f.flush()
                 f.attrs["complete"] = np.int8(1)
         _fsync(tmp)
@@ -699,59 +664,63 @@ def read_meta(path, comm=None) -> dict:
 
 
 def _plan(path) -> dict:
-    """Serial. What every reader needs to locate cells: the header checks plus the small
-    per-cell pointer arrays."""
+    """Serial. The header, metadata and index checks; the cell ids and node pointers that
+    every reader needs to split the file."""
     def go():
         with _open(path) as f:
             h = _check_header(path, f)
             _read_run(path, f, h)
             ix = _read_index(path, f, h)
-            c = f["cells"]
-            sets = {name: (g["ptr"][...], g["present"][...]) for name, g in f["sets"].items()}
-            return {"ids": ix["id"], "node_ptr": ix["node_ptr"], "tet_ptr": ix["tet_ptr"], "tri_ptr": ix["tri_ptr"],
-                    "has_x_last": c["has_x_last"][...], "sets": sets}
+            return {"ids": ix["id"], "node_ptr": ix["node_ptr"]}
     return _guard(path, go)
 
 
-def _read_positions(path, f, plan, pos, dxpl) -> tuple[list[dict], str | None]:
-    """The packs at sorted unique global positions ``pos``, CRC-checked (collective when
-    dxpl is). Returns (packs, error) so that a bad cell does not skip a collective read."""
-    runs = _runs(np.asarray(pos, np.int64))
-    cb = _row_blocks(runs)
+def _read_span(path, f, a: int, b: int, wanted, dxpl) -> tuple[dict, str | None]:
+    """The cells a:b of the id order, as {position: pack} for the positions ``wanted``,
+    each CRC-checked; (packs, first error). Collective when dxpl is: every rank makes the
+    same sequence of reads, a bad pointer only empties this rank's selection."""
+    err = None
     c = f["cells"]
-    col = {k: _get(c[k], cb, dxpl) for k in _FLOATS + _INTS + ("crc32",)}
-    nb = _row_blocks(runs, plan["node_ptr"])
-    X, x, xl = (_get(f["nodes"][k], nb, dxpl) for k in ("X", "x", "x_last"))
-    tets = _get(f["tets"], _row_blocks(runs, plan["tet_ptr"]), dxpl).astype(np.int64)
-    tris = _get(f["tris"], _row_blocks(runs, plan["tri_ptr"]), dxpl).astype(np.int64)
-    sets = {name: _get(f["sets"][name]["idx"], _row_blocks(runs, ptr), dxpl).astype(np.int64)
-            for name, (ptr, _) in plan["sets"].items()}
-    packs, err = [], None
-    at = {"n": 0, "t": 0, "r": 0, **{name: 0 for name in sets}}
-    for i, p in enumerate(np.asarray(pos, np.int64)):
-        nn = int(plan["node_ptr"][p + 1] - plan["node_ptr"][p])
-        nt = int(plan["tet_ptr"][p + 1] - plan["tet_ptr"][p])
-        nr = int(plan["tri_ptr"][p + 1] - plan["tri_ptr"][p])
-        sl = slice(at["n"], at["n"] + nn)
-        pk = {"id": int(plan["ids"][p]), "X": X[sl].copy(), "x": x[sl].copy(),
-              "x_last": xl[sl].copy() if plan["has_x_last"][p] else None,
-              "tets": tets[at["t"]:at["t"] + nt], "tris": tris[at["r"]:at["r"] + nr], "sets": {}}
-        at["n"] += nn
-        at["t"] += nt
-        at["r"] += nr
-        for name, (ptr, present) in plan["sets"].items():
-            ns = int(ptr[p + 1] - ptr[p])
-            if present[p]:
-                pk["sets"][name] = sets[name][at[name]:at[name] + ns]
-            at[name] += ns
-        for k in _FLOATS:
-            pk[k] = float(col[k][i])
-        for k in _INTS:
-            pk[k] = int(col[k][i])
-        if err is None and cell_crc(pk) != int(col["crc32"][i]):
-            err = f"{path}: cell {pk['id']}: CRC mismatch (the file is corrupted)"
-        packs.append(pk)
-    return packs, err
+    m = b - a
+
+    def rows(dset, ptr):  # the rows of cells a:b, from their pointer entries
+        nonlocal err
+        s, e = (int(ptr[0]), int(ptr[-1])) if len(ptr) else (0, 0)
+        if len(ptr) and ((np.diff(ptr) < 0).any() or s < 0 or e > dset.shape[0]):
+            err = err or f"{path}: bad pointers in {dset.name} (the file is corrupted)"
+            s = e = 0
+        return _get(dset, s, e - s, dxpl), (ptr - s if len(ptr) else ptr)
+
+    col = {k: _get(c[k], a, m, dxpl) for k in ("id", "has_x_last", "crc32") + _FLOATS + _INTS}
+    ptr = {k: _get(c[k], a, m + 1 if m else 0, dxpl) for k in ("node_ptr", "tet_ptr", "tri_ptr")}
+    X, nptr = rows(f["nodes/X"], ptr["node_ptr"])
+    x, _ = rows(f["nodes/x"], ptr["node_ptr"])
+    xl, _ = rows(f["nodes/x_last"], ptr["node_ptr"])
+    tets, tptr = rows(f["tets"], ptr["tet_ptr"])
+    tris, rptr = rows(f["tris"], ptr["tri_ptr"])
+    sets = {}
+    for name in sorted(f["sets"]):
+        g = f["sets"][name]
+        present = _get(g["present"], a, m, dxpl)
+        sets[name] = (present,) + rows(g["idx"], _get(g["ptr"], a, m + 1 if m else 0, dxpl))
+    if err:
+        return {}, err
+    out = {}
+    try:
+        for p in np.asarray(wanted, np.int64):
+            i = int(p) - a
+            pk = {"id": int(col["id"][i]), "X": X[nptr[i]:nptr[i + 1]].copy(), "x": x[nptr[i]:nptr[i + 1]].copy(),
+                  "x_last": xl[nptr[i]:nptr[i + 1]].copy() if col["has_x_last"][i] else None,
+                  "tets": tets[tptr[i]:tptr[i + 1]].astype(np.int64), "tris": tris[rptr[i]:rptr[i + 1]].astype(np.int64),
+                  "sets": {name: v[sp[i]:sp[i + 1]].astype(np.int64) for name, (pr, v, sp) in sets.items() if pr[i]}}
+            pk.update({k: float(col[k][i]) for k in _FLOATS})
+            pk.update({k: int(col[k][i]) for k in _INTS})
+            if cell_crc(pk) != int(col["crc32"][i]):
+                return {}, f"{path}: cell {pk['id']}: CRC mismatch (the file is corrupted)"
+            out[int(p)] = pk
+    except Exception as exc:  # noqa: BLE001 - a damaged file can fail anywhere
+        return {}, f"{path}: unreadable ({type(exc).__name__}: {exc})"
+    return out, None
 
 
 def read_cells(path, comm, ids) -> list[dict]:
@@ -760,19 +729,32 @@ def read_cells(path, comm, ids) -> list[dict]:
     verified against its CRC32; ``parent`` and ``birth_time`` included, ``x_last`` None
     when the cell had none.
 
+    The file is cut into one contiguous id-order range per rank (balanced by nodes); each
+    rank reads the span of its range that some rank asked for (one block per dataset,
+    collective mpio reads; independent serial opens without parallel h5py), checks the
+    CRCs and sends each cell to the ranks that asked for it.
+
     CheckpointError on every rank for a bad file (as ``read_meta``), a cell whose CRC does
     not match (naming the file and the cell id) or an id not in the checkpoint.
     """
     path = Path(path)
+    size = 1 if comm is None else comm.size
+    rank = 0 if comm is None else comm.rank
     plan = _on_root(comm, _plan, path)
+    pid = plan["ids"]
     ids = np.asarray(ids, np.int64).reshape(-1)
     want = np.unique(ids)
-    where = np.searchsorted(plan["ids"], want)
-    missing = want[(where >= len(plan["ids"])) | (plan["ids"][np.minimum(where, len(plan["ids"]) - 1)] != want)] \
-        if len(plan["ids"]) else want
-    err = f"{path}: no cell(s) {missing[:10].tolist()} in this checkpoint" if len(missing) else None
-    _raise_any(comm, err)
-    packs, err = [], None
+    where = np.searchsorted(pid, want)
+    bad = (where >= len(pid)) | (pid[np.minimum(where, max(len(pid) - 1, 0))] != want) if len(pid) else \
+        np.ones(len(want), bool)
+    _raise_any(comm, f"{path}: no cell(s) {want[bad][:10].tolist()} in this checkpoint" if bad.any() else None)
+    bounds = _split(np.diff(plan["node_ptr"]), size)
+    dest = np.searchsorted(bounds, where, side="right") - 1
+    reqs = _exchange(comm, [where[dest == r] for r in range(size)])
+    need = np.unique(np.concatenate(reqs)) if any(len(q) for q in reqs) else np.empty(0, np.int64)
+    lo = int(bounds[rank])
+    a, b = (int(need[0]), int(need[-1]) + 1) if len(need) else (lo, lo)
+    got, err = {}, None
     try:
         f = _open(path, comm)
     except CheckpointError as exc:
@@ -780,17 +762,16 @@ def read_cells(path, comm, ids) -> list[dict]:
     _raise_any(comm, err)
     with f:
         try:
-            packs, err = _read_positions(path, f, plan, where, _collective_dxpl() if parallel_io(comm) else None)
+            got, err = _read_span(path, f, a, b, need, _collective_dxpl() if parallel_io(comm) else None)
         except Exception as exc:  # noqa: BLE001 - reported on every rank below
             err = f"{path}: unreadable ({type(exc).__name__}: {exc})"
     _raise_any(comm, err)
-    by_id = {p["id"]: p for p in packs}
-    out = []
-    seen = set()
-    for i in ids.tolist():
-        p = by_id[i]
-        out.append(_copy_pack(p) if i in seen else p)
-        seen.add(i)
+    back = _exchange(comm, [{int(p): got[int(p)] for p in q} for q in reqs])
+    by_pos = {p: pk for q in back for p, pk in q.items()}
+    out, seen = [], set()
+    for p in np.searchsorted(pid, ids).tolist():
+        out.append(_copy_pack(by_pos[p]) if p in seen else by_pos[p])
+        seen.add(p)
     return out
 
 
@@ -804,18 +785,19 @@ def _copy_pack(p):
 
 def _scan(path, fn=None) -> dict:
     """Serial. Full check: header, metadata, index, every cell's CRC; calls fn(packs) on
-    each chunk of cells. Returns the header."""
+    each chunk of cells, in id order. Returns the header."""
     def go():
         plan = _plan(path)
         h = _read_header(path)[0]
+        n = len(plan["ids"])
         with _open(path) as f:
-            n = len(plan["ids"])
             for a in range(0, n, _CHUNK_CELLS):
-                packs, err = _read_positions(path, f, plan, np.arange(a, min(n, a + _CHUNK_CELLS)), None)
+                b = min(n, a + _CHUNK_CELLS)
+                packs, err = _read_span(path, f, a, b, np.arange(a, b), None)
                 if err:
                     raise CheckpointError(err)
                 if fn is not None:
-                    fn(packs)
+                    fn([packs[p] for p in range(a, b)])
         return h
     return _guard(path, go)
 

@@ -327,7 +327,8 @@ def shared_dir():
 @pytest.mark.parallel
 def test_parallel_h5py_is_used():
     from mpi4py import MPI
-    assert MPI.COMM_WORLD.size > 1
+    if MPI.COMM_WORLD.size == 1:
+        pytest.skip("run under mpirun")
     assert h5py.get_config().mpi, "h5py is not the MPI build under mpirun: checkpoints fall back to rank 0"
     assert ck.parallel_io(MPI.COMM_WORLD)
 
@@ -382,3 +383,22 @@ def test_distributed_errors_reach_every_rank(shared_dir):
         ck.read_cells(second, comm, ids if comm.rank == 0 else [])  # only rank 0 reads the bad cell
     assert ck.latest(d, comm) == first
     assert not ck.validate(second, comm)[0]
+
+
+@pytest.mark.parallel
+def test_fallback_without_parallel_h5py(shared_dir, monkeypatch):
+    """h5py without MPI: rank 0 gathers and writes alone, readers open independently."""
+    from mpi4py import MPI
+    comm = MPI.COMM_WORLD
+    packs = make_packs(5, seed=1)
+    mine = [q for i, q in enumerate(packs) if i % comm.size == comm.rank]
+    par = ck.write(shared_dir / "par", comm, 3, make_meta(3), mine)
+    monkeypatch.setattr(ck, "parallel_io", lambda comm: False)
+    p = ck.write(shared_dir / "gather", comm, 3, make_meta(3), mine)
+    assert ck.read_meta(p, comm)["n_ranks_written"] == comm.size
+    ids = sorted(q["id"] for q in packs)[comm.rank::comm.size][::-1]
+    by_id = {q["id"]: q for q in packs}
+    for g in ck.read_cells(p, comm, ids):
+        assert_pack_equal(g, by_id[g["id"]])
+    if comm.rank == 0:
+        assert datasets(p) == datasets(par)
