@@ -517,8 +517,7 @@ def write(directory, comm, step: int, meta: dict, packs: list[dict], keep: int |
             os.fsync(dfd)
         finally:
             os.close(dfd)
-        if keep is not None:
-            _rotate(directory, final, int(keep))
+        _rotate(directory, final, keep)
         return final
 
     return _on_root(comm, finish)
@@ -534,9 +533,11 @@ def _listing(directory) -> list[tuple[int, Path]]:
     return sorted(out, reverse=True)
 
 
-def _rotate(directory, final: Path, keep: int) -> None:
+def _rotate(directory, final: Path, keep: int | None) -> None:
+    """Rank 0: delete stale temporary files and all checkpoints but the newest ``keep``
+    valid ones (by step, header and metadata checks; ``final`` always stays)."""
     kept = [final]
-    for _, p in _listing(directory):
+    for _, p in _listing(directory) if keep is not None else ():
         if p == final:
             continue
         if len(kept) < keep:

@@ -183,8 +183,9 @@ def test_atomic_write_keeps_the_newest(tmp_path):
     names = sorted(os.listdir(tmp_path))
     assert names == ["ckpt_00000003.h5", "ckpt_00000004.h5", "ckpt_00000005.h5"]
     assert ck.latest(tmp_path) == tmp_path / "ckpt_00000005.h5"
+    (tmp_path / ".ckpt_00000002.h5.tmp").write_bytes(b"partial")
     ck.write(tmp_path, None, 6, {}, packs, keep=None)
-    assert len(list(tmp_path.glob("ckpt_*.h5"))) == 4
+    assert len(list(tmp_path.glob("ckpt_*.h5"))) == 4 and not list(tmp_path.glob(".*"))
     assert ck.latest(tmp_path / "nothing") is None
 
 
