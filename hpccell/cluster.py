@@ -76,6 +76,7 @@ class ClusterRun(QuasiStaticRun):
         self.freeze_margin = sc.contact.freeze_margin if sc.contact.freeze_margin >= 0 else None
         self.search_time = 0.0
         self.active_set_resolves = 0
+        self.active_set_accepted = 0  # solutions whose changed set moved no force by more than the tolerance
         self.list_builds = 0
         self.migrations = 0
         self.cells_moved = 0
@@ -112,12 +113,12 @@ class ClusterRun(QuasiStaticRun):
         self.problem = Problem(st.n_nodes, self.base_terms, self._constraints(0.0), node_offset=self.layout.start)
         if self.solver is not None:
             self.solver.destroy()
-        # Newton steps longer than a quarter of the skin are shortened (a Levenberg-Marquardt
+        # Newton steps longer than contact.max_step are shortened (a Levenberg-Marquardt
         # shift, see NonlinearSolver._precheck): free cells roll and slide along weakly
         # dragged modes, and unbounded steps there cost cuts and make the path depend on
         # round-off (docs/parallel.md); -newton_max_step overrides
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=self.prefix, exchange=self.exchange,
-                                      max_step=0.25 * sc.contact.skin)
+                                      max_step=sc.contact.max_step)
         self._last = None if x_last is None else (x_last, self._last[1])
 
     def _extra_terms(self, store: CellStore) -> list:
@@ -297,11 +298,41 @@ class ClusterRun(QuasiStaticRun):
         xe = self.ext_positions(x_new)
         changed = any([t.active_set_changed(xe) for t in self.contacts])
         if mpi.allreduce(int(changed), op=MPI.MAX):
+            gap = self.active_set_residual(xe)
+            if gap <= self.scene.contact.set_tolerance:
+                self.active_set_accepted += 1
+                return True
             self.active_set_resolves += 1
             for t in self.contacts:
                 t.freeze(xe, self.freeze_margin)
             return False
         return True
+
+    def active_set_residual(self, xe: np.ndarray) -> float:
+        """Collective. Largest nodal force (nN) by which the contact forces on the active
+        set found afresh at xe differ from those of the frozen set the solve used: the
+        residual of the unfrozen problem at a solution of the frozen one."""
+        r = np.zeros_like(xe)
+        for t in self.contacts:
+            t.add_residual(xe, r)  # frozen set
+            t.frozen = False
+            try:
+                r_new = np.zeros_like(xe)
+                t.add_residual(xe, r_new)
+            finally:
+                t.frozen = True
+            r -= r_new
+        n_own = self.store.n_nodes
+        if self.exchange is not None:
+            own = np.empty(3 * n_own)
+            self.exchange.reverse(r, own)
+            own = own.reshape(-1, 3)
+        else:
+            own = r[:n_own]
+        own = own.copy()
+        own.reshape(-1)[self.problem.fixed_dofs] = 0.0
+        local = float(np.abs(own).max()) if own.size else 0.0
+        return float(self.layout.mpi.allreduce(local, op=MPI.MAX))
 
     # -- measurements ---------------------------------------------------------------------
     def cell_rows(self, cell_id: int) -> np.ndarray:

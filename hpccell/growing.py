@@ -52,6 +52,9 @@ class GrowingClusterRun(ClusterRun):
         cells = [(i, meshmod.Mesh(template.nodes + centres[i], template.tets, template.tris, template.node_sets))
                  for i in np.flatnonzero(parts == comm.rank)]
         super().__init__(scene, comm, cells, out_dir=out_dir, prefix=prefix, log=log)
+        # the fraction of an ellipsoid's volume its mesh holds: daughters are sized by it,
+        # so that a division conserves the mesh volume
+        self.fill = meshmod.mesh_volume(template.nodes, template.tets) / (4.0 / 3.0 * np.pi * np.prod(sc.semi_axes()))
         # initial cells start at staggered ages (a deterministic spread over a cycle) so
         # that the first divisions are not synchronous
         self.store.age[:] = [self._initial_age(int(i)) for i in self.store.ids]
@@ -134,7 +137,8 @@ class GrowingClusterRun(ClusterRun):
             if cid in daughters:
                 n0, n1 = st.node_ptr[c], st.node_ptr[c + 1]
                 tets = st.tets[st.tet_ptr[c]:st.tet_ptr[c + 1]] - n0
-                halves, _ = lc.daughter_ellipsoids(st.x[n0:n1], tets)
+                xm = st.x[n0:n1]
+                halves, _ = lc.daughter_ellipsoids(xm, tets, self.fill)
                 for did, (axes, centre, rot) in zip(daughters[cid], halves):
                     m = meshmod.ellipsoid_mesh(axes, sc.mesh.surface_level, sc.mesh.layers, centre=centre,
                                                rotation=rot)
@@ -197,27 +201,30 @@ class GrowingClusterRun(ClusterRun):
         try:
             while t < T.end - 1e-12:
                 t_decide = (m + 1) * interval
-                dt = min(dt, T.dt_max, t_decide - t, T.end - t)
-                res, x_new = self.try_step(t, t + dt)
+                # the step to take: the adaptive Δt, cut short at the next tick or the end
+                # (a cut-short step does not shrink the adaptive Δt that follows)
+                dt = min(dt, T.dt_max)
+                step = min(dt, t_decide - t, T.end - t)
+                res, x_new = self.try_step(t, t + step)
                 its = res.newton_its
                 if x_new is None:
-                    if dt * 0.5 < T.dt_min:
+                    if step * 0.5 < T.dt_min:
                         _, cell_p = self.pressures()
                         ids = self.comm.allgather(list(zip(cell_p.tolist(), self.store.ids.tolist())))
                         worst = sorted((p for q in ids for p in q), reverse=True)[:3]
                         raise StepFailure(
                             f"step {k + 1} (t = {t:.6g} h): the solver failed ({res.reason}"
-                            f"{', a tet inverted (J <= 0)' if res.domain_error else ''}) at Δt = {dt:.3g} h "
+                            f"{', a tet inverted (J <= 0)' if res.domain_error else ''}) at Δt = {step:.3g} h "
                             f"< 2 time.dt_min; highest pressures: "
                             + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst))
-                    dt *= 0.5
+                    dt = step * 0.5
                     continue
                 k += 1
-                self._last = (self.store.x.copy(), dt)
+                self._last = (self.store.x.copy(), step)
                 self.store.x[:] = x_new
-                self.store.age[:] = self._ages_at(dt)
+                self.store.age[:] = self._ages_at(step)
                 self.store.g[:] = self._g_trial
-                t += dt
+                t += step
                 _, cell_p = self.pressures()
                 mean_p, max_p, radius, n_q, _, _ = self.cluster_stats(cell_p)
                 if abs(t - t_decide) <= 1e-9 * max(1.0, t_decide):
@@ -235,7 +242,7 @@ class GrowingClusterRun(ClusterRun):
                     self.write_surfaces(surfaces, t)
                 eta = wall / t * (T.end - t)
                 shell = f"  shell {self.shell_pressure():6.3f} kPa" if sc.confinement.shell_radius > 0 else ""
-                self.log(f"step {k:5d}  cells {self.n_cells_total:5d}  t = {t:7.2f} h  Δt = {dt:.3g} h  "
+                self.log(f"step {k:5d}  cells {self.n_cells_total:5d}  t = {t:7.2f} h  Δt = {step:.3g} h  "
                          f"its {its:3d}  p max {max_p:6.2f} kPa{shell}  quiescent {n_q:4d}  wall {wall:7.1f} s  "
                          f"ETA {eta:6.0f} s")
                 if its <= T.easy_its:

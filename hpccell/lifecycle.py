@@ -160,12 +160,16 @@ def principal_axes(nodes: np.ndarray, tets: np.ndarray):
     return vol, c, w, vecs
 
 
-def daughter_ellipsoids(nodes: np.ndarray, tets: np.ndarray):
+def daughter_ellipsoids(nodes: np.ndarray, tets: np.ndarray, fill: float = 1.0):
     """Hertwig's rule: the cut through the centroid normal to the longest principal axis.
     Each half (the tets whose centroid lies on its side) gets the ellipsoid of its
-    principal axes (a solid ellipsoid's covariance is diag(a², b², c²)/5), scaled to
-    exactly half the mother's volume, and is placed tangent to the cut plane on its side.
+    principal axes (a solid ellipsoid's covariance is diag(a², b², c²)/5), scaled so that
+    a mesh of it holds exactly half the mother's (mesh) volume, and is placed tangent to
+    the cut plane on its side. ``fill`` is the fraction of an ellipsoid's volume its
+    faceted mesh holds (about 0.83 for 42 surface nodes; 1 = the analytic volume).
     Returns [(semi_axes, centre, rotation), (...)] and the cut normal."""
+    if not 0.0 < fill <= 1.0:
+        raise ValueError(f"fill must be in (0, 1], got {fill}")
     vol, c, w, vecs = principal_axes(nodes, tets)
     n = vecs[:, -1]  # the longest axis
     cen = nodes[tets].mean(axis=1)
@@ -174,7 +178,7 @@ def daughter_ellipsoids(nodes: np.ndarray, tets: np.ndarray):
     for s, sign in ((~side, -1.0), (side, 1.0)):
         _, ch, wh, vh = principal_axes(nodes, tets[s])
         axes = np.sqrt(5.0 * np.maximum(wh, 1e-300))
-        axes *= (0.5 * vol / (4.0 / 3.0 * np.pi * np.prod(axes))) ** (1.0 / 3.0)
+        axes *= (0.5 * vol / (fill * 4.0 / 3.0 * np.pi * np.prod(axes))) ** (1.0 / 3.0)
         if np.linalg.det(vh) < 0:
             vh = vh.copy()
             vh[:, 0] = -vh[:, 0]
@@ -184,3 +188,4 @@ def daughter_ellipsoids(nodes: np.ndarray, tets: np.ndarray):
         centre = c + sign * h * n + (ch - c - ((ch - c) @ n) * n)  # lateral offset of the half kept
         out.append((tuple(axes), centre, vh))
     return out, n
+

@@ -110,6 +110,13 @@ class ContactSpec:
                                  doc="nodes closer than this to the other cell when a Newton solve starts keep "
                                      "their closest feature for the solve (unilateral penalty); < 0: only the "
                                      "penetrating nodes, as bilateral springs")
+    set_tolerance: float = param(0.1, unit="nN", ge=0.0,
+                                 doc="a solve whose active set changed at the solution is accepted when no "
+                                     "nodal contact force moves by more than this with the fresh set "
+                                     "(else it is re-solved); 0 = always re-solve")
+    max_step: float = param(0.4, unit="µm", gt=0.0,
+                            doc="cluster runs: Newton steps moving a node farther are shortened by a "
+                                "Levenberg-Marquardt shift (docs/solvers.md); -newton_max_step overrides")
 
 
 @dataclass(frozen=True)

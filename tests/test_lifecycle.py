@@ -44,13 +44,14 @@ def test_hertwig_division_halves_the_volume_across_the_longest_axis():
     vol, c, _, _ = lc.principal_axes(m.nodes, m.tets)
     halves, n = lc.daughter_ellipsoids(m.nodes, m.tets)
     assert abs(abs(n @ rot[:, 0]) - 1) < 1e-6  # the cut is normal to the longest axis
+    fill = vol / (4 / 3 * np.pi * 3.0 * 2.0 * 1.5)  # the mesh's share of its ellipsoid
+    assert fill < 0.98
     ext = []
-    for axes, centre, R in halves:
+    for axes, centre, R in lc.daughter_ellipsoids(m.nodes, m.tets, fill)[0]:
         d = M.ellipsoid_mesh(axes, 2, 2, centre=centre, rotation=R)
-        dv = M.mesh_volume(d.nodes, d.tets)
-        # the daughter mesh is as faceted as the mother's: the same fraction under its ellipsoid
-        assert dv / (0.5 * vol) == pytest.approx(vol / (4 / 3 * np.pi * 3.0 * 2.0 * 1.5), rel=0.01)
-        assert 4 / 3 * np.pi * np.prod(axes) == pytest.approx(0.5 * vol, rel=1e-12)
+        # sized by the fill, the two daughter meshes hold the mother's mesh volume
+        assert M.mesh_volume(d.nodes, d.tets) == pytest.approx(0.5 * vol, rel=0.01)
+        assert fill * 4 / 3 * np.pi * np.prod(axes) == pytest.approx(0.5 * vol, rel=1e-12)
         s = (d.nodes - c) @ n
         ext.append((s.min(), s.max()))
     (lo1, hi1), (lo2, hi2) = sorted(ext)
