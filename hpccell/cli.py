@@ -1,13 +1,17 @@
 """The ``hpccell`` command.
 
     hpccell run SCENE [--out DIR] [--set section.key=value ...] [PETSc options]
+    hpccell run [SCENE] --restart PATH|latest [--out DIR] [--set ...]   continue a checkpoint
+    hpccell info CHECKPOINT             a checkpoint's summary (valid or not, and why)
+    hpccell export CHECKPOINT --npz FILE   its cells as NumPy arrays
     hpccell calibrate --target CURVE.csv [SCENE] [--set ...] [--out DIR]
     hpccell scenes                      list the built-in scenes
     hpccell mesh --set mesh.surface_level=3 --set mesh.layers=4   mesh size and quality
 
 PETSc options (one dash: ``-snes_monitor``, ``-ksp_type cg``, ``-log_view``) go to PETSc
-unchanged. Exit status: 0 done, 2 bad input (scene, file, option), 3 the run stopped
-because a step could not be taken (what was done is kept).
+unchanged. Exit status: 0 done, 2 bad input (scene, file, option, checkpoint), 3 the run
+stopped because a step could not be taken (what was done is kept), 4 the run stopped on
+a signal (SIGTERM, SIGINT, SIGUSR1) after writing a checkpoint: restart it.
 """
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ from pathlib import Path
 
 EXIT_INPUT = 2
 EXIT_STEP = 3
+EXIT_SIGNAL = 4
 
 
 def split_argv(argv: list[str]) -> tuple[list[str], list[str]]:
@@ -50,8 +55,12 @@ def _parser() -> argparse.ArgumentParser:
                                 epilog="PETSc options (-snes_monitor, -ksp_type ..., -log_view) pass through.")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run a scene (built-in name or TOML file)")
-    r.add_argument("scene", help="built-in scene name (see 'hpccell scenes') or path to a TOML file")
+    r.add_argument("scene", nargs="?", help="built-in scene name (see 'hpccell scenes') or path to a TOML file "
+                                            "(with --restart: default the checkpoint's own scene)")
     r.add_argument("--out", help="output folder (default: out/<scene name>)")
+    r.add_argument("--restart", metavar="PATH|latest",
+                   help="continue from a checkpoint file, or the newest valid one in OUT/checkpoints/ "
+                        "(cluster scenes; any number of ranks)")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a scene value (validated like the file)")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -62,6 +71,11 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--out", help="folder for calibration.json and calibration.png")
     c.add_argument("--quiet", action="store_true")
     sub.add_parser("scenes", help="list the built-in scenes")
+    i = sub.add_parser("info", help="summary of a checkpoint file")
+    i.add_argument("checkpoint")
+    e = sub.add_parser("export", help="a checkpoint's cells as a NumPy .npz (cell_id, node_offset, x, age, g, phase)")
+    e.add_argument("checkpoint")
+    e.add_argument("--npz", required=True, help="output file")
     m = sub.add_parser("mesh", help="mesh size and quality of a scene's cell mesh")
     m.add_argument("scene", nargs="?", default="compression")
     m.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
@@ -78,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:16s} {load_scene(name).scene.description}")
         return 0
 
+    if args.command in ("info", "export"):
+        return _checkpoint_tool(args)
+
     import petsc4py
     petsc4py.init([sys.argv[0]] + petsc_args)
     from hpccell.parallel import Log, on_root, world
@@ -85,6 +102,12 @@ def main(argv: list[str] | None = None) -> int:
 
     comm = world()
     log = Log(comm, quiet=getattr(args, "quiet", False))
+    if args.command == "run" and args.restart:
+        return _restart(args, comm, log)
+    if args.scene is None:
+        if comm.rank == 0:
+            print("hpccell: error: run: a SCENE is required (or --restart PATH|latest)", file=sys.stderr)
+        return EXIT_INPUT
     try:
         scene = on_root(comm, load_scene, args.scene, args.overrides)
     except SceneError as exc:
@@ -127,6 +150,63 @@ def _mesh(scene) -> int:
     return 0
 
 
+def _checkpoint_tool(args) -> int:
+    from hpccell import checkpoint as ckpt
+    try:
+        if args.command == "info":
+            print(ckpt.info(args.checkpoint))
+            ok, _ = ckpt.validate(args.checkpoint)
+            return 0 if ok else EXIT_INPUT
+        ckpt.export_npz(args.checkpoint, args.npz)
+        print(f"{args.checkpoint}: cells written to {args.npz}")
+        return 0
+    except (ckpt.CheckpointError, OSError) as exc:
+        print(f"hpccell: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+
+
+def _restart(args, comm, log) -> int:
+    """``run --restart PATH|latest``: the checkpoint's scene (or SCENE's, with --set
+    overrides either way), its cells on this many ranks, the output series continued."""
+    from hpccell import checkpoint as ckpt
+    from hpccell.parallel import on_root
+    from hpccell.scene import SceneError, load_scene, load_scene_text
+
+    def fail(msg):
+        if comm.rank == 0:
+            print(f"hpccell: error: {msg}", file=sys.stderr)
+        return EXIT_INPUT
+
+    path = args.restart
+    if path == "latest":
+        if args.out is None and args.scene is None:
+            return fail("--restart latest needs --out DIR (the run's output folder) or SCENE")
+        folder = Path(args.out) if args.out else None
+        if folder is None:
+            try:
+                folder = Path("out") / on_root(comm, load_scene, args.scene, []).scene.name
+            except SceneError as exc:
+                return fail(str(exc))
+        path = ckpt.latest(folder / "checkpoints", comm)
+        if path is None:
+            return fail(f"--restart latest: no valid checkpoint in {folder / 'checkpoints'}/")
+    try:
+        meta = ckpt.read_meta(path, comm)
+    except (ckpt.CheckpointError, OSError) as exc:
+        return fail(f"--restart {path}: {exc}")
+    try:
+        scene = on_root(comm, load_scene, args.scene, args.overrides) if args.scene else \
+            on_root(comm, load_scene_text, meta["scene"], f"the scene stored in {path}", args.overrides)
+    except SceneError as exc:
+        return fail(str(exc))
+    if scene.scene.kind != "cluster":
+        return fail(f"--restart: scene kind {scene.scene.kind!r}; only cluster runs write checkpoints")
+    if args.out is None:
+        args.out = str(Path(path).resolve().parent.parent)
+    args.restart_path = path
+    return _run(scene, args, comm, log)
+
+
 def _run(scene, args, comm, log) -> int:
     from hpccell.parallel import on_root
     from hpccell.simulation import CompressionRun, StepFailure
@@ -146,8 +226,14 @@ def _run(scene, args, comm, log) -> int:
         from hpccell.lattice import LatticeRun
         run = LatticeRun(scene, comm, out, log=log)
     elif scene.scene.kind == "cluster":
+        from hpccell import checkpoint as ckpt
         from hpccell.growing import GrowingClusterRun
-        run = GrowingClusterRun(scene, comm, out, log=log)
+        try:
+            run = GrowingClusterRun(scene, comm, out, log=log, restart=getattr(args, "restart_path", None))
+        except ckpt.CheckpointError as exc:
+            if comm.rank == 0:
+                print(f"hpccell: error: --restart: {exc}", file=sys.stderr)
+            return EXIT_INPUT
     else:
         run = CompressionRun(scene, comm, out, log=log)
     status = 0
@@ -157,6 +243,8 @@ def _run(scene, args, comm, log) -> int:
         log(f"hpccell: run stopped: {exc}")
         on_root(comm, lambda: (out / "FAILED").write_text(str(exc) + "\n", encoding="utf-8"))
         status = EXIT_STEP
+    if getattr(run, "stopped_by", None):
+        status = EXIT_SIGNAL
     run.write_summary()
     two = scene.scene.kind == "two_cells"
     if scene.scene.kind == "cluster":

@@ -14,6 +14,7 @@ moved farther, or whose contact set changed, is solved again with fresh candidat
 """
 from __future__ import annotations
 
+import hashlib
 import time
 from pathlib import Path
 
@@ -52,13 +53,21 @@ def initial_parts(comm, centres: np.ndarray, radii: np.ndarray, weights: np.ndar
     return comm.bcast(parts, root=0)
 
 
+#: a solution whose re-solves cycle (its fresh active set was frozen before in the step)
+#: is accepted when the contact forces of the two sets differ by at most this fraction of
+#: the largest nodal contact force
+CYCLE_RTOL = 0.3
+
+
 class ClusterRun(QuasiStaticRun):
     """Collective. ``cells``: this rank's own cells as (global id, mesh) pairs. The
     scene's constraints apply to every cell's named node sets; subclasses add loads
     (``_constraints``) and measurements."""
 
     def __init__(self, scene: Scene, comm, cells: list, out_dir: str | Path | None = None, prefix: str = "",
-                 log: Log | None = None):
+                 log: Log | None = None, template: meshmod.Mesh | None = None):
+        """``template``: the mesh that sets the mesh size h (κ_p = factor · E / h) and the
+        quality report; default the first cell (a restarted run passes the scene's)."""
         self.scene = sc = scene
         self.comm = comm
         self.out = Path(out_dir) if out_dir is not None else None
@@ -66,7 +75,7 @@ class ClusterRun(QuasiStaticRun):
         self.prefix = prefix
         cells = sorted(cells, key=lambda c: c[0])
         self.n_cells_total = int(comm.allreduce(len(cells)))
-        first = cells[0][1] if cells else None
+        first = template if template is not None else (cells[0][1] if cells else None)
         h = meshmod.mean_surface_edge(first.nodes, first.tris) if first is not None else 0.0
         self.h = float(comm.allreduce(h, op=MPI.MAX))
         E, _ = young_poisson(sc.material.lam, sc.material.mu)
@@ -280,6 +289,7 @@ class ClusterRun(QuasiStaticRun):
         self.solver.reset_pattern(self.exchange)
 
     def _before_solve(self, x: np.ndarray) -> None:
+        self._sets_seen = set()
         self._refresh(x)
         xe = self.ext_positions(x)
         for t in self.contacts:
@@ -298,8 +308,18 @@ class ClusterRun(QuasiStaticRun):
         xe = self.ext_positions(x_new)
         changed = any([t.active_set_changed(xe) for t in self.contacts])
         if mpi.allreduce(int(changed), op=MPI.MAX):
-            gap = self.active_set_residual(xe)
-            if gap <= self.scene.contact.set_tolerance:
+            gap, f_max = self.active_set_residual(xe)
+            c = self.scene.contact
+            # a set seen before in this step: the re-solves cycle (a node flipping between
+            # two features of a coarse surface); no set is consistent at this resolution
+            h = hashlib.sha1()
+            for t in self.contacts:
+                for a in t._find(xe)[:3]:
+                    h.update(np.ascontiguousarray(a).tobytes())
+            key = h.digest()
+            cycling = bool(mpi.allreduce(int(key in self._sets_seen), op=MPI.MAX))
+            self._sets_seen.add(key)
+            if gap <= max(c.set_tolerance, c.set_rtol * f_max) or (cycling and gap <= CYCLE_RTOL * f_max):
                 self.active_set_accepted += 1
                 return True
             self.active_set_resolves += 1
@@ -308,31 +328,32 @@ class ClusterRun(QuasiStaticRun):
             return False
         return True
 
-    def active_set_residual(self, xe: np.ndarray) -> float:
-        """Collective. Largest nodal force (nN) by which the contact forces on the active
-        set found afresh at xe differ from those of the frozen set the solve used: the
-        residual of the unfrozen problem at a solution of the frozen one."""
+    def active_set_residual(self, xe: np.ndarray) -> tuple[float, float]:
+        """Collective. (largest nodal force by which the contact forces on the active set
+        found afresh at xe differ from those of the frozen set the solve used, i.e. the
+        residual of the unfrozen problem at a solution of the frozen one; largest nodal
+        contact force on the fresh set), both in nN."""
         r = np.zeros_like(xe)
+        r_new = np.zeros_like(xe)
         for t in self.contacts:
             t.add_residual(xe, r)  # frozen set
             t.frozen = False
             try:
-                r_new = np.zeros_like(xe)
                 t.add_residual(xe, r_new)
             finally:
                 t.frozen = True
-            r -= r_new
         n_own = self.store.n_nodes
-        if self.exchange is not None:
-            own = np.empty(3 * n_own)
-            self.exchange.reverse(r, own)
-            own = own.reshape(-1, 3)
-        else:
-            own = r[:n_own]
-        own = own.copy()
-        own.reshape(-1)[self.problem.fixed_dofs] = 0.0
-        local = float(np.abs(own).max()) if own.size else 0.0
-        return float(self.layout.mpi.allreduce(local, op=MPI.MAX))
+        out = []
+        for v in (r - r_new, r_new):
+            if self.exchange is not None:
+                own = np.empty(3 * n_own)
+                self.exchange.reverse(v, own)
+                own = own.reshape(-1, 3)
+            else:
+                own = v[:n_own].copy()
+            own.reshape(-1)[self.problem.fixed_dofs] = 0.0
+            out.append(float(np.linalg.norm(own, axis=1).max()) if own.size else 0.0)
+        return tuple(float(v) for v in self.layout.mpi.allreduce(np.array(out), op=MPI.MAX))
 
     # -- measurements ---------------------------------------------------------------------
     def cell_rows(self, cell_id: int) -> np.ndarray:

@@ -19,15 +19,20 @@ per-cell id, age, pressure, phase and owner rank, ``summary.json``.
 from __future__ import annotations
 
 import csv
+import signal
 import time
 from pathlib import Path
 
 import numpy as np
+from mpi4py import MPI
 
+from hpccell import __version__
+from hpccell import checkpoint as ckpt
 from hpccell import lifecycle as lc
 from hpccell import mesh as meshmod
 from hpccell.cluster import ClusterRun, _store_from_packs, initial_parts
 from hpccell.parallel import Log, on_root
+from hpccell.petsc import event
 from hpccell.physics.base import TermContext
 from hpccell.physics.growth import growth_factor
 from hpccell.scene import Scene
@@ -39,43 +44,123 @@ SERIES_COLUMNS = ("time", "n_cells", "n_divisions", "n_deaths", "n_quiescent", "
 
 class GrowingClusterRun(ClusterRun):
     def __init__(self, scene: Scene, comm, out_dir: str | Path | None = None, prefix: str = "",
-                 log: Log | None = None):
+                 log: Log | None = None, restart: str | Path | None = None):
+        """``restart``: a checkpoint to continue from (its cells are distributed by the
+        owners it recorded when the rank count is the same, else by METIS)."""
         sc = scene
         self.rates = lc.Rates.from_scene(sc.lifecycle)
         n0 = sc.cluster.initial_cells
         R = sc.radius
-        centres = np.column_stack([np.arange(n0) * 2.0 * R, np.zeros(n0), np.zeros(n0)])
         template = meshmod.ellipsoid_mesh(sc.semi_axes(), sc.mesh.surface_level, sc.mesh.layers)
         reach = (sc.adhesion.delta0 if sc.adhesion.kappa > 0 else 0.0) + sc.contact.skin
-        parts = initial_parts(comm, centres, np.full(n0, R), np.full(n0, 3 * template.n_nodes), reach) \
-            if comm.size > 1 else np.zeros(n0, np.int64)
-        cells = [(i, meshmod.Mesh(template.nodes + centres[i], template.tets, template.tris, template.node_sets))
-                 for i in np.flatnonzero(parts == comm.rank)]
-        super().__init__(scene, comm, cells, out_dir=out_dir, prefix=prefix, log=log)
+        self._resume = None
+        packs = None
+        if restart is None:
+            centres = np.column_stack([np.arange(n0) * 2.0 * R, np.zeros(n0), np.zeros(n0)])
+            parts = initial_parts(comm, centres, np.full(n0, R), np.full(n0, 3 * template.n_nodes), reach) \
+                if comm.size > 1 else np.zeros(n0, np.int64)
+            cells = [(i, meshmod.Mesh(template.nodes + centres[i], template.tets, template.tris, template.node_sets))
+                     for i in np.flatnonzero(parts == comm.rank)]
+        else:
+            meta = ckpt.read_meta(restart, comm)
+            ids = np.asarray(meta["cell_id"], np.int64)
+            owners = np.asarray(meta.get("owners", []), np.int64)
+            if meta["n_ranks_written"] == comm.size and len(owners) == len(ids):
+                parts = owners  # the same ranks as the run that wrote it: bit for bit
+            elif comm.size > 1:
+                parts = initial_parts(comm, np.asarray(meta["centroid"]), np.asarray(meta["radius"]),
+                                      3 * np.asarray(meta["n_nodes"], np.int64), reach)
+            else:
+                parts = np.zeros(len(ids), np.int64)
+            packs = ckpt.read_cells(restart, comm, ids[parts == comm.rank].tolist())
+            cells = [(p["id"], meshmod.Mesh(p["X"], p["tets"], p["tris"], p["sets"])) for p in packs]
+            self._resume = meta
+            self._resume["path"] = str(restart)
+        super().__init__(scene, comm, cells, out_dir=out_dir, prefix=prefix, log=log, template=template)
         # the fraction of an ellipsoid's volume its mesh holds: daughters are sized by it,
         # so that a division conserves the mesh volume
         self.fill = meshmod.mesh_volume(template.nodes, template.tets) / (4.0 / 3.0 * np.pi * np.prod(sc.semi_axes()))
-        # initial cells start at staggered ages (a deterministic spread over a cycle) so
-        # that the first divisions are not synchronous
-        self.store.age[:] = [self._initial_age(int(i)) for i in self.store.ids]
-        self.next_id = n0
-        self.lineage = {i: [i, -1, 0.0, ""] for i in range(n0)}  # id -> [id, parent, birth, death]
-        self.n_divisions = self.n_deaths = 0
         self.events: list[tuple] = []  # (step, time, kind, cell id, daughters)
         self.series_rows: list[tuple] = []
+        if packs is None:
+            # initial cells start at staggered ages (a deterministic spread over a cycle)
+            # so that the first divisions are not synchronous
+            self.store.age[:] = [self._initial_age(int(i)) for i in self.store.ids]
+            self.next_id = n0
+            self.lineage = {i: [i, -1, 0.0, ""] for i in range(n0)}  # id -> [id, parent, birth, death]
+            self.n_divisions = self.n_deaths = 0
+        else:
+            m = self._resume
+            self.next_id = int(m["next_id"])
+            self.lineage = {int(r[0]): [int(r[0]), int(r[1]), float(r[2]), r[3]] for r in m["lineage"]}
+            self.n_divisions, self.n_deaths = int(m["n_divisions"]), int(m["n_deaths"])
+            self.events = [tuple(e) for e in m["events"]]
+            self.series_rows = [tuple(r) for r in m["series_rows"]]
+            self.migrations = int(m.get("migrations", 0))
+            has_last = m["dt_last"] is not None
+            self._last = (None, m["dt_last"]) if has_last else None
+            xl = np.concatenate([p["x_last"] for p in packs]) if has_last and packs else (
+                np.empty((0, 3)) if has_last else None)
+            self._build(_store_from_packs(packs, sc), xl)
 
     def _extra_terms(self, store) -> list:
-        """The confining shell (``confinement.shell_radius`` > 0) on every own surface node."""
+        """The confining shell (``confinement.shell_radius`` > 0) on every own surface
+        node, and the external pressure (``confinement.external_pressure`` > 0) on the
+        exposed ones."""
         sc = self.scene
-        if sc.confinement.shell_radius <= 0:
-            self.shell = None
-            return []
-        from hpccell.physics.shell import Shell
-        surf = store.node_sets["surface"]
-        n0 = sc.cluster.initial_cells
-        self.shell = Shell(surf, store.reference_nodal_areas()[surf], ((n0 - 1) * sc.radius, 0.0, 0.0),
-                           sc.confinement.shell_radius, self.kappa_p)
-        return [self.shell]
+        terms = []
+        self.shell = self.ext_pressure = None
+        if sc.confinement.shell_radius > 0:
+            from hpccell.physics.shell import Shell
+            surf = store.node_sets["surface"]
+            n0 = sc.cluster.initial_cells
+            self.shell = Shell(surf, store.reference_nodal_areas()[surf], ((n0 - 1) * sc.radius, 0.0, 0.0),
+                               sc.confinement.shell_radius, self.kappa_p)
+            terms.append(self.shell)
+        if sc.confinement.external_pressure > 0:
+            from hpccell.physics.pressure import ExternalPressure
+            self.ext_pressure = ExternalPressure(store.n_nodes, store.tris, sc.confinement.external_pressure)
+            terms.append(self.ext_pressure)
+        return terms
+
+    def _before_solve(self, x: np.ndarray) -> None:
+        super()._before_solve(x)
+        if getattr(self, "ext_pressure", None) is not None:
+            self.ext_pressure.set_load(x, self.exposed_nodes(x))
+
+    def exposed_nodes(self, x: np.ndarray) -> np.ndarray:
+        """Collective. Per own node: on the surface, with no other cell's surface node or
+        triangle centre within ``confinement.exposure_distance`` (capped at the halo's
+        reach). Every rank marks the nodes it sees covered, own or ghost; the marks on
+        ghosts go to their owners, so the answer does not depend on the ranks."""
+        from scipy.spatial import cKDTree
+        st = self.store
+        n_own = st.n_nodes
+        surf_own = np.zeros(n_own, bool)
+        surf_own[st.tris.ravel()] = True
+        if self.n_cells_total < 2 or not hasattr(self, "ext_tris"):
+            return surf_own
+        r = min(self.scene.confinement.exposure_distance, self.reach)
+        xe = self.ext_positions(x)
+        tris = self.ext_tris
+        nodes = np.unique(tris.ravel())
+        node_cell = np.searchsorted(self.ext_node_ptr, nodes, side="right") - 1
+        tri_cell = np.repeat(np.arange(len(self.ext_ids)), np.diff(self.ext_tri_ptr))
+        pts = np.concatenate([xe[nodes], xe[tris].mean(axis=1)])
+        lab = np.concatenate([node_cell, tri_cell])
+        pairs = cKDTree(pts).query_pairs(r, output_type="ndarray")
+        pairs = pairs[lab[pairs[:, 0]] != lab[pairs[:, 1]]] if len(pairs) else pairs
+        ends = pairs.ravel()
+        ends = ends[ends < len(nodes)]
+        count = np.zeros((len(xe), 3))
+        np.add.at(count[:, 0], nodes[ends], 1.0)
+        if self.exchange is not None:
+            own = np.empty(3 * n_own)
+            self.exchange.reverse(count, own)
+            covered = own.reshape(-1, 3)[:, 0] > 0
+        else:
+            covered = count[:n_own, 0] > 0
+        return surf_own & ~covered
 
     def shell_pressure(self) -> float:
         """Collective. Pressure of the cells on the confining shell (kPa; 0 without one)."""
@@ -186,18 +271,32 @@ class GrowingClusterRun(ClusterRun):
 
     # -- the run ------------------------------------------------------------------------
     def run(self, writers: bool = True, stop_cells: int | None = None) -> list[tuple]:
-        """Collective. From t = 0 to ``time.end`` (or until ``stop_cells`` cells); raises
-        StepFailure at Δt_min."""
+        """Collective. From t = 0 (or the checkpoint it was built from) to ``time.end`` (or
+        until ``stop_cells`` cells). Checkpoints (``[checkpoint]``) go to OUT/checkpoints/:
+        every N steps, every T minutes, at the end, before a StepFailure at Δt_min is
+        raised, and on SIGTERM/SIGINT/SIGUSR1, after which the run returns with
+        ``self.stopped_by`` set to the signal's name."""
         sc = self.scene
         T = sc.time
-        series, surfaces = self.open_writers(writers, "series.csv", SERIES_COLUMNS)
+        C = sc.checkpoint
+        resume = self._resume
+        series, surfaces = self._open_writers(writers, resume)
         self.log(f"{sc.scene.name}: {self.n_cells_total} cell(s) of {self.quality}; division hazard above "
                  f"a_min = {self.rates.min_age:g} h ({self.rates.cycle}), implied doubling time "
-                 f"{np.log(2) / self.rates.growth_rate():.1f} h; {self.comm.size} rank(s); to t = {T.end:g} h")
-        wall0 = time.perf_counter()
-        t, dt, k = 0.0, T.dt, 0
+                 f"{np.log(2) / self.rates.growth_rate():.1f} h; {self.comm.size} rank(s); to t = {T.end:g} h"
+                 + (f"; restarted from {resume['path']} (t = {resume['time']:g} h, step {resume['step']}, written "
+                    f"on {resume['n_ranks_written']} rank(s))" if resume else ""))
+        wall0 = time.perf_counter() - (resume["wall_s"] if resume else 0.0)
+        if resume:
+            t, dt, k, m = float(resume["time"]), float(resume["dt"]), int(resume["step"]), int(resume["tick"])
+        else:
+            t, dt, k = 0.0, T.dt, 0
+            m = 0  # decisions taken so far; the next one is at (m + 1) * interval
         interval = sc.lifecycle.interval
-        m = 0  # decisions taken so far; the next one is at (m + 1) * interval
+        self.stopped_by = None
+        self._signal = None
+        old_handlers = self._install_signal_handlers()
+        last_ckpt = time.perf_counter()
         try:
             while t < T.end - 1e-12:
                 t_decide = (m + 1) * interval
@@ -212,11 +311,14 @@ class GrowingClusterRun(ClusterRun):
                         _, cell_p = self.pressures()
                         ids = self.comm.allgather(list(zip(cell_p.tolist(), self.store.ids.tolist())))
                         worst = sorted((p for q in ids for p in q), reverse=True)[:3]
-                        raise StepFailure(
-                            f"step {k + 1} (t = {t:.6g} h): the solver failed ({res.reason}"
-                            f"{', a tet inverted (J <= 0)' if res.domain_error else ''}) at Δt = {step:.3g} h "
-                            f"< 2 time.dt_min; highest pressures: "
-                            + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst))
+                        msg = (f"step {k + 1} (t = {t:.6g} h): the solver failed ({res.reason}"
+                               f"{', a tet inverted (J <= 0)' if res.domain_error else ''}) at Δt = {step:.3g} h "
+                               f"< 2 time.dt_min; highest pressures: "
+                               + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst))
+                        path = self.write_checkpoint(t, dt, k, m, time.perf_counter() - wall0, surfaces)
+                        if path is not None:
+                            msg += f"; the last accepted state is in {path}"
+                        raise StepFailure(msg)
                     dt = step * 0.5
                     continue
                 k += 1
@@ -248,14 +350,98 @@ class GrowingClusterRun(ClusterRun):
                 if its <= T.easy_its:
                     dt *= T.grow
                 self.maybe_rebalance(k)
+                done = t >= T.end - 1e-12 or (stop_cells is not None and self.n_cells_total >= stop_cells)
+                # the triggers, agreed on by every rank (rank 0's clock, any rank's signal)
+                sig = self.comm.allreduce(self._signal or "", op=MPI.MAX) if self.comm.size > 1 else (
+                    self._signal or "")
+                by_time = C.minutes > 0 and self.comm.bcast(time.perf_counter() - last_ckpt >= 60.0 * C.minutes)
+                if (C.every > 0 and k % C.every == 0) or by_time or sig or (done and (C.every or C.minutes)):
+                    path = self.write_checkpoint(t, dt, k, m, time.perf_counter() - wall0, surfaces)
+                    last_ckpt = time.perf_counter()
+                    if path is not None:
+                        self.log(f"checkpoint {path} (step {k}, t = {t:g} h)")
+                if sig:
+                    self.stopped_by = sig
+                    self.log(f"{sig}: stopped after step {k} (t = {t:g} h) with a checkpoint; continue with "
+                             f"`hpccell run --restart latest --out {self.out}`")
+                    break
                 if stop_cells is not None and self.n_cells_total >= stop_cells:
                     break
         finally:
+            self._restore_signal_handlers(old_handlers)
             if series is not None:
                 series.close()
             if writers and self.out is not None:
                 self.write_lineage()
         return self.events
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def _open_writers(self, writers: bool, resume):
+        """The series and ParaView writers; after a restart they carry on from the rows and
+        ParaView steps the checkpoint recorded (later rows of an interrupted run go)."""
+        if resume is None:
+            return self.open_writers(writers, "series.csv", SERIES_COLUMNS)
+        if not writers or self.out is None:
+            return None, None
+        from hpccell.io.series import CSVSeries
+        from hpccell.io.xdmf import SurfaceSeries
+        series = CSVSeries(self.comm, self.out / "series.csv", SERIES_COLUMNS)
+        for row in self.series_rows:
+            series.append(row)
+        surfaces = None
+        if self.scene.output.every > 0:
+            on_root(self.comm, lambda: (self.out / "paraview").mkdir(exist_ok=True))
+            surfaces = SurfaceSeries(self.comm, self.out / "paraview", "cells")
+            surfaces.steps = [(float(a), str(b)) for a, b in resume.get("surfaces", [])]
+        return series, surfaces
+
+    def _install_signal_handlers(self):
+        def handler(signum, frame):
+            self._signal = signal.Signals(signum).name
+        old = {}
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
+            try:
+                old[sig] = signal.signal(sig, handler)
+            except ValueError:  # not the main thread: no handlers (checkpoints by steps/time only)
+                pass
+        return old
+
+    @staticmethod
+    def _restore_signal_handlers(old) -> None:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+    def write_checkpoint(self, t: float, dt: float, k: int, m: int, wall: float, surfaces=None) -> Path | None:
+        """Collective. A checkpoint of the state after step k in OUT/checkpoints/ (None
+        without an output folder). The cells are rebuilt from exactly what is written
+        (layout, candidate lists, solver), so a run restarted from it on the same ranks
+        continues bit for bit like this one."""
+        if self.out is None:
+            return None
+        st, sc = self.store, self.scene
+        x_last = self._last[0] if self._last is not None else None
+        packs = []
+        for c in range(st.n_cells):
+            p = self._pack(c, x_last)
+            p["parent"], p["birth_time"] = self.lineage[p["id"]][1], self.lineage[p["id"]][2]
+            packs.append(p)
+        dt_last = self._last[1] if self._last is not None else None
+        self._build(_store_from_packs(packs, sc), None if x_last is None else x_last.copy())
+        owned = self.comm.allgather(self.store.ids.tolist())
+        owners = {i: r for r, ids in enumerate(owned) for i in ids}
+        meta = {"time": t, "dt": dt, "step": k, "tick": m, "seed": self.rates.seed, "next_id": self.next_id,
+                "n_divisions": self.n_divisions, "n_deaths": self.n_deaths, "events": [list(e) for e in self.events],
+                "lineage": [self.lineage[i] for i in sorted(self.lineage)],
+                "series_rows": [list(r) for r in self.series_rows], "wall_s": wall, "dt_last": dt_last,
+                "owners": [owners[i] for i in sorted(owners)], "migrations": self.migrations,
+                "surfaces": [list(s) for s in surfaces.steps] if surfaces is not None else [],
+                "scene": sc.to_toml(), "code_version": __version__}
+        ev = event("Checkpoint")
+        ev.begin()
+        try:
+            return ckpt.write(self.out / "checkpoints", self.comm, k, meta, packs, keep=sc.checkpoint.keep)
+        finally:
+            ev.end()
 
     def write_lineage(self) -> None:
         def write():
@@ -273,4 +459,4 @@ class GrowingClusterRun(ClusterRun):
                 "newton_its": int(sum(r[8] for r in rows)), "time_h": rows[-1][0] if rows else 0.0,
                 "implied_doubling_time_h": float(np.log(2) / self.rates.growth_rate()),
                 "wall_s": rows[-1][-1] if rows else 0.0, "migrations": self.migrations,
-                "shell_pressure_kPa": self.shell_pressure()}
+                "shell_pressure_kPa": self.shell_pressure(), "stopped_by": getattr(self, "stopped_by", None)}

@@ -114,6 +114,9 @@ class ContactSpec:
                                  doc="a solve whose active set changed at the solution is accepted when no "
                                      "nodal contact force moves by more than this with the fresh set "
                                      "(else it is re-solved); 0 = always re-solve")
+    set_rtol: float = param(0.02, ge=0.0,
+                            doc="... or by no more than this fraction of the largest nodal contact force "
+                                "(re-solves that cycle between two sets are accepted up to 0.3 of it, cluster.CYCLE_RTOL)")
     max_step: float = param(0.4, unit="µm", gt=0.0,
                             doc="cluster runs: Newton steps moving a node farther are shortened by a "
                                 "Levenberg-Marquardt shift (docs/solvers.md); -newton_max_step overrides")
@@ -169,6 +172,22 @@ class ClusterSpec:
 class Confinement:
     shell_radius: float = param(0.0, unit="µm", ge=0.0,
                                 doc="rigid spherical shell around the cluster's start (0 = none; cluster)")
+    external_pressure: float = param(0.0, unit="kPa", ge=0.0,
+                                     doc="pressure on the cluster's exposed surface, a dead load per step "
+                                         "(0 = none; cluster)")
+    exposure_distance: float = param(0.8, unit="µm", gt=0.0,
+                                     doc="a surface node is exposed to the external pressure when no other "
+                                         "cell's surface node or triangle centre is this close (at most "
+                                         "adhesion.delta0 + contact.skin, the halo's reach)")
+
+
+@dataclass(frozen=True)
+class CheckpointSpec:
+    every: int = param(0, ge=0, doc="write a checkpoint every N steps (0 = not by steps; cluster)")
+    minutes: float = param(0.0, unit="min", ge=0.0,
+                           doc="... and every T wall-clock minutes (0 = not by time); also on SIGTERM, "
+                               "SIGINT, SIGUSR1, at the end and when a step cannot be taken")
+    keep: int = param(3, ge=1, doc="the newest K checkpoints are kept in OUT/checkpoints/")
 
 
 @dataclass(frozen=True)
@@ -223,6 +242,7 @@ class Scene:
     time: TimeSpec = field(default_factory=TimeSpec)
     cluster: ClusterSpec = field(default_factory=ClusterSpec)
     confinement: Confinement = field(default_factory=Confinement)
+    checkpoint: CheckpointSpec = field(default_factory=CheckpointSpec)
     loading: Loading = field(default_factory=Loading)
     constraints: Constraints = field(default_factory=Constraints)
     output: Output = field(default_factory=Output)
@@ -335,6 +355,11 @@ def resolve(name_or_path: str) -> tuple[str, str]:
 def load_scene(name_or_path: str, overrides: list[str] = ()) -> Scene:
     """Parse, apply ``section.key=value`` overrides, validate; raise SceneError."""
     label, text = resolve(name_or_path)
+    return load_scene_text(text, label, overrides)
+
+
+def load_scene_text(text: str, label: str, overrides: list[str] = ()) -> Scene:
+    """A scene from TOML text (e.g. the one a checkpoint stored); as :func:`load_scene`."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
