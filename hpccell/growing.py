@@ -104,63 +104,17 @@ class GrowingClusterRun(ClusterRun):
             self._build(_store_from_packs(packs, sc), xl)
 
     def _extra_terms(self, store) -> list:
-        """The confining shell (``confinement.shell_radius`` > 0) on every own surface
-        node, and the external pressure (``confinement.external_pressure`` > 0) on the
-        exposed ones."""
+        """The confining shell (``confinement.shell_radius`` > 0) on every own surface node."""
         sc = self.scene
-        terms = []
-        self.shell = self.ext_pressure = None
-        if sc.confinement.shell_radius > 0:
-            from hpccell.physics.shell import Shell
-            surf = store.node_sets["surface"]
-            n0 = sc.cluster.initial_cells
-            self.shell = Shell(surf, store.reference_nodal_areas()[surf], ((n0 - 1) * sc.radius, 0.0, 0.0),
-                               sc.confinement.shell_radius, self.kappa_p)
-            terms.append(self.shell)
-        if sc.confinement.external_pressure > 0:
-            from hpccell.physics.pressure import ExternalPressure
-            self.ext_pressure = ExternalPressure(store.n_nodes, store.tris, sc.confinement.external_pressure)
-            terms.append(self.ext_pressure)
-        return terms
-
-    def _before_solve(self, x: np.ndarray) -> None:
-        super()._before_solve(x)
-        if getattr(self, "ext_pressure", None) is not None:
-            self.ext_pressure.set_load(x, self.exposed_nodes(x))
-
-    def exposed_nodes(self, x: np.ndarray) -> np.ndarray:
-        """Collective. Per own node: on the surface, with no other cell's surface node or
-        triangle centre within ``confinement.exposure_distance`` (capped at the halo's
-        reach). Every rank marks the nodes it sees covered, own or ghost; the marks on
-        ghosts go to their owners, so the answer does not depend on the ranks."""
-        from scipy.spatial import cKDTree
-        st = self.store
-        n_own = st.n_nodes
-        surf_own = np.zeros(n_own, bool)
-        surf_own[st.tris.ravel()] = True
-        if self.n_cells_total < 2 or not hasattr(self, "ext_tris"):
-            return surf_own
-        r = min(self.scene.confinement.exposure_distance, self.reach)
-        xe = self.ext_positions(x)
-        tris = self.ext_tris
-        nodes = np.unique(tris.ravel())
-        node_cell = np.searchsorted(self.ext_node_ptr, nodes, side="right") - 1
-        tri_cell = np.repeat(np.arange(len(self.ext_ids)), np.diff(self.ext_tri_ptr))
-        pts = np.concatenate([xe[nodes], xe[tris].mean(axis=1)])
-        lab = np.concatenate([node_cell, tri_cell])
-        pairs = cKDTree(pts).query_pairs(r, output_type="ndarray")
-        pairs = pairs[lab[pairs[:, 0]] != lab[pairs[:, 1]]] if len(pairs) else pairs
-        ends = pairs.ravel()
-        ends = ends[ends < len(nodes)]
-        count = np.zeros((len(xe), 3))
-        np.add.at(count[:, 0], nodes[ends], 1.0)
-        if self.exchange is not None:
-            own = np.empty(3 * n_own)
-            self.exchange.reverse(count, own)
-            covered = own.reshape(-1, 3)[:, 0] > 0
-        else:
-            covered = count[:n_own, 0] > 0
-        return surf_own & ~covered
+        if sc.confinement.shell_radius <= 0:
+            self.shell = None
+            return []
+        from hpccell.physics.shell import Shell
+        surf = store.node_sets["surface"]
+        n0 = sc.cluster.initial_cells
+        self.shell = Shell(surf, store.reference_nodal_areas()[surf], ((n0 - 1) * sc.radius, 0.0, 0.0),
+                           sc.confinement.shell_radius, self.kappa_p)
+        return [self.shell]
 
     def shell_pressure(self) -> float:
         """Collective. Pressure of the cells on the confining shell (kPa; 0 without one)."""

@@ -172,13 +172,6 @@ class ClusterSpec:
 class Confinement:
     shell_radius: float = param(0.0, unit="µm", ge=0.0,
                                 doc="rigid spherical shell around the cluster's start (0 = none; cluster)")
-    external_pressure: float = param(0.0, unit="kPa", ge=0.0,
-                                     doc="pressure on the cluster's exposed surface, a dead load per step "
-                                         "(0 = none; cluster)")
-    exposure_distance: float = param(0.8, unit="µm", gt=0.0,
-                                     doc="a surface node is exposed to the external pressure when no other "
-                                         "cell's surface node or triangle centre is this close (at most "
-                                         "adhesion.delta0 + contact.skin, the halo's reach)")
 
 
 @dataclass(frozen=True)
