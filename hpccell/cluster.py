@@ -353,7 +353,8 @@ class ClusterRun(QuasiStaticRun):
                 own = v[:n_own].copy()
             own.reshape(-1)[self.problem.fixed_dofs] = 0.0
             out.append(float(np.linalg.norm(own, axis=1).max()) if own.size else 0.0)
-        return tuple(float(v) for v in self.layout.mpi.allreduce(np.array(out), op=MPI.MAX))
+        mpi = self.layout.mpi
+        return float(mpi.allreduce(out[0], op=MPI.MAX)), float(mpi.allreduce(out[1], op=MPI.MAX))
 
     # -- measurements ---------------------------------------------------------------------
     def cell_rows(self, cell_id: int) -> np.ndarray:

@@ -121,6 +121,11 @@ class NonlinearSolver:
             opts = PETSc.Options(ksp.getOptionsPrefix() or "")
             if not opts.hasName("pc_factor_mat_solver_type"):
                 opts["pc_factor_mat_solver_type"] = "mumps"
+            # null-pivot detection: the tangent of loosely held cells (just after a
+            # division) can be singular to round-off; without it parallel LDLᵀ stops with
+            # DIVERGED_LINEAR_SOLVE (a 16-cell cluster on 2 ranks at t = 46.5 h)
+            if not opts.hasName("mat_mumps_icntl_24"):
+                opts["mat_mumps_icntl_24"] = 1
         elif self.mpi.size == 1:
             pc.setType("lu")
         elif has_package("superlu_dist"):

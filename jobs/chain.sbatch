@@ -1,0 +1,40 @@
+#!/bin/bash
+# A self-resubmitting chain for long growth runs: each job runs until its time limit is
+# near, Slurm sends SIGUSR1 (--signal), mpirun forwards it, hpccell writes a checkpoint
+# and exits with status 4; the job then resubmits itself, and the next one restarts from
+# the newest valid checkpoint, until the scene's time.end is reached (status 0).
+#   sbatch --ntasks=2 --time=02:00:00 --export=ALL,SCENE=cluster,OUT=out/chain jobs/chain.sbatch
+# SCENE, OUT, HPCCELL_ARGS (e.g. "--set time.end=200"), MAX_JOBS (default 50) as in
+# jobs/slurm.sbatch. Any other failure (status 2 bad input, 3 a step that cannot be taken)
+# ends the chain.
+#SBATCH --job-name=hpccell-chain
+#SBATCH --output=hpccell-chain-%j.out
+#SBATCH --signal=B:USR1@120
+set -uo pipefail
+cd "${SLURM_SUBMIT_DIR:-.}"
+export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
+[ "$(id -u)" -eq 0 ] && export OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1
+SCENE=${SCENE:-cluster}
+OUT=${OUT:-out/chain}
+BIND=${BIND:-none}
+LINK=${CHAIN_LINK:-1}
+MAX_JOBS=${MAX_JOBS:-50}
+mkdir -p "$OUT"
+restart=()
+if ls "$OUT"/checkpoints/ckpt_*.h5 >/dev/null 2>&1; then restart=(--restart latest); fi
+echo "[chain] link $LINK of at most $MAX_JOBS: hpccell run $SCENE --out $OUT ${restart[*]}"
+# the batch shell gets SIGUSR1 (B:): pass it on to mpirun, which forwards it to the ranks
+# shellcheck disable=SC2086
+mpirun -n "${SLURM_NTASKS:-1}" --oversubscribe --bind-to "$BIND" .venv/bin/hpccell run "$SCENE" --out "$OUT" \
+    "${restart[@]}" ${HPCCELL_ARGS:-} &
+pid=$!
+trap 'kill -USR1 $pid 2>/dev/null' USR1
+wait $pid; rc=$?
+while kill -0 $pid 2>/dev/null; do wait $pid; rc=$?; done  # wait again after a trapped signal
+echo "[chain] link $LINK ended with status $rc"
+if [ $rc -eq 4 ] && [ "$LINK" -lt "$MAX_JOBS" ]; then
+  sbatch --export=ALL,CHAIN_LINK=$((LINK + 1)) "${CHAIN_SCRIPT:-jobs/chain.sbatch}" || { echo "[chain] resubmission failed"; exit 1; }
+  exit 0
+fi
+[ $rc -eq 0 ] && echo "[chain] finished: the scene's end time is reached"
+exit $rc
