@@ -166,7 +166,7 @@ def daughter_ellipsoids(nodes: np.ndarray, tets: np.ndarray, fill: float = 1.0):
     principal axes (a solid ellipsoid's covariance is diag(a², b², c²)/5), scaled so that
     a mesh of it holds exactly half the mother's (mesh) volume, and is placed tangent to
     the cut plane on its side. ``fill`` is the fraction of an ellipsoid's volume its
-    faceted mesh holds (about 0.83 for 42 surface nodes; 1 = the analytic volume).
+    faceted mesh holds (about 0.87 for 42 surface nodes; 1 = the analytic volume).
     Returns [(semi_axes, centre, rotation), (...)] and the cut normal."""
     if not 0.0 < fill <= 1.0:
         raise ValueError(f"fill must be in (0, 1], got {fill}")
