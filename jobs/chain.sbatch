@@ -5,7 +5,7 @@
 # the newest valid checkpoint, until the scene's time.end is reached (status 0).
 #   sbatch --ntasks=2 --time=02:00:00 --export=ALL,SCENE=cluster,OUT=out/chain jobs/chain.sbatch
 # SCENE, OUT, HPCCELL_ARGS (e.g. "--set time.end=200"), MAX_JOBS (default 50) as in
-# jobs/slurm.sbatch. Any other failure (status 2 bad input, 3 a step that cannot be taken)
+# jobs/slurm.sbatch; CHAIN_SBATCH_ARGS are passed to each resubmission (e.g. --output). Any other failure (status 2 bad input, 3 a step that cannot be taken)
 # ends the chain.
 #SBATCH --job-name=hpccell-chain
 #SBATCH --output=hpccell-chain-%j.out
@@ -33,7 +33,8 @@ wait $pid; rc=$?
 while kill -0 $pid 2>/dev/null; do wait $pid; rc=$?; done  # wait again after a trapped signal
 echo "[chain] link $LINK ended with status $rc"
 if [ $rc -eq 4 ] && [ "$LINK" -lt "$MAX_JOBS" ]; then
-  sbatch --export=ALL,CHAIN_LINK=$((LINK + 1)) "${CHAIN_SCRIPT:-jobs/chain.sbatch}" || { echo "[chain] resubmission failed"; exit 1; }
+  # shellcheck disable=SC2086
+  sbatch --export=ALL,CHAIN_LINK=$((LINK + 1)) ${CHAIN_SBATCH_ARGS:-} "${CHAIN_SCRIPT:-jobs/chain.sbatch}" || { echo "[chain] resubmission failed"; exit 1; }
   exit 0
 fi
 [ $rc -eq 0 ] && echo "[chain] finished: the scene's end time is reached"
