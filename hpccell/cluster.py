@@ -316,8 +316,10 @@ class ClusterRun(QuasiStaticRun):
             for t in self.contacts:
                 for a in t._find(xe)[:3]:
                     h.update(np.ascontiguousarray(a).tobytes())
-            key = h.digest()
-            cycling = bool(mpi.allreduce(int(key in self._sets_seen), op=MPI.MAX))
+            # the set over all ranks (a rank whose own part did not change must not
+            # report a repeat): every rank's digest, in rank order
+            key = hashlib.sha1(b"".join(mpi.allgather(h.digest()))).digest()
+            cycling = key in self._sets_seen
             self._sets_seen.add(key)
             if gap <= max(c.set_tolerance, c.set_rtol * f_max) or (cycling and gap <= CYCLE_RTOL * f_max):
                 self.active_set_accepted += 1
