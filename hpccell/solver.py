@@ -126,6 +126,12 @@ class NonlinearSolver:
             # DIVERGED_LINEAR_SOLVE (a 16-cell cluster on 2 ranks at t = 46.5 h)
             if not opts.hasName("mat_mumps_icntl_24"):
                 opts["mat_mumps_icntl_24"] = 1
+            # 200 % more working space than MUMPS' estimate: the pivoting LDLᵀ of an
+            # indefinite tangent delays pivots beyond it, and the factorisation then stops
+            # (DIVERGED_LINEAR_SOLVE: a 51-cell cluster on 2 ranks at t = 64.5 h; with
+            # 200 it goes on, restarted from the same checkpoint)
+            if not opts.hasName("mat_mumps_icntl_14"):
+                opts["mat_mumps_icntl_14"] = 200
         elif self.mpi.size == 1:
             pc.setType("lu")
         elif has_package("superlu_dist"):
