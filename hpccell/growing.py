@@ -262,13 +262,17 @@ class GrowingClusterRun(ClusterRun):
                 its = res.newton_its
                 if x_new is None:
                     if step * 0.5 < T.dt_min:
+                        # the accepted state's pressures (the failed trial set the growth)
+                        self.elastic.set_growth(self.store.per_tet(self.store.g))
                         _, cell_p = self.pressures()
                         ids = self.comm.allgather(list(zip(cell_p.tolist(), self.store.ids.tolist())))
                         worst = sorted((p for q in ids for p in q), reverse=True)[:3]
+                        born = sorted(i for i, r in self.lineage.items() if r[1] >= 0 and abs(r[2] - t) < 1e-9)
                         msg = (f"step {k + 1} (t = {t:.6g} h): the solver failed ({res.reason}"
                                f"{', a tet inverted (J <= 0)' if res.domain_error else ''}) at Δt = {step:.3g} h "
                                f"< 2 time.dt_min; highest pressures: "
-                               + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst))
+                               + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst)
+                               + (f"; cells just born (at t = {t:g} h): {', '.join(map(str, born))}" if born else ""))
                         path = self.write_checkpoint(t, dt, k, m, time.perf_counter() - wall0, surfaces)
                         if path is not None:
                             msg += f"; the last accepted state is in {path}"
