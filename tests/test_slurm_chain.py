@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.test_restart import clean_env
+
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = ("--set time.end=24 --set cluster.initial_cells=2 --set lifecycle.min_age=5 --set growth.duration=5 "
         "--set output.every=0 --set checkpoint.every=0 --quiet")
@@ -62,7 +64,7 @@ def slurm(tmp_path):
         f"SlurmctldLogFile={d / 'slurmctld.log'}", f"SlurmdLogFile={d / 'slurmd.log'}",
         f"NodeName={host} CPUs={os.cpu_count()} State=UNKNOWN",
         "PartitionName=test Nodes=ALL Default=YES MaxTime=INFINITE State=UP", ""]))
-    env = dict(os.environ, SLURM_CONF=str(conf))
+    env = dict(clean_env(), SLURM_CONF=str(conf))  # for the jobs' own mpirun too
     procs = []
     try:
         subprocess.run(["munged", "--force", f"--socket={sock}", f"--key-file={key}", f"--log-file={d / 'munged.log'}",
@@ -92,8 +94,6 @@ def test_the_chain_checkpoints_resubmits_and_finishes(slurm, tmp_path):
     logs.mkdir()
     env = dict(env, SCENE="cluster", OUT=str(out), HPCCELL_ARGS=ARGS, CHAIN_SCRIPT=str(ROOT / "jobs/chain.sbatch"),
                CHAIN_SBATCH_ARGS=f"--output={logs}/chain-%j.out --chdir={ROOT} --ntasks=1")
-    # the clean environment of the test's own (singleton MPI) process for the job's mpirun
-    env = {k: v for k, v in env.items() if not k.startswith(("OMPI_COMM", "OMPI_MCA_ess", "PMIX_", "OPAL_"))}
     r = subprocess.run(["sbatch", "--parsable", f"--output={logs}/chain-%j.out", f"--chdir={ROOT}", "--ntasks=1",
                         "--export=ALL", str(ROOT / "jobs/chain.sbatch")], capture_output=True, text=True, env=env,
                        timeout=60)
