@@ -53,11 +53,6 @@ def initial_parts(comm, centres: np.ndarray, radii: np.ndarray, weights: np.ndar
     return comm.bcast(parts, root=0)
 
 
-#: a solution whose re-solves cycle (its fresh active set was frozen before in the step)
-#: is accepted when the contact forces of the two sets differ by at most this fraction of
-#: the largest nodal contact force
-CYCLE_RTOL = 0.3
-
 
 class ClusterRun(QuasiStaticRun):
     """Collective. ``cells``: this rank's own cells as (global id, mesh) pairs. The
@@ -251,8 +246,14 @@ class ClusterRun(QuasiStaticRun):
             cid = int(self.ext_ids[b])
             if cid not in self._topology:  # a cell's surface connectivity never changes
                 self._topology[cid] = edge_topology(tris_b)
-            self.contacts.append(NodeSurfaceContact(nodes, self.ext_areas[nodes], tris_b, ptr, ti, self.kappa_p,
-                                                    topology=self._topology[cid]))
+            term = NodeSurfaceContact(nodes, self.ext_areas[nodes], tris_b, ptr, ti, self.kappa_p,
+                                      topology=self._topology[cid])
+            # global names of its set entries (cell ids, node-in-cell, triangle-in-cell):
+            # the same across list rebuilds and rank counts (see _set_key)
+            a = int(cell_n[s0])
+            term.pair_ids = np.array([self.ext_ids[a], cid], np.int64)
+            term.node_base = int(self.ext_node_ptr[a])
+            self.contacts.append(term)
         if self.with_adhesion:
             for i, j in mine:
                 a, b = pos[int(i)], pos[int(j)]
@@ -295,11 +296,42 @@ class ClusterRun(QuasiStaticRun):
         for t in self.contacts:
             t.freeze(xe, self.freeze_margin)
 
+    def _set_key(self, xe: np.ndarray) -> bytes:
+        """Collective. A digest of the contact set found at xe over all ranks, in global
+        names (cell ids, node and triangle numbers within their cells, feature), so that
+        a set seen before in a step is recognised after list rebuilds too; every rank's
+        digest in rank order (a rank whose own part did not change must not report a
+        repeat)."""
+        h = hashlib.sha1()
+        for t in self.contacts:
+            an, at, af = t._find(xe)[:3]
+            if len(an):
+                h.update(t.pair_ids.tobytes())
+                h.update(np.ascontiguousarray(t.nodes[an] - t.node_base).tobytes())
+                h.update(np.ascontiguousarray(at).tobytes())
+                h.update(np.ascontiguousarray(af).tobytes())
+        return hashlib.sha1(b"".join(self.layout.mpi.allgather(h.digest()))).digest()
+
     def _after_solve(self, x_new: np.ndarray) -> bool:
         """A converged solve counts when its nodes stayed within the skin and its active
-        contact set is the one it was solved with; otherwise refresh at x_new and re-solve."""
+        contact set is the one it was solved with; otherwise refresh at x_new and re-solve.
+        A set seen before in this step (the re-solves cycle, e.g. a node flipping between
+        two features of a coarse surface: no set is consistent at this resolution) is
+        accepted when the forces of the fresh and the frozen set differ by at most
+        ``contact.cycle_rtol`` of the largest, also when a node left the skin (the next
+        step's search then starts from the accepted positions)."""
         mpi = self.layout.mpi
+        c = self.scene.contact
         if mpi.allreduce(int(self._needs_rebuild(x_new)) if self.n_cells_total > 1 else 0, op=MPI.MAX):
+            xe = self.ext_positions(x_new)
+            if mpi.allreduce(int(any([t.active_set_changed(xe) for t in self.contacts])), op=MPI.MAX):
+                key = self._set_key(xe)
+                if key in self._sets_seen:
+                    gap, f_max = self.active_set_residual(xe)
+                    if gap <= c.cycle_rtol * f_max:
+                        self.active_set_accepted += 1
+                        return True
+                self._sets_seen.add(key)
             self._refresh(x_new, force=True)
             xe = self.ext_positions(x_new)
             for t in self.contacts:
@@ -309,19 +341,10 @@ class ClusterRun(QuasiStaticRun):
         changed = any([t.active_set_changed(xe) for t in self.contacts])
         if mpi.allreduce(int(changed), op=MPI.MAX):
             gap, f_max = self.active_set_residual(xe)
-            c = self.scene.contact
-            # a set seen before in this step: the re-solves cycle (a node flipping between
-            # two features of a coarse surface); no set is consistent at this resolution
-            h = hashlib.sha1()
-            for t in self.contacts:
-                for a in t._find(xe)[:3]:
-                    h.update(np.ascontiguousarray(a).tobytes())
-            # the set over all ranks (a rank whose own part did not change must not
-            # report a repeat): every rank's digest, in rank order
-            key = hashlib.sha1(b"".join(mpi.allgather(h.digest()))).digest()
+            key = self._set_key(xe)
             cycling = key in self._sets_seen
             self._sets_seen.add(key)
-            if gap <= max(c.set_tolerance, c.set_rtol * f_max) or (cycling and gap <= CYCLE_RTOL * f_max):
+            if gap <= max(c.set_tolerance, c.set_rtol * f_max) or (cycling and gap <= c.cycle_rtol * f_max):
                 self.active_set_accepted += 1
                 return True
             self.active_set_resolves += 1

@@ -38,6 +38,11 @@ from hpccell.physics.growth import growth_factor
 from hpccell.scene import Scene
 from hpccell.simulation import StepFailure
 
+#: the servo shell's radius before the external pressure starts (no node reaches it)
+OFF = 1e30
+#: shell radius corrections per step at most (then the step is accepted as it is)
+MAX_SHELL_CORRECTIONS = 4
+
 SERIES_COLUMNS = ("time", "n_cells", "n_divisions", "n_deaths", "n_quiescent", "radius_um", "mean_pressure_kPa",
                   "max_pressure_kPa", "newton_its", "wall_s")
 
@@ -55,6 +60,12 @@ class GrowingClusterRun(ClusterRun):
         reach = (sc.adhesion.delta0 if sc.adhesion.kappa > 0 else 0.0) + sc.contact.skin
         self._resume = None
         packs = None
+        # the external pressure's servo-controlled shell (confinement.pressure): radius
+        # (OFF until the pressure starts) and centre, part of the state (checkpointed)
+        self.shell_R, self.shell_centre = OFF, np.zeros(3)
+        self.shell_rows: list[tuple] = []  # (time, target kPa, shell kPa, radius µm, corrections)
+        self._shell_target, self._shell_corrections, self._shell_tries = 0.0, 0, []
+        self.max_resolves = type(self).max_resolves + (MAX_SHELL_CORRECTIONS if sc.confinement.pressure > 0 else 0)
         if restart is None:
             centres = np.column_stack([np.arange(n0) * 2.0 * R, np.zeros(n0), np.zeros(n0)])
             parts = initial_parts(comm, centres, np.full(n0, R), np.full(n0, 3 * template.n_nodes), reach) \
@@ -76,6 +87,10 @@ class GrowingClusterRun(ClusterRun):
             cells = [(p["id"], meshmod.Mesh(p["X"], p["tets"], p["tris"], p["sets"])) for p in packs]
             self._resume = meta
             self._resume["path"] = str(restart)
+            if meta.get("shell"):
+                self.shell_R = float(meta["shell"]["radius"])
+                self.shell_centre = np.asarray(meta["shell"]["centre"], float)
+                self.shell_rows = [tuple(r) for r in meta["shell"]["rows"]]
         super().__init__(scene, comm, cells, out_dir=out_dir, prefix=prefix, log=log, template=template)
         # the fraction of an ellipsoid's volume its mesh holds: daughters are sized by it,
         # so that a division conserves the mesh volume
@@ -104,24 +119,127 @@ class GrowingClusterRun(ClusterRun):
             self._build(_store_from_packs(packs, sc), xl)
 
     def _extra_terms(self, store) -> list:
-        """The confining shell (``confinement.shell_radius`` > 0) on every own surface node."""
-        sc = self.scene
-        if sc.confinement.shell_radius <= 0:
+        """The confining shell on every own surface node: rigid (``confinement.shell_radius``
+        > 0: the contact penalty) or the external pressure's soft, servo-controlled one
+        (``confinement.pressure`` > 0: stiffness pressure / depth, radius ``shell_R``)."""
+        sc, c = self.scene, self.scene.confinement
+        if c.shell_radius <= 0 and c.pressure <= 0:
             self.shell = None
             return []
         from hpccell.physics.shell import Shell
         surf = store.node_sets["surface"]
-        n0 = sc.cluster.initial_cells
-        self.shell = Shell(surf, store.reference_nodal_areas()[surf], ((n0 - 1) * sc.radius, 0.0, 0.0),
-                           sc.confinement.shell_radius, self.kappa_p)
+        areas = store.reference_nodal_areas()[surf]
+        if c.pressure > 0:
+            self.shell = Shell(surf, areas, self.shell_centre, self.shell_R, c.pressure / c.depth)
+        else:
+            n0 = sc.cluster.initial_cells
+            self.shell = Shell(surf, areas, ((n0 - 1) * sc.radius, 0.0, 0.0), c.shell_radius, self.kappa_p)
         return [self.shell]
 
-    def shell_pressure(self) -> float:
-        """Collective. Pressure of the cells on the confining shell (kPa; 0 without one)."""
-        f = self.shell.force(self.store.x) if getattr(self, "shell", None) is not None else 0.0
+    def shell_pressure(self, x: np.ndarray | None = None) -> float:
+        """Collective. Mean radial stress of the cells on the confining shell, its force over
+        its area (kPa; 0 without one), at x (default the current positions)."""
+        x = self.store.x if x is None else x
+        f = self.shell.force(x) if getattr(self, "shell", None) is not None else 0.0
         f = self.comm.allreduce(f)
-        R = self.scene.confinement.shell_radius
-        return f / (4.0 * np.pi * R * R) if R > 0 else 0.0
+        R = self.shell.radius if getattr(self, "shell", None) is not None else 0.0
+        return f / (4.0 * np.pi * R * R) if 0 < R < OFF else 0.0
+
+    # -- the external pressure: a servo-controlled soft shell -------------------------------
+    def pressure_target(self, t: float) -> float:
+        """The external pressure at time t (kPa): 0 before ``confinement.start``, then a
+        linear ramp over ``confinement.ramp`` hours to ``confinement.pressure``."""
+        c = self.scene.confinement
+        if c.pressure <= 0 or t <= c.start + 1e-12:
+            return 0.0
+        return c.pressure * (min(1.0, (t - c.start) / c.ramp) if c.ramp > 0 else 1.0)
+
+    def _set_shell_radius(self, R: float) -> None:
+        self.shell_R = float(R)
+        self.shell.radius = float(R)
+
+    def _surface_extent(self, x: np.ndarray, centre: np.ndarray) -> float:
+        """Collective. The largest distance of a surface node from centre (µm)."""
+        surf = self.store.node_sets["surface"]
+        r = float(np.linalg.norm(x[surf] - centre, axis=1).max()) if len(surf) else 0.0
+        return float(self.comm.allreduce(r, op=MPI.MAX))
+
+    def _grown_volume(self, g: np.ndarray) -> float:
+        """Collective. Σ g³ V_ref over the cells: the stress-free volume at growth g."""
+        return float(self.comm.allreduce(float((g ** 3 * self._ref_volumes).sum())))
+
+    def _shell_predict(self, t: float, g_new: np.ndarray) -> None:
+        """Collective. Before a trial step to t: switch the shell on when the pressure
+        starts (centred on the cluster, touching its outermost node) and move it with the
+        cube root of the growth of the cells' stress-free volume over the step."""
+        self._shell_target = P = self.pressure_target(t)
+        self._shell_tries = []
+        self._shell_corrections = 0
+        if P <= 0:
+            return
+        st = self.store
+        if self.shell_R >= OFF:
+            surf = st.node_sets["surface"]
+            tot = self.comm.allreduce(np.append(st.x[surf].sum(axis=0), len(surf)))
+            self.shell_centre = tot[:3] / max(tot[3], 1.0)
+            self.shell.centre = self.shell_centre
+            self._set_shell_radius(self._surface_extent(st.x, self.shell_centre))
+            return
+        ratio = self._grown_volume(g_new) / self._grown_volume(st.g)
+        self._set_shell_radius(self.shell_R * ratio ** (1.0 / 3.0))
+
+    def _shell_correct(self, x: np.ndarray) -> bool:
+        """Collective. After a converged solve: True if the shell's pressure is within
+        ``confinement.tolerance`` of the target (or the corrections are used up); else
+        move the shell (a secant step on p(R), the first from the rigid-cell slope
+        dp/dR = −κ A_touching / (4πR²) − 2p/R, at most ``contact.max_step``) and ask for
+        a re-solve."""
+        P = self._shell_target
+        c = self.scene.confinement
+        p = self.shell_pressure(x)
+        R = self.shell_R
+        if abs(p - P) <= c.tolerance * P or self._shell_corrections >= MAX_SHELL_CORRECTIONS:
+            return True
+        self._shell_corrections += 1
+        tries = self._shell_tries
+        tries.append((R, p))
+        if p <= 0.0:  # nothing touches: bring the shell to the outermost node
+            R_new = self._surface_extent(x, self.shell_centre) - 0.25 * c.depth * P / c.pressure
+        elif len(tries) >= 2 and abs(tries[-1][1] - tries[-2][1]) > 1e-12 * P:
+            (R0, p0), (R1, p1) = tries[-2], tries[-1]
+            R_new = R1 + (P - p1) * (R1 - R0) / (p1 - p0)
+        else:
+            touching = self.shell.penetration(x) > 0
+            a = float(self.comm.allreduce(float(self.shell.areas[touching].sum())))
+            slope = -self.shell.kappa * a / (4.0 * np.pi * R * R) - 2.0 * p / R
+            R_new = R + (P - p) / slope
+        step = self.scene.contact.max_step
+        self._set_shell_radius(float(np.clip(R_new, R - step, R + step)))
+        return False
+
+    def try_step(self, t0: float, t1: float):
+        """Collective. As :meth:`QuasiStaticRun.try_step`; a rejected step also puts the
+        servo shell back where it was."""
+        saved = (self.shell_R, self.shell_centre.copy())
+        res, x_new = super().try_step(t0, t1)
+        if x_new is None and self.scene.confinement.pressure > 0:
+            self.shell_centre = saved[1]
+            self.shell.centre = saved[1]
+            self._set_shell_radius(saved[0])
+        return res, x_new
+
+    def _after_solve(self, x_new: np.ndarray) -> bool:
+        if not super()._after_solve(x_new):
+            return False
+        if self.scene.confinement.pressure > 0 and self._shell_target > 0:
+            return self._shell_correct(x_new)
+        return True
+
+    def _build(self, store, x_last=None) -> None:
+        super()._build(store, x_last)
+        st = self.store
+        cell = st.cell_of_tet()
+        self._ref_volumes = np.bincount(cell, weights=meshmod.tet_volumes(st.X, st.tets), minlength=st.n_cells)
 
     def _initial_age(self, cell_id: int) -> float:
         return float(lc.uniform(self.rates.seed, [cell_id], 0, "initial_age")[0]) * self.rates.min_age
@@ -136,6 +254,8 @@ class GrowingClusterRun(ClusterRun):
         g = growth_factor(sc.growth.law, self._ages_at(dt), sc.growth.final, sc.growth.duration)
         self._g_trial = g
         self.elastic.set_growth(st.per_tet(g))
+        if sc.confinement.pressure > 0:
+            self._shell_predict(t, g)
         self.problem.set_constraints(self._constraints(t))
         self.problem.update(TermContext(time=t, dt=dt, x_prev=x_prev))
 
@@ -301,11 +421,19 @@ class GrowingClusterRun(ClusterRun):
                 if surfaces is not None and k % sc.output.every == 0:
                     self.write_surfaces(surfaces, t)
                 eta = wall / t * (T.end - t)
-                shell = f"  shell {self.shell_pressure():6.3f} kPa" if sc.confinement.shell_radius > 0 else ""
+                shell = ""
+                if self.shell is not None:
+                    p_shell = self.shell_pressure()
+                    shell = f"  shell {p_shell:6.3f} kPa"
+                    if sc.confinement.pressure > 0:
+                        self.shell_rows.append((t, self._shell_target, p_shell,
+                                                self.shell_R if self.shell_R < OFF else 0.0,
+                                                self._shell_corrections))
+                        shell += f" (target {self._shell_target:.3g})"
                 self.log(f"step {k:5d}  cells {self.n_cells_total:5d}  t = {t:7.2f} h  Δt = {step:.3g} h  "
                          f"its {its:3d}  p max {max_p:6.2f} kPa{shell}  quiescent {n_q:4d}  wall {wall:7.1f} s  "
                          f"ETA {eta:6.0f} s")
-                if its <= T.easy_its:
+                if res.max_solve_its <= T.easy_its:
                     dt *= T.grow
                 self.maybe_rebalance(k)
                 done = t >= T.end - 1e-12 or (stop_cells is not None and self.n_cells_total >= stop_cells)
@@ -331,6 +459,8 @@ class GrowingClusterRun(ClusterRun):
                 series.close()
             if writers and self.out is not None:
                 self.write_lineage()
+                if sc.confinement.pressure > 0:
+                    self.write_shell_rows()
         return self.events
 
     # -- checkpoints ------------------------------------------------------------------------
@@ -393,6 +523,8 @@ class GrowingClusterRun(ClusterRun):
                 "series_rows": [list(r) for r in self.series_rows], "wall_s": wall, "dt_last": dt_last,
                 "owners": [owners[i] for i in sorted(owners)], "migrations": self.migrations,
                 "surfaces": [list(s) for s in surfaces.steps] if surfaces is not None else [],
+                "shell": ({"radius": self.shell_R, "centre": self.shell_centre.tolist(),
+                           "rows": [list(r) for r in self.shell_rows]} if sc.confinement.pressure > 0 else None),
                 "scene": sc.to_toml(), "code_version": __version__}
         ev = event("Checkpoint")
         ev.begin()
@@ -400,6 +532,16 @@ class GrowingClusterRun(ClusterRun):
             return ckpt.write(self.out / "checkpoints", self.comm, k, meta, packs, keep=sc.checkpoint.keep)
         finally:
             ev.end()
+
+    def write_shell_rows(self) -> None:
+        """OUT/confinement.csv: the external pressure's target, what the shell held, its
+        radius and the corrections it took, per accepted step."""
+        def write():
+            with (self.out / "confinement.csv").open("w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(("time", "target_kPa", "shell_kPa", "radius_um", "corrections"))
+                w.writerows(self.shell_rows)
+        on_root(self.comm, write)
 
     def write_lineage(self) -> None:
         def write():
@@ -417,4 +559,7 @@ class GrowingClusterRun(ClusterRun):
                 "newton_its": int(sum(r[8] for r in rows)), "time_h": rows[-1][0] if rows else 0.0,
                 "implied_doubling_time_h": float(np.log(2) / self.rates.growth_rate()),
                 "wall_s": rows[-1][-1] if rows else 0.0, "migrations": self.migrations,
-                "shell_pressure_kPa": self.shell_pressure(), "stopped_by": getattr(self, "stopped_by", None)}
+                "shell_pressure_kPa": self.shell_pressure(), "stopped_by": getattr(self, "stopped_by", None),
+                "external_pressure_kPa": self.scene.confinement.pressure,
+                "shell_pressure_mean_kPa": (float(np.mean([r[2] for r in self.shell_rows if r[1] > 0]))
+                                            if any(r[1] > 0 for r in self.shell_rows) else 0.0)}

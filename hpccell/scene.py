@@ -116,7 +116,11 @@ class ContactSpec:
                                      "(else it is re-solved); 0 = always re-solve")
     set_rtol: float = param(0.02, ge=0.0,
                             doc="... or by no more than this fraction of the largest nodal contact force "
-                                "(re-solves that cycle between two sets are accepted up to 0.3 of it, cluster.CYCLE_RTOL)")
+                                "(re-solves that cycle are accepted up to contact.cycle_rtol of it)")
+    cycle_rtol: float = param(0.3, ge=0.0,
+                              doc="a re-solve whose fresh active set was seen before in the step (a node "
+                                  "flipping between features) is accepted when no nodal contact force moves "
+                                  "by more than this fraction of the largest one")
     max_step: float = param(0.4, unit="µm", gt=0.0,
                             doc="cluster runs: Newton steps moving a node farther are shortened by a "
                                 "Levenberg-Marquardt shift (docs/solvers.md); -newton_max_step overrides")
@@ -160,7 +164,7 @@ class TimeSpec:
     dt_min: float = param(1e-4, unit="h", gt=0.0, doc="the run stops cleanly when a step fails at this Δt")
     dt_max: float = param(1.0, unit="h", gt=0.0, doc="largest step")
     grow: float = param(1.5, gt=1.0, le=4.0, doc="Δt factor after an easy step")
-    easy_its: int = param(8, ge=1, doc="a step with at most this many Newton iterations is easy")
+    easy_its: int = param(8, ge=1, doc="a step whose solves took at most this many Newton iterations each is easy")
 
 
 @dataclass(frozen=True)
@@ -172,6 +176,16 @@ class ClusterSpec:
 class Confinement:
     shell_radius: float = param(0.0, unit="µm", ge=0.0,
                                 doc="rigid spherical shell around the cluster's start (0 = none; cluster)")
+    pressure: float = param(0.0, unit="kPa", ge=0.0, le=1000.0,
+                            doc="external pressure: a soft spherical shell whose radius is servo-controlled "
+                                "so that its mean radial stress on the cells is this (0 = none; cluster)")
+    start: float = param(0.0, unit="h", ge=0.0, doc="time the external pressure starts to act")
+    ramp: float = param(2.0, unit="h", ge=0.0, doc="hours over which it rises linearly from 0 to `pressure`")
+    depth: float = param(0.5, unit="µm", gt=0.0,
+                         doc="the soft shell's stiffness is pressure / depth: how far the cells sink into it")
+    tolerance: float = param(0.05, gt=0.0, lt=1.0,
+                             doc="relative band around the target pressure; outside it the shell radius is "
+                                 "corrected and the step solved again (at most 4 times per step)")
 
 
 @dataclass(frozen=True)
@@ -489,6 +503,11 @@ def machine_memory_bytes() -> int:
 
 def _check_scene(scene: Scene, label: str) -> None:
     s, r = scene.mesh.surface_level, scene.mesh.layers
+    if scene.confinement.pressure > 0 and scene.confinement.shell_radius > 0:
+        raise SceneError(label, "confinement.pressure",
+                         "expected either a rigid shell (confinement.shell_radius) or an external pressure "
+                         f"(confinement.pressure), got both ({scene.confinement.shell_radius} µm and "
+                         f"{scene.confinement.pressure} kPa)")
     if scene.adhesion.smoothing > 0.9 * scene.adhesion.delta0:
         raise SceneError(label, "adhesion.smoothing",
                          f"expected a width <= 0.9 adhesion.delta0 = {0.9 * scene.adhesion.delta0:g} µm "

@@ -1,0 +1,84 @@
+"""The external pressure (``confinement.pressure``): a soft spherical shell whose radius
+is servo-controlled so that its force over its area is the target pressure.
+
+* the shell holds the target within ``confinement.tolerance`` once the ramp is over, and
+  the cell inside carries it: at rest (quiescent, so no drag), the cell's
+  volume-integrated pressure equals the shell forces' virial,
+  Σ_c p_c V_c = (1/3) Σ_a κ A_a π_a |x_a − c| (linear tets: Σ_a x_a·f_a = ∫ tr σ dv);
+* a restart from a middle checkpoint continues bit for bit (the shell's radius and
+  centre are part of the state);
+* a scene with both a rigid shell and a pressure is refused, naming the key.
+The study itself (growth against pressure) is scripts/pressure_study.py.
+"""
+import csv
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from hpccell import mesh as meshmod
+from hpccell.growing import GrowingClusterRun
+from hpccell.scene import SceneError, load_scene
+
+
+def _run(overrides, out=None, restart=None):
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    run = GrowingClusterRun(load_scene("cluster_pressure", ["output.every=0"] + overrides), MPI.COMM_SELF,
+                            out_dir=out, restart=restart)
+    run.run(writers=out is not None)
+    return run
+
+
+def test_the_shell_holds_the_pressure_and_the_cell_carries_it():
+    run = _run(["confinement.pressure=10", "time.end=8", "checkpoint.every=0"])
+    try:
+        held = [r for r in run.shell_rows if r[0] >= 2.0]  # after the 2 h ramp
+        assert held and all(abs(r[2] - 10.0) <= 0.05 * 10.0 for r in held)
+        assert all(abs(r[1] - 10.0) < 1e-12 for r in held)
+        ramp = [r for r in run.shell_rows if r[0] < 2.0]
+        assert all(r[1] < 10.0 for r in ramp) and ramp[0][1] == pytest.approx(10.0 * ramp[0][0] / 2.0)
+        st = run.store
+        assert st.n_cells == 1 and st.phase[0] == 1  # one quiescent cell: 8.05 kPa > p_q = 8
+        _, cell_p = run.pressures()
+        assert 7.0 < cell_p[0] < 10.0
+        # the virial of the shell forces against the cell's integrated pressure
+        sh = run.shell
+        d = np.linalg.norm(st.x[sh.nodes] - sh.centre, axis=1)
+        virial = float((sh.kappa * sh.areas * sh.penetration(st.x) * d).sum()) / 3.0
+        V = meshmod.mesh_volume(st.x, st.tets)
+        assert cell_p[0] * V == pytest.approx(virial, rel=2e-3)
+    finally:
+        run.destroy()
+
+
+def test_restart_under_pressure_is_bit_for_bit(tmp_path):
+    common = ["confinement.pressure=5", "time.end=9", "cluster.initial_cells=2", "lifecycle.min_age=3",
+              "growth.duration=3", "checkpoint.every=6", "checkpoint.keep=10"]
+    full = _run(common, out=tmp_path / "full")
+    try:
+        x_full, rows_full = full.store.x.copy(), list(full.shell_rows)
+        events_full = list(full.events)
+        R_full = full.shell_R
+    finally:
+        full.destroy()
+    assert len(events_full) >= 1  # a division under pressure
+    ckpts = sorted((tmp_path / "full" / "checkpoints").glob("ckpt_*.h5"))
+    mid = ckpts[len(ckpts) // 2 - 1]
+    again = _run(common, out=tmp_path / "again", restart=mid)
+    try:
+        assert again.shell_R == R_full
+        assert np.array_equal(again.store.x, x_full)
+        def norm(events):  # daughters come back from the checkpoint as lists
+            return [[list(v) if isinstance(v, (list, tuple)) else v for v in e] for e in events]
+        assert norm(again.events) == norm(events_full)
+        assert [list(r) for r in again.shell_rows] == [list(r) for r in rows_full]
+    finally:
+        again.destroy()
+    rows = list(csv.DictReader((tmp_path / "again" / "confinement.csv").open()))
+    assert len(rows) == len(rows_full) and float(rows[-1]["shell_kPa"]) == pytest.approx(rows_full[-1][2])
+
+
+def test_a_rigid_shell_and_a_pressure_together_are_refused():
+    with pytest.raises(SceneError, match="confinement.pressure"):
+        load_scene("cluster_pressure", ["confinement.shell_radius=8"])
