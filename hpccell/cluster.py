@@ -79,6 +79,8 @@ class ClusterRun(QuasiStaticRun):
         self.reach = (sc.adhesion.delta0 if self.with_adhesion else 0.0) + sc.contact.skin
         self.freeze_margin = sc.contact.freeze_margin if sc.contact.freeze_margin >= 0 else None
         self.search_time = 0.0
+        # re-solves per step: the contact's, plus a subclass's (the servo shell's)
+        self.max_resolves = sc.contact.max_resolves + getattr(self, "extra_resolves", 0)
         self.active_set_resolves = 0
         self.active_set_accepted = 0  # solutions whose changed set moved no force by more than the tolerance
         self.list_builds = 0
@@ -291,6 +293,7 @@ class ClusterRun(QuasiStaticRun):
 
     def _before_solve(self, x: np.ndarray) -> None:
         self._sets_seen = set()
+        self._contact_checks = 0  # solutions checked this step
         self._refresh(x)
         xe = self.ext_positions(x)
         for t in self.contacts:
@@ -319,19 +322,26 @@ class ClusterRun(QuasiStaticRun):
         two features of a coarse surface: no set is consistent at this resolution) is
         accepted when the forces of the fresh and the frozen set differ by at most
         ``contact.cycle_rtol`` of the largest, also when a node left the skin (the next
-        step's search then starts from the accepted positions)."""
+        step's search then starts from the accepted positions); so is the solution of the
+        step's last allowed re-solve (``max_resolves``) within the same bound: the set
+        does not settle at this resolution, and cutting the step would not change that."""
         mpi = self.layout.mpi
         c = self.scene.contact
+        # the step's contact re-solves are spent: no set settles at this resolution
+        last = self._contact_checks >= c.max_resolves
+        self._contact_checks += 1
         if mpi.allreduce(int(self._needs_rebuild(x_new)) if self.n_cells_total > 1 else 0, op=MPI.MAX):
             xe = self.ext_positions(x_new)
             if mpi.allreduce(int(any([t.active_set_changed(xe) for t in self.contacts])), op=MPI.MAX):
                 key = self._set_key(xe)
-                if key in self._sets_seen:
+                if key in self._sets_seen or last:
                     gap, f_max = self.active_set_residual(xe)
                     if gap <= c.cycle_rtol * f_max:
                         self.active_set_accepted += 1
                         return True
                 self._sets_seen.add(key)
+            elif last:  # the same set, only a node beyond the skin: the next step searches
+                return True
             self._refresh(x_new, force=True)
             xe = self.ext_positions(x_new)
             for t in self.contacts:
@@ -342,7 +352,7 @@ class ClusterRun(QuasiStaticRun):
         if mpi.allreduce(int(changed), op=MPI.MAX):
             gap, f_max = self.active_set_residual(xe)
             key = self._set_key(xe)
-            cycling = key in self._sets_seen
+            cycling = key in self._sets_seen or last
             self._sets_seen.add(key)
             if gap <= max(c.set_tolerance, c.set_rtol * f_max) or (cycling and gap <= c.cycle_rtol * f_max):
                 self.active_set_accepted += 1

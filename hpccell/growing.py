@@ -65,7 +65,7 @@ class GrowingClusterRun(ClusterRun):
         self.shell_R, self.shell_centre = OFF, np.zeros(3)
         self.shell_rows: list[tuple] = []  # (time, target kPa, shell kPa, radius µm, corrections)
         self._shell_target, self._shell_corrections, self._shell_tries = 0.0, 0, []
-        self.max_resolves = type(self).max_resolves + (MAX_SHELL_CORRECTIONS if sc.confinement.pressure > 0 else 0)
+        self.extra_resolves = MAX_SHELL_CORRECTIONS if sc.confinement.pressure > 0 else 0
         if restart is None:
             centres = np.column_stack([np.arange(n0) * 2.0 * R, np.zeros(n0), np.zeros(n0)])
             parts = initial_parts(comm, centres, np.full(n0, R), np.full(n0, 3 * template.n_nodes), reach) \
@@ -137,15 +137,33 @@ class GrowingClusterRun(ClusterRun):
         return [self.shell]
 
     def shell_pressure(self, x: np.ndarray | None = None) -> float:
-        """Collective. Mean radial stress of the cells on the confining shell, its force over
-        its area (kPa; 0 without one), at x (default the current positions)."""
+        """Collective. Mean radial stress of the shell on the cells (kPa; 0 without one) at
+        x (default the current positions): its force F over the area of the sphere the
+        cells touch it on, of radius d̄ = Σ f_a d_a / F (the force-weighted distance of the
+        touching nodes from the centre). With d̄ the virial reads Σ_c p_c V_c ≈ F d̄ / 3 =
+        p (4/3)π d̄³; the shell's own radius R would overstate the pressure when the cells
+        sink into it."""
         x = self.store.x if x is None else x
-        f = self.shell.force(x) if getattr(self, "shell", None) is not None else 0.0
-        f = self.comm.allreduce(f)
-        R = self.shell.radius if getattr(self, "shell", None) is not None else 0.0
-        return f / (4.0 * np.pi * R * R) if 0 < R < OFF else 0.0
+        sh = getattr(self, "shell", None)
+        fd = np.zeros(2)
+        if sh is not None and sh.radius < OFF:
+            pen, _, dist = sh._geometry(x)
+            f = sh.kappa * sh.areas * pen
+            fd[:] = f.sum(), (f * dist).sum()
+        F, Fd = self._sum(fd)
+        if F <= 0.0:
+            return 0.0
+        d = Fd / F
+        return float(F / (4.0 * np.pi * d * d))
 
     # -- the external pressure: a servo-controlled soft shell -------------------------------
+    def _sum(self, a: np.ndarray) -> np.ndarray:
+        """Collective. The element-wise sum of a float array over the ranks."""
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        out = np.empty_like(a)
+        self.comm.Allreduce(a, out, op=MPI.SUM)
+        return out
+
     def pressure_target(self, t: float) -> float:
         """The external pressure at time t (kPa): 0 before ``confinement.start``, then a
         linear ramp over ``confinement.ramp`` hours to ``confinement.pressure``."""
@@ -180,7 +198,7 @@ class GrowingClusterRun(ClusterRun):
         st = self.store
         if self.shell_R >= OFF:
             surf = st.node_sets["surface"]
-            tot = self.comm.allreduce(np.append(st.x[surf].sum(axis=0), len(surf)))
+            tot = self._sum(np.append(st.x[surf].sum(axis=0), len(surf)))
             self.shell_centre = tot[:3] / max(tot[3], 1.0)
             self.shell.centre = self.shell_centre
             self._set_shell_radius(self._surface_extent(st.x, self.shell_centre))
@@ -192,8 +210,8 @@ class GrowingClusterRun(ClusterRun):
         """Collective. After a converged solve: True if the shell's pressure is within
         ``confinement.tolerance`` of the target (or the corrections are used up); else
         move the shell (a secant step on p(R), the first from the rigid-cell slope
-        dp/dR = −κ A_touching / (4πR²) − 2p/R, at most ``contact.max_step``) and ask for
-        a re-solve."""
+        dp/dR ≈ −κ A_touching / (4πR²), at most ``contact.max_step``) and ask for a
+        re-solve."""
         P = self._shell_target
         c = self.scene.confinement
         p = self.shell_pressure(x)
@@ -211,7 +229,7 @@ class GrowingClusterRun(ClusterRun):
         else:
             touching = self.shell.penetration(x) > 0
             a = float(self.comm.allreduce(float(self.shell.areas[touching].sum())))
-            slope = -self.shell.kappa * a / (4.0 * np.pi * R * R) - 2.0 * p / R
+            slope = -self.shell.kappa * a / (4.0 * np.pi * R * R)
             R_new = R + (P - p) / slope
         step = self.scene.contact.max_step
         self._set_shell_radius(float(np.clip(R_new, R - step, R + step)))

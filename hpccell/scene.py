@@ -117,6 +117,10 @@ class ContactSpec:
     set_rtol: float = param(0.02, ge=0.0,
                             doc="... or by no more than this fraction of the largest nodal contact force "
                                 "(re-solves that cycle are accepted up to contact.cycle_rtol of it)")
+    max_resolves: int = param(6, ge=0, le=100,
+                              doc="cluster runs: re-solves of a step whose active set changed at the solution "
+                                  "(or whose nodes left the skin); the last one is accepted within cycle_rtol, "
+                                  "else the step is cut")
     cycle_rtol: float = param(0.3, ge=0.0,
                               doc="a re-solve whose fresh active set was seen before in the step (a node "
                                   "flipping between features) is accepted when no nodal contact force moves "

@@ -39,9 +39,11 @@ def test_the_shell_holds_the_pressure_and_the_cell_carries_it():
         ramp = [r for r in run.shell_rows if r[0] < 2.0]
         assert all(r[1] < 10.0 for r in ramp) and ramp[0][1] == pytest.approx(10.0 * ramp[0][0] / 2.0)
         st = run.store
-        assert st.n_cells == 1 and st.phase[0] == 1  # one quiescent cell: 8.05 kPa > p_q = 8
+        assert st.n_cells == 1 and st.phase[0] == 1  # one quiescent cell: p > p_q = 8 kPa
         _, cell_p = run.pressures()
-        assert 7.0 < cell_p[0] < 10.0
+        # p V = F d̄ / 3 = P (4/3)π d̄³: the cell carries P over the fill of its 42-node
+        # mesh in the sphere it touches the shell on (0.87: 11.5 kPa)
+        assert 10.0 < cell_p[0] < 13.0
         # the virial of the shell forces against the cell's integrated pressure
         sh = run.shell
         d = np.linalg.norm(st.x[sh.nodes] - sh.centre, axis=1)
@@ -82,3 +84,28 @@ def test_restart_under_pressure_is_bit_for_bit(tmp_path):
 def test_a_rigid_shell_and_a_pressure_together_are_refused():
     with pytest.raises(SceneError, match="confinement.pressure"):
         load_scene("cluster_pressure", ["confinement.shell_radius=8"])
+
+
+def test_pressure_study_script_on_a_small_case(tmp_path):
+    """scripts/pressure_study.py end to end on one cell: 0 and 10 kPa after 1 h of free
+    growth. At 10 kPa the shell holds the pressure, the cell goes quiescent (8 kPa
+    threshold); the JSON, the table and the plot are written."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    js, png = tmp_path / "study.json", tmp_path / "study.png"
+    r = subprocess.run([sys.executable, str(root / "scripts" / "pressure_study.py"), "--pressures", "0", "10",
+                        "--seeds", "1", "--start", "1", "--ramp", "1", "--end", "6", "--jobs", "1",
+                        "--timeout", "200", "--json", str(js), "--plot", str(png)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads(js.read_text())
+    free, pressed = doc["summary"]
+    assert free["pressure_kPa"] == 0 and free["shell_pressure_kPa"] == 0.0
+    assert pressed["shell_pressure_kPa"] == pytest.approx(10.0, rel=0.05)
+    # the cell passes p_q = 8 kPa during the ramp (a single cell carries ~1.15 P)
+    assert pressed["quiescent_fraction"] > 0.3 and pressed["mean_cell_pressure_kPa"] > 7.0
+    assert free["quiescent_fraction"] == 0.0
+    assert png.stat().st_size > 10_000 and "P (kPa)" in r.stdout
