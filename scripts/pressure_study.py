@@ -116,7 +116,7 @@ def plot(runs, rows, a, path: Path) -> None:
     import matplotlib.pyplot as plt
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     colours = plt.cm.viridis(np.linspace(0, 0.9, len(a.pressures)))
-    for P, col in zip(a.pressures, colours):
+    for P, col in zip(sorted(a.pressures), colours):
         for i, r in enumerate(x for x in runs if x["pressure_kPa"] == P and x.get("history")):
             h = np.array(r["history"])
             ax1.plot(h[:, 0], h[:, 1], color=col, lw=1.2, label=f"{P:g} kPa" if i == 0 else None)
@@ -126,7 +126,7 @@ def plot(runs, rows, a, path: Path) -> None:
     ax1.set_ylabel("cells")
     ax1.set_title("cell count (each seed)")
     ax1.legend(fontsize=8)
-    ok = [r for r in rows if r.get("runs")]
+    ok = sorted((r for r in rows if r.get("runs")), key=lambda r: r["pressure_kPa"])
     ax2.axvspan(6, 16, color="tab:orange", alpha=0.2, label="inhibiting solid stress, Helmlinger 1997")
     ax2.axvline(10, color="tab:red", ls="--", lw=1, label="osmotic 10 kPa: strongly reduced, Montel 2011")
     ax2.errorbar([r["shell_pressure_kPa"] for r in ok], [r["growth_rate_per_h"] for r in ok],
@@ -155,7 +155,15 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=None, help="keep the runs' folders here (default: a temp dir)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--plot", type=Path, default=None)
+    ap.add_argument("--replot", type=Path, default=None, metavar="JSON",
+                    help="only redraw --plot from a JSON this script wrote")
     a = ap.parse_args()
+    if a.replot:
+        doc = json.loads(a.replot.read_text())
+        a.start, a.ramp, a.end = doc["start_h"], doc["ramp_h"], doc["end_h"]
+        a.pressures = [r["pressure_kPa"] for r in doc["summary"]]
+        plot(doc["runs"], doc["summary"], a, a.plot or a.replot.with_suffix(".png"))
+        return 0
     if a.end <= a.start + a.ramp:
         ap.error(f"--end ({a.end}) must be after --start + --ramp ({a.start + a.ramp})")
     tmp = None
