@@ -124,3 +124,32 @@ def test_growing_cluster_event_history_is_the_same_on_any_rank_count():
     assert len(s_events) >= 3  # cells divided
     assert events == s_events and lineage == s_lineage
     assert counts[-1] == s_counts[-1]
+
+
+def _pressed(comm):
+    sc = load_scene("cluster_pressure", ["confinement.pressure=5", "time.end=4", "cluster.initial_cells=3",
+                                         "lifecycle.min_age=2", "growth.duration=2", "output.every=0",
+                                         "checkpoint.every=0"])
+    run = GrowingClusterRun(sc, comm)
+    try:
+        events = run.run(writers=False)
+        return [list(e[:4]) for e in events], [r[:3] for r in run.shell_rows]
+    finally:
+        run.destroy()
+
+
+def test_the_servo_shell_is_the_same_on_any_rank_count():
+    """The external pressure's shell (collective force sums, extent and centre) on 2-3
+    ranks, some owning one cell or none: the event history, the steps and the pressure
+    held per step as on one rank."""
+    events, rows = _pressed(WORLD)
+    s_events, s_rows = _serial(_pressed)
+    assert events == s_events
+    assert len(rows) == len(s_rows) and rows[-1][1] == 5.0
+    # the same steps; the pressure held agrees to round-off at first, and later within 2 %
+    # (the re-solves accept alternating contact sets, where round-off picks the
+    # member; 3-rank runs differ from each other as much), well inside the 5 % band
+    r, s_r = np.array(rows), np.array(s_rows)
+    assert np.array_equal(r[:, :2], s_r[:, :2])
+    assert np.allclose(r[:5], s_r[:5], rtol=1e-9, atol=1e-12)
+    assert np.allclose(r[:, 2], s_r[:, 2], rtol=0.02)
