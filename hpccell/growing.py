@@ -145,12 +145,8 @@ class GrowingClusterRun(ClusterRun):
         sink into it."""
         x = self.store.x if x is None else x
         sh = getattr(self, "shell", None)
-        fd = np.zeros(2)
-        if sh is not None and sh.radius < OFF:
-            pen, _, dist = sh._geometry(x)
-            f = sh.kappa * sh.areas * pen
-            fd[:] = f.sum(), (f * dist).sum()
-        F, Fd = self._sum(fd)
+        fd = sh.moments(x) if sh is not None and sh.radius < OFF else (0.0, 0.0)
+        F, Fd = self._sum(np.array(fd))
         if F <= 0.0:
             return 0.0
         d = Fd / F

@@ -117,7 +117,7 @@ class QuasiStaticRun:
         self._before_solve(x0)
         res = self.solver.solve(guess)
         its, lits = res.newton_its, res.linear_its
-        most, solves = its, 1
+        most = its
         valid = False
         for _ in range(self.max_resolves + 1):
             if not res.converged:
@@ -128,12 +128,11 @@ class QuasiStaticRun:
             res = self.solver.solve(guess)
             its += res.newton_its
             lits += res.linear_its
-            most, solves = max(most, res.newton_its), solves + 1
+            most = max(most, res.newton_its)
         res.newton_its, res.linear_its = its, lits
-        # the hardest single solve and the number of solves (re-solves after an active-set
-        # change): the adaptive Δt judges a step by the first, since re-solves come from
-        # nodes on feature boundaries, not from the step length
-        res.max_solve_its, res.solves = most, solves
+        # the hardest single solve: the adaptive Δt judges a step by it, since re-solves
+        # come from nodes on feature boundaries, not from the step length
+        res.max_solve_its = most
         if res.converged and not valid:  # the candidate/active set never settled: cut the step
             res.converged, res.reason = False, f"active set still changing after {self.max_resolves} re-solves"
         if not res.converged:

@@ -50,6 +50,14 @@ class Shell(Term):
         """That force over the shell's area (kPa)."""
         return self.force(x) / (4.0 * np.pi * self.radius**2)
 
+    def moments(self, x) -> tuple[float, float]:
+        """(F, Σ_a f_a d_a): the outward force on the shell and its moment about the
+        centre, over this term's nodes (the growing run sums them over the ranks; F / (Σ
+        f d / F)² / 4π is the radial stress on the sphere the cells touch it on)."""
+        pen, _, dist = self._geometry(x)
+        f = self.kappa * self.areas * pen
+        return float(f.sum()), float((f * dist).sum())
+
     def energy(self, x):
         pen = self.penetration(x)
         return 0.5 * self.kappa * float((self.areas * pen * pen).sum())
