@@ -26,8 +26,8 @@ from hpccell import mesh as meshmod
 from hpccell.analytic import young_poisson
 from hpccell.cells import CellStore
 from hpccell.halo import GhostExchange, HaloCells, exchange_spheres, owner_pattern_extra, request_halo
-from hpccell.neighbours import (BoundingSpheres, bounding_spheres, candidate_pairs, cluster_node_triangle_candidates,
-                                triangle_pair_candidates)
+from hpccell.neighbours import (BoundingSpheres, bounding_spheres, candidate_pairs,
+                                cluster_point_triangle_candidates, triangle_pair_candidates)
 from hpccell.parallel import Log
 from hpccell.petsc import Layout, event
 from hpccell.physics.adhesion import Adhesion
@@ -223,38 +223,46 @@ class ClusterRun(QuasiStaticRun):
         n_cells = len(self.ext_ids)
         pos = {int(i): k for k, i in enumerate(self.ext_ids)}
         wanted = set((pos[int(i)], pos[int(j)]) for i, j in mine)
-        # node-triangle candidates over own + halo cells in one pass, kept for the pairs
-        # this rank computes; one contact term per directed pair (nodes of a against the
-        # surface of b)
-        cand_nodes, cand_tris = cluster_node_triangle_candidates(xe, self.ext_tris, self.ext_tri_ptr, skin)
-        cell_n = np.searchsorted(self.ext_node_ptr, cand_nodes, side="right") - 1
+        # slave-point/triangle candidates over own + halo cells in one pass, kept for the
+        # pairs this rank computes; one contact term per directed pair (slave points of a
+        # against the surface of b)
+        sp = self._slave_points()
+        px = xe[sp["i0"]] if sp["w1"] is None else sp["w0"][:, None] * xe[sp["i0"]] + sp["w1"][:, None] * xe[sp["i1"]]
+        cand_pts, cand_tris = cluster_point_triangle_candidates(px, sp["cell"], xe, self.ext_tris, self.ext_tri_ptr,
+                                                                skin)
+        cell_n = sp["cell"][cand_pts]
         cell_t = np.searchsorted(self.ext_tri_ptr, cand_tris, side="right") - 1
         lo, hi = np.minimum(cell_n, cell_t), np.maximum(cell_n, cell_t)
         keep = np.array([(int(a), int(b)) in wanted for a, b in zip(lo, hi)], dtype=bool)
-        cand_nodes, cand_tris, cell_n, cell_t = cand_nodes[keep], cand_tris[keep], cell_n[keep], cell_t[keep]
+        cand_pts, cand_tris, cell_n, cell_t = cand_pts[keep], cand_tris[keep], cell_n[keep], cell_t[keep]
         # order by (global id of a, global id of b): the same term order on any rank count
         key = self.ext_ids[cell_n] * (int(self.ext_ids.max()) + 1) + self.ext_ids[cell_t]
-        order = np.lexsort((cand_tris, cand_nodes, key))
-        key, cand_nodes, cand_tris, cell_n, cell_t = key[order], cand_nodes[order], cand_tris[order], cell_n[order], \
+        order = np.lexsort((cand_tris, cand_pts, key))
+        key, cand_pts, cand_tris, cell_n, cell_t = key[order], cand_pts[order], cand_tris[order], cell_n[order], \
             cell_t[order]
         starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.empty(0, np.int64)
         for s0, s1 in zip(starts, np.r_[starts[1:], len(key)].astype(np.int64)):
             b = int(cell_t[s0])
-            nodes, ni = np.unique(cand_nodes[s0:s1], return_inverse=True)
+            pts, ni = np.unique(cand_pts[s0:s1], return_inverse=True)
             ti = cand_tris[s0:s1] - self.ext_tri_ptr[b]
-            ptr = np.zeros(len(nodes) + 1, dtype=np.int64)
-            np.cumsum(np.bincount(ni, minlength=len(nodes)), out=ptr[1:])
+            ptr = np.zeros(len(pts) + 1, dtype=np.int64)
+            np.cumsum(np.bincount(ni, minlength=len(pts)), out=ptr[1:])
             tris_b = self.ext_tris[self.ext_tri_ptr[b]:self.ext_tri_ptr[b + 1]]
             cid = int(self.ext_ids[b])
             if cid not in self._topology:  # a cell's surface connectivity never changes
                 self._topology[cid] = edge_topology(tris_b)
-            term = NodeSurfaceContact(nodes, self.ext_areas[nodes], tris_b, ptr, ti, self.kappa_p,
-                                      topology=self._topology[cid])
-            # global names of its set entries (cell ids, node-in-cell, triangle-in-cell):
-            # the same across list rebuilds and rank counts (see _set_key)
+            if sp["w1"] is None:
+                term = NodeSurfaceContact(sp["i0"][pts], sp["area"][pts], tris_b, ptr, ti, self.kappa_p,
+                                          topology=self._topology[cid])
+            else:
+                term = NodeSurfaceContact(np.column_stack([sp["i0"][pts], sp["i1"][pts]]), sp["area"][pts], tris_b,
+                                          ptr, ti, self.kappa_p, topology=self._topology[cid],
+                                          weights=np.column_stack([sp["w0"][pts], sp["w1"][pts]]))
+            # global names of its set entries (cell ids, slave point in its cell,
+            # triangle-in-cell): the same across list rebuilds (see _set_key)
             a = int(cell_n[s0])
             term.pair_ids = np.array([self.ext_ids[a], cid], np.int64)
-            term.node_base = int(self.ext_node_ptr[a])
+            term.slave_names = sp["name"][pts]
             self.contacts.append(term)
         if self.with_adhesion:
             for i, j in mine:
@@ -264,6 +272,37 @@ class ClusterRun(QuasiStaticRun):
                 if len(pairs):
                     self.adhesions.append(Adhesion(tri[0][pairs[:, 0]], tri[1][pairs[:, 1]], sc.adhesion.kappa,
                                                    sc.adhesion.delta0, sc.adhesion.smoothing))
+
+    def _slave_points(self) -> dict:
+        """The contact slave points of every own and halo cell, in extended numbering:
+        ``contact.quadrature = "nodes"``: the surface nodes with their tributary areas;
+        ``"edges"``: the nodes with a quarter of it and every edge midpoint with
+        (3/4)(A_i/deg_i + A_j/deg_j) (once-refined nodal quadrature; the areas add up to
+        the surface's). Arrays i0, i1, w0, w1 (None for nodes), area, cell, name (node
+        number within its cell ≥ 0; −1 − edge number for a midpoint)."""
+        nodes = np.unique(self.ext_tris.ravel())
+        cell = np.searchsorted(self.ext_node_ptr, nodes, side="right") - 1
+        name = nodes - self.ext_node_ptr[cell]
+        if self.scene.contact.quadrature == "nodes":
+            return dict(i0=nodes, i1=nodes, w0=None, w1=None, area=self.ext_areas[nodes], cell=cell, name=name)
+        e = np.sort(self.ext_tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        edges = np.unique(e, axis=0)  # sorted by first node: grouped by cell
+        deg = np.bincount(edges.ravel(), minlength=self.n_ext)
+        ecell = np.searchsorted(self.ext_node_ptr, edges[:, 0], side="right") - 1
+        first = np.searchsorted(ecell, np.arange(len(self.ext_ids)))
+        ename = -1 - (np.arange(len(edges)) - first[ecell])
+        a = self.ext_areas
+        e_area = 0.75 * (a[edges[:, 0]] / deg[edges[:, 0]] + a[edges[:, 1]] / deg[edges[:, 1]])
+        # per cell: its nodes, then its edge midpoints
+        cells = np.concatenate([cell, ecell])
+        kind = np.concatenate([np.zeros(len(nodes), np.int64), np.ones(len(edges), np.int64)])
+        order = np.lexsort((np.arange(len(cells)), kind, cells))
+        n_half = np.full(len(nodes), 0.0)
+        return dict(i0=np.concatenate([nodes, edges[:, 0]])[order], i1=np.concatenate([nodes, edges[:, 1]])[order],
+                    w0=np.concatenate([np.ones(len(nodes)), np.full(len(edges), 0.5)])[order],
+                    w1=np.concatenate([n_half, np.full(len(edges), 0.5)])[order],
+                    area=np.concatenate([0.25 * a[nodes], e_area])[order], cell=cells[order],
+                    name=np.concatenate([name, ename])[order])
 
     def _rebuild_pattern(self) -> None:
         """Collective. The pattern over own + ghost nodes, with the couplings other ranks
@@ -310,7 +349,7 @@ class ClusterRun(QuasiStaticRun):
             an, at, af = t._find(xe)[:3]
             if len(an):
                 h.update(t.pair_ids.tobytes())
-                h.update(np.ascontiguousarray(t.nodes[an] - t.node_base).tobytes())
+                h.update(np.ascontiguousarray(t.slave_names[an]).tobytes())
                 h.update(np.ascontiguousarray(at).tobytes())
                 h.update(np.ascontiguousarray(af).tobytes())
         return hashlib.sha1(b"".join(self.layout.mpi.allgather(h.digest()))).digest()

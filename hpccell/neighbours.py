@@ -149,14 +149,27 @@ def cluster_node_triangle_candidates(x: np.ndarray, tris: np.ndarray, tri_ptr: n
         return np.empty(0, np.int64), np.empty(0, np.int64)
     cell_of_tri = np.repeat(np.arange(n_cells), np.diff(tri_ptr))
     nodes, first = np.unique(tris.ravel(), return_index=True)
-    cell_of_node = np.repeat(cell_of_tri, 3)[first]
+    ni, ti = cluster_point_triangle_candidates(x[nodes], np.repeat(cell_of_tri, 3)[first], x, tris, tri_ptr, reach)
+    return nodes[ni], ti
+
+
+def cluster_point_triangle_candidates(points: np.ndarray, cell_of_point: np.ndarray, x: np.ndarray,
+                                      tris: np.ndarray, tri_ptr: np.ndarray,
+                                      reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """(point index, triangle id) candidates for query points (surface nodes, edge
+    midpoints) of cells ``cell_of_point`` against the triangles of *other* cells within
+    ``reach``; sorted by point then triangle."""
+    n_cells = len(tri_ptr) - 1
+    if n_cells < 2 or len(tris) == 0 or len(points) == 0:
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    cell_of_tri = np.repeat(np.arange(n_cells), np.diff(tri_ptr))
     p = x[tris]
     c = p.mean(axis=1)
     circ = np.linalg.norm(p - c[:, None, :], axis=2).max(axis=1)
-    pairs = cKDTree(x[nodes]).sparse_distance_matrix(cKDTree(c), reach + float(circ.max()), output_type="ndarray")
+    pairs = cKDTree(points).sparse_distance_matrix(cKDTree(c), reach + float(circ.max()), output_type="ndarray")
     ni = pairs["i"].astype(np.int64)
     ti = pairs["j"].astype(np.int64)
-    keep = (cell_of_node[ni] != cell_of_tri[ti]) & (pairs["v"] <= reach + circ[ti])
+    keep = (cell_of_point[ni] != cell_of_tri[ti]) & (pairs["v"] <= reach + circ[ti])
     ni, ti = ni[keep], ti[keep]
     order = np.lexsort((ti, ni))
-    return nodes[ni[order]], ti[order]
+    return ni[order], ti[order]

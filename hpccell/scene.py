@@ -106,6 +106,10 @@ class ContactSpec:
     penalty: float = param(0.0, unit="kPa/µm", ge=0.0, doc="κ_p; 0 = penalty_factor · E / h")
     penalty_factor: float = param(100.0, gt=0.0, doc="κ_p = factor · E / h when penalty = 0")
     skin: float = param(0.4, unit="µm", gt=0.0, doc="neighbour-list skin; rebuilt when a node moves skin/2")
+    quadrature: str = param("edges", choices=("nodes", "edges"),
+                            doc="cluster runs: slave points of the node-to-surface penalty: the surface nodes, "
+                                "or the nodes and every edge midpoint (a coarse edge passing through a face "
+                                "with both end nodes outside is felt; ~4x the contact points)")
     freeze_margin: float = param(0.4, unit="µm", ge=-1.0,
                                  doc="nodes closer than this to the other cell when a Newton solve starts keep "
                                      "their closest feature for the solve (unilateral penalty); < 0: only the "

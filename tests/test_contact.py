@@ -102,3 +102,89 @@ def test_contact_action_reaction():
     assert np.abs(fa).max() > 0
     assert np.allclose(fa, -fb, atol=1e-12 * np.abs(fa).max())
     assert fa[0] < 0 and fb[0] > 0  # pushed apart along x
+
+
+def _edge_points(st, a):
+    """Slave points of cell a as the cluster builds them for contact.quadrature = edges."""
+    tris = st.tris[st.tri_ptr[a]:st.tri_ptr[a + 1]]
+    nodes = np.unique(tris)
+    edges = np.unique(np.sort(tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    pts = np.vstack([np.column_stack([nodes, nodes]), edges])
+    w = np.vstack([np.column_stack([np.ones(len(nodes)), np.zeros(len(nodes))]), np.full((len(edges), 2), 0.5)])
+    return pts, w
+
+
+def edge_contact_of(st, a, b, reach=0.6, kappa=300.0):
+    from scipy.spatial import cKDTree
+    pts, w = _edge_points(st, a)
+    px = w[:, :1] * st.x[pts[:, 0]] + w[:, 1:] * st.x[pts[:, 1]]
+    tris = st.tris[st.tri_ptr[b]:st.tri_ptr[b + 1]]
+    c = st.x[tris].mean(axis=1)
+    circ = np.linalg.norm(st.x[tris] - c[:, None], axis=2).max()
+    near = cKDTree(px).query_ball_point(c, reach + circ)
+    ni = np.concatenate([np.full(len(n), k) for k, n in enumerate(near)]).astype(np.int64)
+    ti = np.concatenate([np.asarray(n, np.int64) for n in near])
+    ni, ti = ti, ni  # (point, triangle)
+    order = np.lexsort((ti, ni))
+    ni, ti = ni[order], ti[order]
+    ptr = np.zeros(len(pts) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(ni, minlength=len(pts)), out=ptr[1:])
+    return NodeSurfaceContact(pts, np.ones(len(pts)), tris, ptr, ti, kappa, weights=w)
+
+
+@pytest.mark.parametrize("frozen", ["no", "bilateral", "unilateral"])
+def test_edge_point_contact_gradient_and_tangent(frozen):
+    """Edge-midpoint slave points: the force splits onto the edge's two nodes; gradient
+    and tangent by finite differences, also with a frozen set."""
+    st = pressed_pair(overlap=0.8, level=1)
+    t = edge_contact_of(st, 1, 0)
+    x = st.x + 0.01 * np.random.default_rng(7).standard_normal(st.x.shape)
+    pen = t.penetration(x)
+    assert (pen[t.pts[:, 0] != t.pts[:, 1]] > 0).sum() >= 3  # edge points in contact
+    if frozen != "no":
+        t.freeze(st.x, 0.3 if frozen == "unilateral" else None)
+    _check_term(t, x, h=1e-7)
+
+
+def _rotation(u, v):
+    """The rotation taking unit vector u to unit vector v (Rodrigues)."""
+    k = np.cross(u, v)
+    s, c = np.linalg.norm(k), u @ v
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else -np.eye(3)
+    k /= s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * K @ K
+
+
+def test_an_edge_through_a_face_is_felt_only_with_edge_points():
+    """Two icosahedral cells, an edge of one pushed 0.1 L through the middle of a face of
+    the other, parallel to one of its sides: no node of either is inside the other (the
+    node quadrature feels nothing), the edge midpoints do."""
+    R = 3.0
+    b = M.ellipsoid_mesh((R, R, R), 0, 1)
+    a = M.ellipsoid_mesh((R, R, R), 0, 1)
+    tb = b.tris[0]
+    pb = b.nodes[tb]
+    cf = pb.mean(axis=0)
+    n = np.cross(pb[1] - pb[0], pb[2] - pb[0])
+    n /= np.linalg.norm(n)
+    n *= np.sign(n @ cf)  # outward
+    side = (pb[1] - pb[0]) / np.linalg.norm(pb[1] - pb[0])
+    ea = np.unique(np.sort(a.tris[:, :2], axis=1), axis=0)[0]
+    m = a.nodes[ea].mean(axis=0)
+    L = np.linalg.norm(a.nodes[ea[1]] - a.nodes[ea[0]])
+    Q1 = _rotation(m / np.linalg.norm(m), -n)
+    d = Q1 @ (a.nodes[ea[1]] - a.nodes[ea[0]])
+    d /= np.linalg.norm(d)
+    Q2 = _rotation(d, side)  # about n: d and side are both normal to n
+    Q = Q2 @ Q1
+    xa = a.nodes @ Q.T
+    xa += (cf - 0.1 * L * n) - Q @ m
+    a = M.Mesh(xa, a.tets, a.tris, a.node_sets)
+    st = CellStore.from_meshes([0, 1], [a, b], 40.3, 4.48)
+    nodes_only = sum(contact_of(st, i, j, reach=1.0).energy(st.x) for i, j in ((0, 1), (1, 0)))
+    assert nodes_only == 0.0
+    t = edge_contact_of(st, 0, 1, reach=1.0)
+    pen = t.penetration(st.x)
+    assert t.energy(st.x) > 0.0 and pen.max() == pytest.approx(0.1 * L, rel=1e-6)

@@ -113,12 +113,12 @@ def _signed_distance_grad(p, feature, nrm, tpar, g):
 
 
 @njit(cache=True)
-def find_active(x, nodes, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert, edge_of,
+def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert, edge_of,
                 margin=0.0):
-    """For each node: closest candidate triangle, feature and sign; returns the active
-    ones (penetrating, or with margin > 0 closer than margin outside) as (node index,
-    triangle, feature, unit pseudo-normal, edge parameter)."""
-    n = len(nodes)
+    """For each slave point: closest candidate triangle, feature and sign; returns the
+    active ones (penetrating, or with margin > 0 closer than margin outside) as (point
+    index, triangle, feature, unit pseudo-normal, edge parameter)."""
+    n = len(pts)
     act_node = np.empty(n, dtype=np.int64)
     act_tri = np.empty(n, dtype=np.int64)
     act_feat = np.empty(n, dtype=np.int64)
@@ -126,7 +126,7 @@ def find_active(x, nodes, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pse
     act_t = np.zeros(n)
     m = 0
     for k in range(n):
-        xa = x[nodes[k]]
+        xa = wts[k, 0] * x[pts[k, 0]] + wts[k, 1] * x[pts[k, 1]]
         best = 1e300
         bt = -1
         bf = -1
@@ -194,15 +194,17 @@ def pseudo_normals(x: np.ndarray, tris: np.ndarray, topology=None):
 
 
 @njit(cache=True)
-def contact_energy_grad(x, nodes, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, r, want_grad,
+def contact_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, r, want_grad,
                         clip=True):
     p = np.empty((4, 3))
     g = np.empty((4, 3))
     e = 0.0
     for m in range(len(act_node)):
-        a = nodes[act_node[m]]
+        s = act_node[m]
+        a0, a1 = pts[s, 0], pts[s, 1]
+        w0, w1 = wts[s, 0], wts[s, 1]
         t = act_tri[m]
-        p[0] = x[a]
+        p[0] = w0 * x[a0] + w1 * x[a1]
         for k in range(3):
             p[1 + k] = x[tris[t, k]]
         dist = _signed_distance_grad(p, act_feat[m], act_nrm[m], act_t[m], g)
@@ -212,20 +214,23 @@ def contact_energy_grad(x, nodes, areas, tris, act_node, act_tri, act_feat, act_
         e += 0.5 * kappa * A * dist * dist
         if want_grad:
             c = kappa * A * dist
-            r[a] += c * g[0]
+            r[a0] += (c * w0) * g[0]
+            if w1 != 0.0:
+                r[a1] += (c * w1) * g[0]
             for k in range(3):
                 r[tris[t, k]] += c * g[1 + k]
     return e
 
 
 @njit(cache=True)
-def active_distances(x, nodes, tris, act_node, act_tri, act_feat, act_nrm, act_t):
+def active_distances(x, pts, wts, tris, act_node, act_tri, act_feat, act_nrm, act_t):
     """Signed distance Δ of every entry of an active set at x, with its features fixed."""
     p = np.empty((4, 3))
     g = np.empty((4, 3))
     out = np.empty(len(act_node))
     for m in range(len(act_node)):
-        p[0] = x[nodes[act_node[m]]]
+        s = act_node[m]
+        p[0] = wts[s, 0] * x[pts[s, 0]] + wts[s, 1] * x[pts[s, 1]]
         for k in range(3):
             p[1 + k] = x[tris[act_tri[m], k]]
         out[m] = _signed_distance_grad(p, act_feat[m], act_nrm[m], act_t[m], g)
@@ -233,44 +238,80 @@ def active_distances(x, nodes, tris, act_node, act_tri, act_feat, act_nrm, act_t
 
 
 @njit(cache=True)
-def contact_tangent(x, nodes, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, kmap, clip=True):
+def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, kmap, clip=True):
+    """Hessian of the active entries into ``vals``: the (12 x 12) one of κ A Δ²/2 over
+    (slave point, t0, t1, t2) by complex step of the analytic gradient, expanded onto the
+    element (a0, a1, t0, t1, t2) with the slave point's weights (kmap: (m, 15 * 15))."""
     pc = np.empty((4, 3), dtype=np.complex128)
     gc = np.empty((4, 3), dtype=np.complex128)
+    h = np.empty((12, 12))
+    we = np.empty(5)
+    blk = np.array([0, 0, 1, 2, 3])
     for m in range(len(act_node)):
-        a = nodes[act_node[m]]
+        s = act_node[m]
+        a0, a1 = pts[s, 0], pts[s, 1]
+        we[0], we[1] = wts[s, 0], wts[s, 1]
+        we[2] = we[3] = we[4] = 1.0
         t = act_tri[m]
         for c in range(3):
-            pc[0, c] = x[a, c]
+            pc[0, c] = we[0] * x[a0, c] + we[1] * x[a1, c]
             for k in range(3):
                 pc[1 + k, c] = x[tris[t, k], c]
-        A = areas[act_node[m]]
+        A = areas[s]
+        inactive = False
         for col in range(12):
             q, c = col // 3, col % 3
             pc[q, c] += 1j * _H
             dist = _signed_distance_grad(pc, act_feat[m], act_nrm[m], act_t[m], gc)
             pc[q, c] -= 1j * _H
             if clip and dist.real >= 0.0:
+                inactive = True
                 break
             # gradient of κ A Δ²/2 is κ A Δ ∇Δ
             for row in range(12):
-                vals[kmap[m, row * 12 + col]] += (kappa * A * dist * gc[row // 3, row % 3]).imag / _H
+                h[row, col] = (kappa * A * dist * gc[row // 3, row % 3]).imag / _H
+        if inactive:
+            continue
+        for p in range(5):
+            if we[p] == 0.0:
+                continue
+            for q in range(5):
+                if we[q] == 0.0:
+                    continue
+                wpq = we[p] * we[q]
+                for i in range(3):
+                    for j in range(3):
+                        vals[kmap[m, (3 * p + i) * 15 + 3 * q + j]] += wpq * h[3 * blk[p] + i, 3 * blk[q] + j]
 
 
 class NodeSurfaceContact(Term):
-    """Penalty contact of ``nodes`` (with tributary ``areas``) against surface ``tris``.
+    """Penalty contact of slave points (with tributary ``areas``) against surface ``tris``.
 
-    ``candidates``: for each node, the triangles it may touch (CSR: ``cand_ptr``,
-    ``cand_tri``), from the neighbour search. Both directions of a cell pair are two
-    instances (or one with both node lists). The pattern covers every candidate
-    (node, triangle) coupling, so the active set may change freely within it.
+    A slave point is a node (``nodes`` (n,)) or a point on an edge of the slave surface,
+    (1 − w) x_i + w x_j (``nodes`` (n, 2) with ``weights`` (n, 2) = (1 − w, w)): the
+    edge midpoints of a coarse surface catch an edge that passes through the other
+    cell's face with both its end nodes outside (:mod:`hpccell.cluster`'s
+    ``contact.quadrature = "edges"``). ``candidates``: for each point, the triangles it
+    may touch (CSR: ``cand_ptr``, ``cand_tri``), from the neighbour search. Both
+    directions of a cell pair are two instances. The pattern covers every candidate
+    (point nodes, triangle) coupling, so the active set may change freely within it.
     """
 
     name = "contact"
 
-    def __init__(self, nodes, areas, tris, cand_ptr, cand_tri, penalty: float, topology=None):
+    def __init__(self, nodes, areas, tris, cand_ptr, cand_tri, penalty: float, topology=None, weights=None):
         if penalty <= 0:
             raise ValueError("contact penalty must be > 0")
-        self.nodes = np.asarray(nodes, dtype=np.int64)
+        nodes = np.asarray(nodes, dtype=np.int64)
+        if nodes.ndim == 1:
+            self.pts = np.ascontiguousarray(np.column_stack([nodes, nodes]))
+            self.wts = np.ascontiguousarray(np.column_stack([np.ones(len(nodes)), np.zeros(len(nodes))]))
+        else:
+            if weights is None or np.shape(weights) != nodes.shape or nodes.shape[1] != 2:
+                raise ValueError("contact slave points on edges need nodes (n, 2) and weights (n, 2)")
+            self.pts = np.ascontiguousarray(nodes)
+            self.wts = np.ascontiguousarray(weights, dtype=float)
+        self.nodes = self.pts[:, 0]  # the (first) node of each slave point
         self.areas = np.asarray(areas, dtype=float)
         self.tris = np.ascontiguousarray(tris, dtype=np.int64)
         self.cand_ptr = np.asarray(cand_ptr, dtype=np.int64)
@@ -283,14 +324,19 @@ class NodeSurfaceContact(Term):
         self._topology = topology if topology is not None else edge_topology(self.tris)
         # the positions this term reads (its nodes and the other surface); caches compare
         # only these, so a term costs O(its size), not O(all nodes), per check
-        self._dep = np.unique(np.concatenate([self.nodes, self.tris.ravel()]))
+        self._dep = np.unique(np.concatenate([self.pts.ravel(), self.tris.ravel()]))
         self._found = (None, None)  # (dependent positions, result) of the last search
 
     def node_pairs(self):
-        k = np.repeat(np.arange(len(self.nodes)), np.diff(self.cand_ptr))
-        elems = np.column_stack([self.nodes[k], self.tris[self.cand_tri]])  # (q, 4)
+        k = np.repeat(np.arange(len(self.pts)), np.diff(self.cand_ptr))
+        edge = self.pts[k, 0] != self.pts[k, 1]
+        elems = np.column_stack([self.pts[k, 0], self.tris[self.cand_tri]])  # (q, 4)
         i, j = np.triu_indices(4, 1)
-        return np.column_stack([elems[:, i].ravel(), elems[:, j].ravel()])
+        pairs = [np.column_stack([elems[:, i].ravel(), elems[:, j].ravel()])]
+        if edge.any():  # an edge point's second node couples to the first and the triangle
+            e = np.column_stack([self.pts[k[edge], 1], elems[edge]])  # (q', 5)
+            pairs.append(np.column_stack([np.repeat(e[:, 0], 4), e[:, 1:].ravel()]))
+        return np.concatenate(pairs)
 
     def bind(self, pattern):
         self.pattern = pattern
@@ -303,7 +349,7 @@ class NodeSurfaceContact(Term):
         if last_x is not None and np.array_equal(last_x, xd):
             return last
         fn, en, vn, edge_of = pseudo_normals(x, self.tris, self._topology)
-        found = find_active(x, self.nodes, self.cand_ptr, self.cand_tri, self.tris, self._topology[3],
+        found = find_active(x, self.pts, self.wts, self.cand_ptr, self.cand_tri, self.tris, self._topology[3],
                             fn, en, vn, edge_of)
         self._found = (xd, found)
         return found
@@ -322,7 +368,7 @@ class NodeSurfaceContact(Term):
             self._active = self._find(x)
         else:
             fn, en, vn, edge_of = pseudo_normals(x, self.tris, self._topology)
-            self._active = find_active(x, self.nodes, self.cand_ptr, self.cand_tri, self.tris, self._topology[3],
+            self._active = find_active(x, self.pts, self.wts, self.cand_ptr, self.cand_tri, self.tris, self._topology[3],
                                        fn, en, vn, edge_of, float(margin))
         self.frozen = True
         self.unilateral = margin is not None
@@ -338,7 +384,7 @@ class NodeSurfaceContact(Term):
         new = self._find(x)
         old = self._active
         if self.unilateral:
-            d = active_distances(x, self.nodes, self.tris, *old)
+            d = active_distances(x, self.pts, self.wts, self.tris, *old)
             old = tuple(a[d < 0.0] for a in old)
         return not (len(new[0]) == len(old[0]) and all(np.array_equal(a, b) for a, b in zip(new[:3], old[:3])))
 
@@ -349,12 +395,12 @@ class NodeSurfaceContact(Term):
 
     def energy(self, x):
         an, at, af, nr, tp = self.active(x)
-        return contact_energy_grad(x, self.nodes, self.areas, self.tris, an, at, af, nr, tp, self.kappa,
+        return contact_energy_grad(x, self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa,
                                    np.empty((0, 3)), False, self._clip)
 
     def add_residual(self, x, r):
         an, at, af, nr, tp = self.active(x)
-        contact_energy_grad(x, self.nodes, self.areas, self.tris, an, at, af, nr, tp, self.kappa, r, True,
+        contact_energy_grad(x, self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa, r, True,
                             self._clip)
         return True
 
@@ -365,18 +411,20 @@ class NodeSurfaceContact(Term):
         if self.frozen and self._frozen_kmap is not None:
             kmap = self._frozen_kmap
         else:
-            kmap = self.pattern.element_map(np.column_stack([self.nodes[an], self.tris[at]]))
+            kmap = self.pattern.element_map(np.column_stack([self.pts[an], self.tris[at]]))
             if self.frozen:
                 self._frozen_kmap = kmap
-        contact_tangent(x, self.nodes, self.areas, self.tris, an, at, af, nr, tp, self.kappa, vals, kmap,
+        contact_tangent(x, self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa, vals, kmap,
                         self._clip)
 
     def penetration(self, x) -> np.ndarray:
-        """Penetration π of every node (µm; 0 where not in contact), measured afresh."""
+        """Penetration π of every slave point (µm; 0 where not in contact), measured afresh."""
         an, at, af, nr, tp = self._find(x)
-        out = np.zeros(len(self.nodes))
+        out = np.zeros(len(self.pts))
         g = np.empty((4, 3))
         for m in range(len(an)):
-            p = np.vstack([x[self.nodes[an[m]]], x[self.tris[at[m]]]])
+            s = an[m]
+            xs = self.wts[s, 0] * x[self.pts[s, 0]] + self.wts[s, 1] * x[self.pts[s, 1]]
+            p = np.vstack([xs, x[self.tris[at[m]]]])
             out[an[m]] = -_signed_distance_grad(p, af[m], nr[m], tp[m], g)
         return np.maximum(out, 0.0)
