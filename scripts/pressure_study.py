@@ -90,7 +90,7 @@ def summarise(runs: list[dict], pressures) -> list[dict]:
     ok = [r for r in runs if "growth_rate_per_h" in r and r["rc"] == 0]
     base = [r["growth_rate_per_h"] for r in ok if r["pressure_kPa"] == 0]
     k0 = float(np.mean(base)) if base else None
-    for P in pressures:
+    for P in sorted(set(pressures)):
         rs = [r for r in ok if r["pressure_kPa"] == P]
         if not rs:
             rows.append({"pressure_kPa": P, "runs": 0})
