@@ -260,12 +260,18 @@ class GrowingClusterRun(ClusterRun):
 
     # -- growth by each cell's own age ------------------------------------------------
     def _ages_at(self, dt: float) -> np.ndarray:
+        """Ages after a step of dt: growing cells age; an apoptotic body's age is the time
+        since it died; quiescent cells' clocks stand still."""
         st = self.store
-        return st.age + np.where(st.phase == lc.GROWING, dt, 0.0)
+        return st.age + np.where((st.phase == lc.GROWING) | (st.phase == lc.DEAD), dt, 0.0)
 
     def _set_state(self, t: float, dt: float, x_prev: np.ndarray) -> None:
         sc, st = self.scene, self.store
         g = growth_factor(sc.growth.law, self._ages_at(dt), sc.growth.final, sc.growth.duration)
+        dying = st.phase == lc.DEAD
+        if dying.any():  # apoptotic bodies shrink geometrically: v^(1/3) over the duration
+            L = sc.lifecycle
+            g = np.where(dying, st.g * L.apoptosis_volume ** (dt / (3.0 * L.apoptosis_duration)), g)
         self._g_trial = g
         self.elastic.set_growth(st.per_tet(g))
         if sc.confinement.pressure > 0:
@@ -282,14 +288,24 @@ class GrowingClusterRun(ClusterRun):
         known to every rank; the cells rebuilt. Returns the number of events. Ages are
         rounded to 1e-9 h first: sums of different step sequences must not flip a ≥ a_min."""
         st = self.store
+        L = self.scene.lifecycle
         d = lc.decide(self.rates, st.ids, np.round(st.age, 9), cell_p, st.phase, k, dt)
+        # apoptotic bodies whose shrinking is over (decided on the rounded age, as above)
+        ended = (st.phase == lc.DEAD) & (np.round(st.age, 9) >= L.apoptosis_duration - 1e-9)
         st.phase[:] = d.phase
         divide = st.ids[d.divide].tolist()
         die = st.ids[d.die].tolist()
-        everything = self.comm.allgather((divide, die))
-        all_div = sorted(i for a, _ in everything for i in a)
-        all_die = sorted(i for _, b in everything for i in b)
-        if not all_div and not all_die:
+        if L.apoptosis_duration > 0:  # the dying cells stay, as shrinking apoptotic bodies
+            st.phase[d.die] = lc.DEAD
+            st.age[d.die] = 0.0
+            removed = st.ids[ended].tolist()
+        else:
+            removed = die
+        everything = self.comm.allgather((divide, die, removed))
+        all_div = sorted(i for a, _, _ in everything for i in a)
+        all_die = sorted(i for _, b, _ in everything for i in b)
+        all_gone = set(i for _, _, c in everything for i in c)
+        if not all_div and not all_die and not all_gone:
             return 0
         daughters, self.next_id = lc.assign_ids(self.next_id, all_div)
         for m in all_div:
@@ -299,13 +315,18 @@ class GrowingClusterRun(ClusterRun):
         for i in all_die:
             self.lineage[i][3] = t
             self.events.append((k, t, "death", i, ()))
+        if L.apoptosis_duration > 0:
+            for i in sorted(all_gone):
+                self.events.append((k, t, "removal", i, ()))
         self.n_divisions += len(all_div)
         self.n_deaths += len(all_die)
+        if not all_div and not all_gone:  # deaths into apoptosis only: the cells stay
+            return len(all_die)
         packs = []
         sc = self.scene
         for c in range(st.n_cells):
             cid = int(st.ids[c])
-            if cid in all_die:
+            if cid in all_gone:
                 continue
             if cid in daughters:
                 n0, n1 = st.node_ptr[c], st.node_ptr[c + 1]

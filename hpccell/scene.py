@@ -161,6 +161,13 @@ class Lifecycle:
     death_rate: float = param(0.0, unit="1/h", ge=0.0, doc="base death hazard")
     death_pressure: float = param(1e6, unit="kPa", doc="p_d: the death hazard rises above it")
     death_slope: float = param(0.0, unit="1/(h·kPa)", ge=0.0, doc="added death hazard per kPa above p_d")
+    apoptosis_duration: float = param(0.0, unit="h", ge=0.0,
+                                      doc="0: a cell that dies is removed at once; > 0: it shrinks (g falls "
+                                          "geometrically) to apoptosis_volume of its stress-free volume over this "
+                                          "time, then is removed")
+    apoptosis_volume: float = param(0.25, gt=0.0, lt=1.0,
+                                    doc="an apoptotic body's stress-free volume at removal, relative to its volume "
+                                        "when it died")
     interval: float = param(0.5, unit="h", gt=0.0,
                             doc="decisions are taken every this many hours (steps end on these times)")
 

@@ -5,9 +5,10 @@
 
 For each rank count, one run of the cluster scene (its defaults, plus --set overrides)
 under ``mpirun -n P`` that stops when the cluster first has at least the largest target
-(or at the scene's end time, or at --timeout); the wall time and simulated time at which
-each target was first reached, cells per wall-clock hour, Newton iterations, and the peak
-resident memory per rank (max over ranks).
+(or at the scene's end time, or after --timeout seconds, when it stops itself after
+the step under way and reports what it reached); the wall time and simulated time at
+which each target was first reached, cells per wall-clock hour, Newton iterations, and
+the peak resident memory per rank (max over ranks).
 """
 import argparse
 import json
@@ -16,6 +17,7 @@ import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -34,10 +36,19 @@ def worker(a):
     run = GrowingClusterRun(sc, comm)
     t0 = time.perf_counter()
     stopped = None
+
+    def limit():  # the run stops after the step under way (its signal path, agreed over ranks)
+        run._signal = "wall limit"
+    timer = threading.Timer(a.timeout, limit)
+    timer.daemon = True
+    timer.start()
     try:
         run.run(writers=False, stop_cells=max(a.targets))
+        if run.stopped_by:
+            stopped = f"{run.stopped_by} ({a.timeout} s)"
     except Exception as exc:  # noqa: BLE001 - a StepFailure is a result here
         stopped = str(exc)
+    timer.cancel()
     wall = time.perf_counter() - t0
     rss = comm.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, op=MPI.MAX)
     rows = run.series_rows
@@ -58,7 +69,8 @@ def main():
     ap.add_argument("--targets", type=int, nargs="+", default=[100, 1000, 10000])
     ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--set", action="append", default=[], help="scene overrides")
-    ap.add_argument("--timeout", type=int, default=3600, help="seconds per run")
+    ap.add_argument("--timeout", type=int, default=3600,
+                    help="seconds per run; the run then stops after its current step (killed 600 s later)")
     ap.add_argument("--json")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -72,16 +84,18 @@ def main():
         with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
             tmp = f.name
         cmd = mpirun_cmd(p) + [sys.executable, str(Path(__file__).resolve()),
-               "--worker", tmp, "--targets", *map(str, a.targets)] + [x for s in a.set for x in ("--set", s)]
+               "--worker", tmp, "--timeout", str(a.timeout), "--targets", *map(str, a.targets)] + \
+            [x for s in a.set for x in ("--set", s)]
         try:
-            subprocess.run(cmd, env=env, check=True, timeout=a.timeout)
+            subprocess.run(cmd, env=env, check=True, timeout=a.timeout + 600)
             row = json.loads(Path(tmp).read_text())
         except subprocess.TimeoutExpired:
-            row = {"ranks": p, "stopped": f"timeout after {a.timeout} s", "reached": {}}
+            row = {"ranks": p, "stopped": f"killed {a.timeout + 600} s after the start", "reached": {}}
         os.unlink(tmp)
         rows.append(row)
         print(f"{p} rank(s): {row.get('cells', '?')} cells at t = {row.get('time_h', 0):.1f} h in "
-              f"{row.get('wall_s', 0):.0f} s", flush=True)
+              f"{row.get('wall_s', 0):.0f} s" + (f" (stopped: {row['stopped']})" if row.get("stopped") else ""),
+              flush=True)
     print(f"\n| ranks | " + " | ".join(f"wall s to {n} (t h)" for n in a.targets)
           + " | cells at stop | Newton its | cells per wall hour | peak RSS per rank (MB) |")
     print("|---|" + "---|" * len(a.targets) + "---|---|---|---|")

@@ -126,6 +126,27 @@ def test_growing_cluster_event_history_is_the_same_on_any_rank_count():
     assert counts[-1] == s_counts[-1]
 
 
+def _dying(comm):
+    sc = load_scene("cluster", ["time.end=10", "cluster.initial_cells=4", "lifecycle.min_age=4",
+                                "growth.duration=4", "lifecycle.death_rate=0.08", "lifecycle.apoptosis_duration=2",
+                                "output.every=0"])
+    run = GrowingClusterRun(sc, comm)
+    try:
+        events = run.run(writers=False)
+        return events, [r[1] for r in run.series_rows], sorted(run.lineage.values())
+    finally:
+        run.destroy()
+
+
+def test_divisions_deaths_and_apoptotic_removals_are_the_same_on_any_rank_count():
+    events, counts, lineage = _dying(WORLD)
+    s_events, s_counts, s_lineage = _serial(_dying)
+    kinds = {e[2] for e in s_events}
+    assert kinds == {"division", "death", "removal"}  # the seed's history has all three
+    assert events == s_events and lineage == s_lineage
+    assert counts[-1] == s_counts[-1]
+
+
 def _pressed(comm):
     sc = load_scene("cluster_pressure", ["confinement.pressure=5", "time.end=4", "cluster.initial_cells=3",
                                          "lifecycle.min_age=2", "growth.duration=2", "output.every=0",

@@ -188,3 +188,30 @@ def test_an_edge_through_a_face_is_felt_only_with_edge_points():
     t = edge_contact_of(st, 0, 1, reach=1.0)
     pen = t.penetration(st.x)
     assert t.energy(st.x) > 0.0 and pen.max() == pytest.approx(0.1 * L, rel=1e-6)
+
+
+@pytest.mark.parametrize("quadrature", ["nodes", "edges"])
+def test_cluster_slave_points_cover_the_surface(quadrature):
+    """The cluster's slave points carry each cell's whole surface area in either
+    quadrature, edge midpoints sit on their edges, and the two-cell run works with both."""
+    from mpi4py import MPI
+    from hpccell.scene import load_scene
+    from hpccell.twocells import TwoCellRun
+    run = TwoCellRun(load_scene("two_cells", ["loading.steps=4", "output.every=0",
+                                              f"contact.quadrature={quadrature}"]), MPI.COMM_SELF)
+    try:
+        recs = run.run(writers=False)
+        assert len(recs) == 4 and recs[0].contact > 0
+        sp = run._slave_points()
+        st = run.store
+        for c in range(st.n_cells):
+            sel = sp["cell"] == c
+            tris = st.tris[st.tri_ptr[c]:st.tri_ptr[c + 1]]
+            assert sp["area"][sel].sum() == pytest.approx(M.triangle_areas(st.X, tris).sum(), rel=1e-12)
+        edge = sp["i0"] != sp["i1"]
+        assert edge.any() == (quadrature == "edges")
+        if edge.any():
+            assert np.all(sp["w0"][edge] == 0.5) and np.all(sp["w1"][edge] == 0.5)
+            assert len(np.unique(sp["name"][edge])) > 0 and np.all(sp["name"][edge] < 0)
+    finally:
+        run.destroy()

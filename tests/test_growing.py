@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from hpccell.growing import SERIES_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,3 +62,40 @@ def test_a_confining_shell_stops_growth_through_quiescence():
     assert q_free == 0 and p_free < 0.3  # free cells: no pressure to speak of, all growing
     assert p_on_shell > 0.1 and p_max > 0.3  # the shell presses back ...
     assert q_shell >= n_shell // 2 and n_shell < n_free  # ... and growth stops: cells quiescent
+
+
+def test_apoptotic_bodies_shrink_then_go():
+    """lifecycle.apoptosis_duration > 0: a cell that dies stays as a body whose growth
+    stretch falls geometrically, g = v^(age / 3D), and is removed D hours after its death."""
+    import numpy as np
+    from mpi4py import MPI
+
+    from hpccell import lifecycle as lc
+    from hpccell import mesh as meshmod
+    from hpccell.growing import GrowingClusterRun
+    from hpccell.scene import load_scene
+    D, v = 2.0, 0.25
+    run = GrowingClusterRun(load_scene("cluster", [
+        "time.end=5", "cluster.initial_cells=4", "lifecycle.min_age=100", "growth.law=none",
+        "lifecycle.death_rate=0.3", f"lifecycle.apoptosis_duration={D}", f"lifecycle.apoptosis_volume={v}",
+        "output.every=0"]), MPI.COMM_SELF)
+    try:
+        run.run(writers=False)
+        deaths = {i: t for (_, t, kind, i, _) in run.events if kind == "death"}
+        removals = {i: t for (_, t, kind, i, _) in run.events if kind == "removal"}
+        assert deaths and removals  # the seed's history has both
+        for i, t in removals.items():
+            assert t == pytest.approx(deaths[i] + D)
+        st = run.store
+        assert run.n_cells_total == 4 - len(removals) and run.n_deaths == len(deaths)
+        dying = np.flatnonzero(st.phase == lc.DEAD)
+        assert len(dying) == len(deaths) - len(removals) > 0
+        V0 = np.bincount(st.cell_of_tet(), weights=meshmod.tet_volumes(st.X, st.tets))
+        V = np.bincount(st.cell_of_tet(), weights=meshmod.tet_volumes(st.x, st.tets))
+        for c in dying:
+            assert st.g[c] == pytest.approx(v ** (st.age[c] / (3 * D)), rel=1e-12)
+            assert st.age[c] > 0 and V[c] < V0[c] * st.g[c] ** 3 * 1.05  # it follows its shrinking rest size
+        alive = st.phase != lc.DEAD
+        assert np.all(st.g[alive] == 1.0)
+    finally:
+        run.destroy()
