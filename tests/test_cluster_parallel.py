@@ -26,8 +26,9 @@ def _positions(run):
     return out if run.comm.size == 1 else WORLD.bcast(out, root=0)
 
 
-def _two_cells(comm):
-    run = TwoCellRun(load_scene("two_cells", ["loading.steps=20", "output.every=0"]), comm)
+def _two_cells(comm, quadrature="nodes"):
+    run = TwoCellRun(load_scene("two_cells", ["loading.steps=20", "output.every=0",
+                                              f"contact.quadrature={quadrature}"]), comm)
     try:
         recs = run.run(writers=False)
         owners = comm.allgather(run.store.ids.tolist())
@@ -37,16 +38,24 @@ def _two_cells(comm):
         run.destroy()
 
 
-def test_pair_split_across_ranks_gives_the_one_rank_forces():
-    par, x_par, owners = _two_cells(WORLD)
+@pytest.mark.parametrize("quadrature", ["nodes", "edges"])
+def test_pair_split_across_ranks_gives_the_one_rank_forces(quadrature):
+    """The whole 20-step pull-off on the node quadrature. With the edge midpoints as well,
+    the two aligned icospheres put slave points exactly on features shared by several
+    triangles, whose closest feature round-off decides; parallel MUMPS' round-off differs
+    from run to run, so on 3 ranks the active sets, and the path, can part from the
+    one-rank run after a few steps (docs/two_cells.md). There the first step is compared."""
+    par, x_par, owners = _two_cells(WORLD, quadrature)
     assert owners[0] != owners[1] and all(len(o) <= 1 for o in owners)  # the pair spans two ranks
     if WORLD.size > 2:
         assert any(len(o) == 0 for o in owners)  # and some rank owns no cell
-    ser, x_ser, _ = _serial(_two_cells)
+    ser, x_ser, _ = _serial(lambda comm: _two_cells(comm, quadrature))
     assert (ser[:, 0] > 0).any() and (ser[:, 1] > 0).any()  # contact and adhesion both acted
-    assert np.allclose(par[:, :4], ser[:, :4], rtol=1e-8, atol=1e-10)
-    assert np.array_equal(par[:, 4], ser[:, 4])
-    assert np.abs(x_par - x_ser).max() <= 1e-8 * np.abs(x_ser).max()
+    n = len(ser) if quadrature == "nodes" else 1
+    assert np.allclose(par[:n, :4], ser[:n, :4], rtol=1e-8, atol=1e-10)
+    assert np.array_equal(par[:n, 4], ser[:n, 4])
+    if quadrature == "nodes":
+        assert np.abs(x_par - x_ser).max() <= 1e-8 * np.abs(x_ser).max()
 
 
 LATTICE = ["lattice.n=3", "loading.steps=8", "loading.duration=8.0", "output.every=0"]
