@@ -176,10 +176,12 @@ def test_the_servo_shell_is_the_same_on_any_rank_count():
     s_events, s_rows = _serial(_pressed)
     assert events == s_events
     assert len(rows) == len(s_rows) and rows[-1][1] == 5.0
-    # the same steps; the pressure held agrees to round-off at first, and later within 2 %
-    # (the re-solves accept alternating contact sets, where round-off picks the
-    # member; 3-rank runs differ from each other as much), well inside the 5 % band
+    # the same steps; the pressure held agrees to round-off over the first two steps, and
+    # later within 2 % (the re-solves accept alternating contact sets, where round-off
+    # picks the member, and parallel MUMPS' round-off differs from run to run: from the
+    # third step on, 2- and 3-rank runs differ from each other by 1e-7 to 1e-3), well
+    # inside the servo's 5 % band
     r, s_r = np.array(rows), np.array(s_rows)
     assert np.array_equal(r[:, :2], s_r[:, :2])
-    assert np.allclose(r[:5], s_r[:5], rtol=1e-9, atol=1e-12)
+    assert np.allclose(r[:2], s_r[:2], rtol=1e-9, atol=1e-12)
     assert np.allclose(r[:, 2], s_r[:, 2], rtol=0.02)
