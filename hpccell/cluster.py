@@ -222,7 +222,9 @@ class ClusterRun(QuasiStaticRun):
             return
         n_cells = len(self.ext_ids)
         pos = {int(i): k for k, i in enumerate(self.ext_ids)}
-        wanted = set((pos[int(i)], pos[int(j)]) for i, j in mine)
+        # the pairs this rank computes, as lower * n + upper over extended cell indices
+        wanted = np.array([min(pos[int(i)], pos[int(j)]) * n_cells + max(pos[int(i)], pos[int(j)]) for i, j in mine],
+                          dtype=np.int64)
         # slave-point/triangle candidates over own + halo cells in one pass, kept for the
         # pairs this rank computes; one contact term per directed pair (slave points of a
         # against the surface of b)
@@ -233,7 +235,7 @@ class ClusterRun(QuasiStaticRun):
         cell_n = sp["cell"][cand_pts]
         cell_t = np.searchsorted(self.ext_tri_ptr, cand_tris, side="right") - 1
         lo, hi = np.minimum(cell_n, cell_t), np.maximum(cell_n, cell_t)
-        keep = np.array([(int(a), int(b)) in wanted for a, b in zip(lo, hi)], dtype=bool)
+        keep = np.isin(lo * n_cells + hi, wanted)
         cand_pts, cand_tris, cell_n, cell_t = cand_pts[keep], cand_tris[keep], cell_n[keep], cell_t[keep]
         # order by (global id of a, global id of b): the same term order on any rank count
         key = self.ext_ids[cell_n] * (int(self.ext_ids.max()) + 1) + self.ext_ids[cell_t]
@@ -297,10 +299,9 @@ class ClusterRun(QuasiStaticRun):
         cells = np.concatenate([cell, ecell])
         kind = np.concatenate([np.zeros(len(nodes), np.int64), np.ones(len(edges), np.int64)])
         order = np.lexsort((np.arange(len(cells)), kind, cells))
-        n_half = np.full(len(nodes), 0.0)
         return dict(i0=np.concatenate([nodes, edges[:, 0]])[order], i1=np.concatenate([nodes, edges[:, 1]])[order],
                     w0=np.concatenate([np.ones(len(nodes)), np.full(len(edges), 0.5)])[order],
-                    w1=np.concatenate([n_half, np.full(len(edges), 0.5)])[order],
+                    w1=np.concatenate([np.zeros(len(nodes)), np.full(len(edges), 0.5)])[order],
                     area=np.concatenate([0.25 * a[nodes], e_area])[order], cell=cells[order],
                     name=np.concatenate([name, ename])[order])
 

@@ -116,10 +116,13 @@ def test_repartition_restores_balance_after_a_pile_up():
         run.destroy()
 
 
-def _growing(comm):
-    sc = load_scene("cluster", ["time.end=18", "cluster.initial_cells=2", "lifecycle.min_age=6",
-                                "growth.duration=6", "output.every=0"])
-    run = GrowingClusterRun(sc, comm)
+GROWING = ["time.end=18", "cluster.initial_cells=2", "lifecycle.min_age=6", "growth.duration=6", "output.every=0"]
+DYING = ["time.end=10", "cluster.initial_cells=4", "lifecycle.min_age=4", "growth.duration=4",
+         "lifecycle.death_rate=0.08", "lifecycle.apoptosis_duration=2", "output.every=0"]
+
+
+def _growing(comm, overrides=GROWING):
+    run = GrowingClusterRun(load_scene("cluster", overrides), comm)
     try:
         events = run.run(writers=False)
         return events, [r[1] for r in run.series_rows], sorted(run.lineage.values())
@@ -135,21 +138,9 @@ def test_growing_cluster_event_history_is_the_same_on_any_rank_count():
     assert counts[-1] == s_counts[-1]
 
 
-def _dying(comm):
-    sc = load_scene("cluster", ["time.end=10", "cluster.initial_cells=4", "lifecycle.min_age=4",
-                                "growth.duration=4", "lifecycle.death_rate=0.08", "lifecycle.apoptosis_duration=2",
-                                "output.every=0"])
-    run = GrowingClusterRun(sc, comm)
-    try:
-        events = run.run(writers=False)
-        return events, [r[1] for r in run.series_rows], sorted(run.lineage.values())
-    finally:
-        run.destroy()
-
-
 def test_divisions_deaths_and_apoptotic_removals_are_the_same_on_any_rank_count():
-    events, counts, lineage = _dying(WORLD)
-    s_events, s_counts, s_lineage = _serial(_dying)
+    events, counts, lineage = _growing(WORLD, DYING)
+    s_events, s_counts, s_lineage = _serial(lambda comm: _growing(comm, DYING))
     kinds = {e[2] for e in s_events}
     assert kinds == {"division", "death", "removal"}  # the seed's history has all three
     assert events == s_events and lineage == s_lineage
