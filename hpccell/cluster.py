@@ -229,7 +229,7 @@ class ClusterRun(QuasiStaticRun):
         # pairs this rank computes; one contact term per directed pair (slave points of a
         # against the surface of b)
         sp = self._slave_points()
-        px = xe[sp["i0"]] if sp["w1"] is None else sp["w0"][:, None] * xe[sp["i0"]] + sp["w1"][:, None] * xe[sp["i1"]]
+        px = sp["w0"][:, None] * xe[sp["i0"]] + sp["w1"][:, None] * xe[sp["i1"]]
         cand_pts, cand_tris = cluster_point_triangle_candidates(px, sp["cell"], xe, self.ext_tris, self.ext_tri_ptr,
                                                                 skin)
         cell_n = sp["cell"][cand_pts]
@@ -253,13 +253,9 @@ class ClusterRun(QuasiStaticRun):
             cid = int(self.ext_ids[b])
             if cid not in self._topology:  # a cell's surface connectivity never changes
                 self._topology[cid] = edge_topology(tris_b)
-            if sp["w1"] is None:
-                term = NodeSurfaceContact(sp["i0"][pts], sp["area"][pts], tris_b, ptr, ti, self.kappa_p,
-                                          topology=self._topology[cid])
-            else:
-                term = NodeSurfaceContact(np.column_stack([sp["i0"][pts], sp["i1"][pts]]), sp["area"][pts], tris_b,
-                                          ptr, ti, self.kappa_p, topology=self._topology[cid],
-                                          weights=np.column_stack([sp["w0"][pts], sp["w1"][pts]]))
+            term = NodeSurfaceContact(np.column_stack([sp["i0"][pts], sp["i1"][pts]]), sp["area"][pts], tris_b, ptr,
+                                      ti, self.kappa_p, topology=self._topology[cid],
+                                      weights=np.column_stack([sp["w0"][pts], sp["w1"][pts]]))
             # global names of its set entries (cell ids, slave point in its cell,
             # triangle-in-cell): the same across list rebuilds (see _set_key)
             a = int(cell_n[s0])
@@ -280,13 +276,14 @@ class ClusterRun(QuasiStaticRun):
         ``contact.quadrature = "nodes"``: the surface nodes with their tributary areas;
         ``"edges"``: the nodes with a quarter of it and every edge midpoint with
         (3/4)(A_i/deg_i + A_j/deg_j) (once-refined nodal quadrature; the areas add up to
-        the surface's). Arrays i0, i1, w0, w1 (None for nodes), area, cell, name (node
-        number within its cell ≥ 0; −1 − edge number for a midpoint)."""
+        the surface's). Arrays i0, i1, w0, w1 (a node is (i, i) with weights (1, 0)), area,
+        cell, name (node number within its cell ≥ 0; −1 − edge number for a midpoint)."""
         nodes = np.unique(self.ext_tris.ravel())
         cell = np.searchsorted(self.ext_node_ptr, nodes, side="right") - 1
         name = nodes - self.ext_node_ptr[cell]
         if self.scene.contact.quadrature == "nodes":
-            return dict(i0=nodes, i1=nodes, w0=None, w1=None, area=self.ext_areas[nodes], cell=cell, name=name)
+            return dict(i0=nodes, i1=nodes, w0=np.ones(len(nodes)), w1=np.zeros(len(nodes)), area=self.ext_areas[nodes],
+                        cell=cell, name=name)
         e = np.sort(self.ext_tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         edges = np.unique(e, axis=0)  # sorted by first node: grouped by cell
         deg = np.bincount(edges.ravel(), minlength=self.n_ext)
