@@ -83,6 +83,11 @@ class ClusterRun(QuasiStaticRun):
         self.max_resolves = sc.contact.max_resolves + getattr(self, "extra_resolves", 0)
         self.active_set_resolves = 0
         self.active_set_accepted = 0  # solutions whose changed set moved no force by more than the tolerance
+        # of those, the ones accepted only because the sets cycle (or the re-solves ran
+        # out) within contact.cycle_rtol: not equilibria to the set tolerance; the largest
+        # force gap so accepted (nN)
+        self.cycle_accepted = 0
+        self.cycle_gap_max = 0.0
         self.list_builds = 0
         self.migrations = 0
         self.cells_moved = 0
@@ -277,10 +282,13 @@ class ClusterRun(QuasiStaticRun):
         ``"edges"``: the nodes with a quarter of it and every edge midpoint with
         (3/4)(A_i/deg_i + A_j/deg_j) (once-refined nodal quadrature; the areas add up to
         the surface's). Arrays i0, i1, w0, w1 (a node is (i, i) with weights (1, 0)), area,
-        cell, name (node number within its cell ≥ 0; −1 − edge number for a midpoint)."""
+        cell, name (number among its cell's surface nodes ≥ 0; −1 − edge number for a
+        midpoint): global names, the same on every rank count."""
         nodes = np.unique(self.ext_tris.ravel())
         cell = np.searchsorted(self.ext_node_ptr, nodes, side="right") - 1
-        name = nodes - self.ext_node_ptr[cell]
+        # a node's name is its number among its cell's surface nodes: the same for an own
+        # cell (whose nodes include the interior ones) and for a ghost (surface only)
+        name = np.arange(len(nodes)) - np.searchsorted(cell, cell)
         if self.scene.contact.quadrature == "nodes":
             return dict(i0=nodes, i1=nodes, w0=np.ones(len(nodes)), w1=np.zeros(len(nodes)), area=self.ext_areas[nodes],
                         cell=cell, name=name)
@@ -374,7 +382,7 @@ class ClusterRun(QuasiStaticRun):
                 if key in self._sets_seen or last:
                     gap, f_max = self.active_set_residual(xe)
                     if gap <= c.cycle_rtol * f_max:
-                        self.active_set_accepted += 1
+                        self._count_accepted(gap, cycling=True)
                         return True
                 self._sets_seen.add(key)
             elif last:  # the same set, only a node beyond the skin: the next step searches
@@ -391,14 +399,21 @@ class ClusterRun(QuasiStaticRun):
             key = self._set_key(xe)
             cycling = key in self._sets_seen or last
             self._sets_seen.add(key)
-            if gap <= max(c.set_tolerance, c.set_rtol * f_max) or (cycling and gap <= c.cycle_rtol * f_max):
-                self.active_set_accepted += 1
+            within = gap <= max(c.set_tolerance, c.set_rtol * f_max)
+            if within or (cycling and gap <= c.cycle_rtol * f_max):
+                self._count_accepted(gap, cycling=not within)
                 return True
             self.active_set_resolves += 1
             for t in self.contacts:
                 t.freeze(xe, self.freeze_margin)
             return False
         return True
+
+    def _count_accepted(self, gap: float, cycling: bool) -> None:
+        self.active_set_accepted += 1
+        if cycling:
+            self.cycle_accepted += 1
+            self.cycle_gap_max = max(self.cycle_gap_max, gap)
 
     def active_set_residual(self, xe: np.ndarray) -> tuple[float, float]:
         """Collective. (largest nodal force by which the contact forces on the active set

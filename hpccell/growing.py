@@ -332,7 +332,8 @@ class GrowingClusterRun(ClusterRun):
                 n0, n1 = st.node_ptr[c], st.node_ptr[c + 1]
                 tets = st.tets[st.tet_ptr[c]:st.tet_ptr[c + 1]] - n0
                 xm = st.x[n0:n1]
-                halves, _ = lc.daughter_ellipsoids(xm, tets, self.fill)
+                halves, _ = lc.daughter_ellipsoids(xm, tets, self.fill, key=(self.rates.seed, cid, k),
+                                                    tol=L.axis_tolerance)
                 for did, (axes, centre, rot) in zip(daughters[cid], halves):
                     m = meshmod.ellipsoid_mesh(axes, sc.mesh.surface_level, sc.mesh.layers, centre=centre,
                                                rotation=rot)
@@ -594,6 +595,8 @@ class GrowingClusterRun(ClusterRun):
                 "newton_its": int(sum(r[8] for r in rows)), "time_h": rows[-1][0] if rows else 0.0,
                 "implied_doubling_time_h": float(np.log(2) / self.rates.growth_rate()),
                 "wall_s": rows[-1][-1] if rows else 0.0, "migrations": self.migrations,
+                "active_sets_accepted": self.active_set_accepted, "cycling_sets_accepted": self.cycle_accepted,
+                "cycling_gap_max_nN": self.cycle_gap_max,
                 "shell_pressure_kPa": self.shell_pressure(), "stopped_by": getattr(self, "stopped_by", None),
                 "external_pressure_kPa": self.scene.confinement.pressure,
                 "shell_pressure_mean_kPa": (float(np.mean([r[2] for r in self.shell_rows if r[1] > 0]))

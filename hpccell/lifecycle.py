@@ -24,7 +24,12 @@ from dataclasses import dataclass
 import numpy as np
 
 GROWING, QUIESCENT, DIVIDING, DEAD = 0, 1, 2, 3
-PURPOSE = {"divide": 1, "die": 2, "initial_age": 3}
+PURPOSE = {"divide": 1, "die": 2, "initial_age": 3, "division_axis": 4, "division_frame": 5}
+#: principal variances of a mother (or a daughter half) whose relative difference
+#: (to the largest) is below this count as equal (``lifecycle.axis_tolerance``'s default):
+#: the axis or frame inside their eigenspace is then drawn from the keyed stream instead
+#: of being left to round-off
+AXIS_TOLERANCE = 0.01
 
 
 def _mix(z: np.ndarray) -> np.ndarray:
@@ -34,19 +39,43 @@ def _mix(z: np.ndarray) -> np.ndarray:
     return z ^ (z >> np.uint64(31))
 
 
+def _hash(seed: int, cell_ids, step: int, purpose: str) -> np.ndarray:
+    """SplitMix64 rounds chained over seed, purpose, id and step: one uint64 per id."""
+    ids = np.asarray(cell_ids, dtype=np.int64).ravel().astype(np.uint64)
+    with np.errstate(over="ignore"):
+        h = _mix(np.full(len(ids), np.uint64(seed) + np.uint64(0x9E3779B97F4A7C15), dtype=np.uint64))
+        h = _mix(h ^ np.uint64(PURPOSE[purpose]))
+        h = _mix(h ^ ids)
+        return _mix(h ^ np.uint64(step))
+
+
 def uniform(seed: int, cell_ids, step: int, purpose: str) -> np.ndarray:
     """One U[0, 1) number per cell id for (seed, id, step, purpose); order-independent.
 
     A counter-based generator: the number is a hash of the four integers (SplitMix64
     rounds chained over seed, purpose, id and step), vectorised over the ids, so it costs
     the same for one cell or 10⁵ and needs no state to save or restore."""
-    ids = np.asarray(cell_ids, dtype=np.int64).ravel().astype(np.uint64)
-    with np.errstate(over="ignore"):
-        h = _mix(np.full(len(ids), np.uint64(seed) + np.uint64(0x9E3779B97F4A7C15), dtype=np.uint64))
-        h = _mix(h ^ np.uint64(PURPOSE[purpose]))
-        h = _mix(h ^ ids)
-        h = _mix(h ^ np.uint64(step))
+    h = _hash(seed, cell_ids, step, purpose)
     return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def uniforms(seed: int, cell_id: int, step: int, purpose: str, n: int) -> np.ndarray:
+    """n numbers in (0, 1) for one (seed, id, step, purpose): its hash continued by a
+    counter (one more SplitMix64 round per number)."""
+    h0 = _hash(seed, [cell_id], step, purpose)[0]
+    with np.errstate(over="ignore"):
+        h = _mix(h0 ^ (np.arange(1, n + 1, dtype=np.uint64) * np.uint64(0xD1B54A32D192ED03)))
+    return ((h >> np.uint64(11)).astype(np.float64) + 0.5) * (1.0 / 9007199254740992.0)
+
+
+def keyed_normals(seed: int, cell_id: int, step: int, purpose: str, shape) -> np.ndarray:
+    """Standard normal numbers of the given shape for one (seed, id, step, purpose)
+    (Box-Muller on :func:`uniforms`): the same on every rank and after a restart."""
+    n = int(np.prod(shape))
+    u = uniforms(seed, cell_id, step, purpose, 2 * ((n + 1) // 2)).reshape(2, -1)
+    r = np.sqrt(-2.0 * np.log(u[0]))
+    z = np.concatenate([r * np.cos(2.0 * np.pi * u[1]), r * np.sin(2.0 * np.pi * u[1])])
+    return z[:n].reshape(shape)
 
 
 @dataclass(frozen=True)
@@ -160,32 +189,100 @@ def principal_axes(nodes: np.ndarray, tets: np.ndarray):
     return vol, c, w, vecs
 
 
-def daughter_ellipsoids(nodes: np.ndarray, tets: np.ndarray, fill: float = 1.0):
+def eigen_groups(w: np.ndarray, tol: float) -> list[np.ndarray]:
+    """Indices of ascending eigenvalues w grouped where neighbours differ by at most
+    ``tol`` of the largest |w| (a chain: a, b, c with small gaps is one group)."""
+    scale = max(float(np.abs(w).max()), 1e-300)
+    groups, cur = [], [0]
+    for i in range(1, len(w)):
+        if w[i] - w[i - 1] <= tol * scale:
+            cur.append(i)
+        else:
+            groups.append(np.array(cur))
+            cur = [i]
+    groups.append(np.array(cur))
+    return groups
+
+
+def stable_frame(w: np.ndarray, vecs: np.ndarray, reference: np.ndarray, tol: float) -> np.ndarray:
+    """A right-handed orthonormal eigenframe (columns in the order of the ascending w)
+    that round-off cannot flip: inside every group of equal eigenvalues (within ``tol``,
+    :func:`eigen_groups`) the columns are the group's projector applied to the next
+    columns of ``reference`` (3×3, e.g. a keyed random matrix), orthonormalised in order;
+    a single eigenvector gets the sign of its reference column. The projector of a group
+    is stable under perturbations small against the gaps to the other groups, while the
+    eigenvectors eigh returns inside a group are not (nor their signs)."""
+    out = np.empty((3, 3))
+    k = 0
+    for g in eigen_groups(w, tol):
+        P = vecs[:, g] @ vecs[:, g].T
+        done = []
+        for i in g:
+            u = P @ reference[:, k]
+            k += 1
+            for d in done:
+                u = u - (d @ u) * d
+            u = u / np.linalg.norm(u)
+            done.append(u)
+            out[:, i] = u
+    if np.linalg.det(out) < 0:
+        out[:, 0] = -out[:, 0]
+    return out
+
+
+def division_axis(w: np.ndarray, vecs: np.ndarray, z: np.ndarray, tol: float = AXIS_TOLERANCE) -> np.ndarray:
+    """The unit normal of the cut (Hertwig's rule): the longest principal axis, signed by
+    the keyed vector z (n·z > 0); where the largest principal variances are equal within
+    ``tol`` (relative), the direction inside their eigenspace is z projected onto it,
+    uniform there for a standard normal z (a round cell divides along a random axis)."""
+    g = eigen_groups(w, tol)[-1]
+    P = vecs[:, g] @ vecs[:, g].T
+    n = P @ z
+    return n / np.linalg.norm(n)
+
+
+def daughter_ellipsoids(nodes: np.ndarray, tets: np.ndarray, fill: float = 1.0, key: tuple | None = None,
+                        tol: float = AXIS_TOLERANCE):
     """Hertwig's rule: the cut through the centroid normal to the longest principal axis.
     Each half (the tets whose centroid lies on its side) gets the ellipsoid of its
     principal axes (a solid ellipsoid's covariance is diag(a², b², c²)/5), scaled so that
     a mesh of it holds exactly half the mother's (mesh) volume, and is placed tangent to
     the cut plane on its side. ``fill`` is the fraction of an ellipsoid's volume its
     faceted mesh holds (about 0.87 for 42 surface nodes; 1 = the analytic volume).
+
+    ``key`` = (seed, mother id, tick) makes every choice that round-off could flip a
+    keyed one (the same on every rank count and after a restart): the cut normal's sign,
+    its direction inside a degenerate eigenspace of the largest principal variances
+    (within ``tol``), and the daughters' frames (a hemisphere of a round cell has two
+    equal lateral axes; its mesh's orientation about them); tets whose centroid lies on
+    the plane (to 1e-9 of the mother's size) go by a second keyed direction. Without a
+    key a fixed reference is used (deterministic, not random).
     Returns [(semi_axes, centre, rotation), (...)] and the cut normal."""
     if not 0.0 < fill <= 1.0:
         raise ValueError(f"fill must be in (0, 1], got {fill}")
+    if key is not None:
+        seed, cid, tick = (int(v) for v in key)
+        z = keyed_normals(seed, cid, tick, "division_axis", (2, 3))
+        frames = keyed_normals(seed, cid, tick, "division_frame", (2, 3, 3))
+    else:
+        z = np.array([[0.5773502691896258, 0.5773502691896258, 0.5773502691896258], [1.0, -0.5, 0.25]])
+        frames = np.stack([np.array([[1.0, 0.3, 0.1], [0.2, 1.0, 0.4], [0.15, 0.25, 1.0]])] * 2)
     vol, c, w, vecs = principal_axes(nodes, tets)
-    n = vecs[:, -1]  # the longest axis
+    n = division_axis(w, vecs, z[0], tol)
     cen = nodes[tets].mean(axis=1)
-    side = (cen - c) @ n > 0.0
+    s = (cen - c) @ n
+    size = float(np.sqrt(max(w.max(), 1e-300)))
+    tie = np.abs(s) <= 1e-9 * size
+    side = np.where(tie, (cen - c) @ z[1] > 0.0, s > 0.0)
     out = []
-    for s, sign in ((~side, -1.0), (side, 1.0)):
-        _, ch, wh, vh = principal_axes(nodes, tets[s])
+    for k, (half, sign) in enumerate(((~side, -1.0), (side, 1.0))):
+        _, ch, wh, vh = principal_axes(nodes, tets[half])
+        vh = stable_frame(wh, vh, frames[k], tol)
         axes = np.sqrt(5.0 * np.maximum(wh, 1e-300))
         axes *= (0.5 * vol / (fill * 4.0 / 3.0 * np.pi * np.prod(axes))) ** (1.0 / 3.0)
-        if np.linalg.det(vh) < 0:
-            vh = vh.copy()
-            vh[:, 0] = -vh[:, 0]
         # extent of the ellipsoid along n (support function), so that it just touches the plane
         A = vh @ np.diag(axes) @ vh.T
         h = float(np.linalg.norm(A @ n))
         centre = c + sign * h * n + (ch - c - ((ch - c) @ n) * n)  # lateral offset of the half kept
         out.append((tuple(axes), centre, vh))
     return out, n
-

@@ -170,6 +170,10 @@ class Lifecycle:
                                         "when it died")
     interval: float = param(0.5, unit="h", gt=0.0,
                             doc="decisions are taken every this many hours (steps end on these times)")
+    axis_tolerance: float = param(0.01, ge=0.0, lt=1.0,
+                                  doc="principal variances of a dividing cell (and of its halves) within this "
+                                      "relative difference count as equal: the division axis (the daughters' "
+                                      "frames) inside their eigenspace is drawn from the keyed random stream")
 
 
 @dataclass(frozen=True)

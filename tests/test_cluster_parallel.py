@@ -40,22 +40,19 @@ def _two_cells(comm, quadrature="nodes"):
 
 @pytest.mark.parametrize("quadrature", ["nodes", "edges"])
 def test_pair_split_across_ranks_gives_the_one_rank_forces(quadrature):
-    """The whole 20-step pull-off on the node quadrature. With the edge midpoints as well,
-    the two aligned icospheres put slave points exactly on features shared by several
-    triangles, whose closest feature round-off decides; parallel MUMPS' round-off differs
-    from run to run, so on 3 ranks the active sets, and the path, can part from the
-    one-rank run after a few steps (docs/two_cells.md). There the first step is compared."""
+    """The whole 20-step pull-off, on both quadratures. The two aligned icospheres put
+    slave points exactly on features shared by several triangles; the closest feature
+    there is decided by the tie rule (hpccell.physics.contact.TIE), not by round-off,
+    so the 1e-12 differences of parallel MUMPS do not change the active sets."""
     par, x_par, owners = _two_cells(WORLD, quadrature)
     assert owners[0] != owners[1] and all(len(o) <= 1 for o in owners)  # the pair spans two ranks
     if WORLD.size > 2:
         assert any(len(o) == 0 for o in owners)  # and some rank owns no cell
     ser, x_ser, _ = _serial(lambda comm: _two_cells(comm, quadrature))
     assert (ser[:, 0] > 0).any() and (ser[:, 1] > 0).any()  # contact and adhesion both acted
-    n = len(ser) if quadrature == "nodes" else 1
-    assert np.allclose(par[:n, :4], ser[:n, :4], rtol=1e-8, atol=1e-10)
-    assert np.array_equal(par[:n, 4], ser[:n, 4])
-    if quadrature == "nodes":
-        assert np.abs(x_par - x_ser).max() <= 1e-8 * np.abs(x_ser).max()
+    assert np.allclose(par[:, :4], ser[:, :4], rtol=1e-8, atol=1e-10)
+    assert np.array_equal(par[:, 4], ser[:, 4])
+    assert np.abs(x_par - x_ser).max() <= 1e-8 * np.abs(x_ser).max()
 
 
 LATTICE = ["lattice.n=3", "loading.steps=8", "loading.duration=8.0", "output.every=0"]
@@ -121,21 +118,50 @@ DYING = ["time.end=10", "cluster.initial_cells=4", "lifecycle.min_age=4", "growt
          "lifecycle.death_rate=0.08", "lifecycle.apoptosis_duration=2", "output.every=0"]
 
 
-def _growing(comm, overrides=GROWING):
+def _growing(comm, overrides=GROWING, mechanics=False):
     run = GrowingClusterRun(load_scene("cluster", overrides), comm)
     try:
         events = run.run(writers=False)
-        return events, [r[1] for r in run.series_rows], sorted(run.lineage.values())
+        out = [events, [r[1] for r in run.series_rows], sorted(run.lineage.values())]
+        if mechanics:  # the series, every node's position and every cell's pressure, by cell id
+            _, cell_p = run.pressures()
+            p = {i: v for d in comm.allgather(dict(zip(run.store.ids.tolist(), cell_p.tolist()))) for i, v in d.items()}
+            out += [np.array([r[:-1] for r in run.series_rows]), _positions(run), np.array([p[i] for i in sorted(p)]),
+                    (run.active_set_accepted, run.cycle_accepted)]
+        return out
     finally:
         run.destroy()
 
 
-def test_growing_cluster_event_history_is_the_same_on_any_rank_count():
-    events, counts, lineage = _growing(WORLD)
-    s_events, s_counts, s_lineage = _serial(_growing)
-    assert len(s_events) >= 3  # cells divided
+#: the series' mechanics columns (radius, mean and max pressure) agree within this
+#: relative difference, pressures near zero within PRESSURE_FLOOR (kPa): a state just
+#: after a division is stress-free to round-off
+SERIES_RTOL, PRESSURE_FLOOR = 1e-6, 1e-9
+
+
+def assert_same_series(rows, ref):
+    """Times, counts and Newton iterations equal; radius, mean and max pressure within
+    SERIES_RTOL (the issue's bar for any rank count)."""
+    assert rows.shape == ref.shape
+    assert np.array_equal(rows[:, [0, 1, 2, 3, 4, 8]], ref[:, [0, 1, 2, 3, 4, 8]])
+    scale = np.maximum(np.maximum(np.abs(rows[:, 5:8]), np.abs(ref[:, 5:8])), PRESSURE_FLOOR / SERIES_RTOL)
+    rel = np.abs(rows[:, 5:8] - ref[:, 5:8]) / scale
+    assert rel.max() <= SERIES_RTOL, f"row {int(rel.max(axis=1).argmax())}: {rel.max():.3g} relative"
+
+
+def test_growing_cluster_is_the_same_on_any_rank_count():
+    """Events, and the mechanics through several divisions: the series' radius and
+    pressures at every step, the final positions of every node and the final pressure of
+    every cell, as on one rank (round-off only: docs/parallel.md#rank-count)."""
+    events, counts, lineage, rows, x, p, acc = _growing(WORLD, mechanics=True)
+    s_events, s_counts, s_lineage, s_rows, s_x, s_p, s_acc = _serial(lambda comm: _growing(comm, mechanics=True))
+    assert sum(e[2] == "division" for e in s_events) >= 3  # cells divided
     assert events == s_events and lineage == s_lineage
     assert counts[-1] == s_counts[-1]
+    assert_same_series(rows, s_rows)
+    assert x.shape == s_x.shape and np.abs(x - s_x).max() <= 1e-6  # µm
+    assert np.abs(p - s_p).max() <= SERIES_RTOL * max(np.abs(s_p).max(), PRESSURE_FLOOR / SERIES_RTOL)
+    assert acc == s_acc  # the active-set acceptances: decided on global quantities
 
 
 def test_divisions_deaths_and_apoptotic_removals_are_the_same_on_any_rank_count():
@@ -154,7 +180,8 @@ def _pressed(comm):
     run = GrowingClusterRun(sc, comm)
     try:
         events = run.run(writers=False)
-        return [list(e[:4]) for e in events], [r[:3] for r in run.shell_rows]
+        return [list(e[:4]) for e in events], [r[:3] for r in run.shell_rows], (run.active_set_accepted,
+                                                                                run.cycle_accepted)
     finally:
         run.destroy()
 
@@ -162,17 +189,15 @@ def _pressed(comm):
 def test_the_servo_shell_is_the_same_on_any_rank_count():
     """The external pressure's shell (collective force sums, extent and centre) on 2-3
     ranks, some owning one cell or none: the event history, the steps and the pressure
-    held per step as on one rank."""
-    events, rows = _pressed(WORLD)
-    s_events, s_rows = _serial(_pressed)
+    held per step as on one rank, to round-off (before the contact's tie rule, alternating
+    contact sets let round-off pick the member from the third step on)."""
+    events, rows, acc = _pressed(WORLD)
+    s_events, s_rows, s_acc = _serial(_pressed)
     assert events == s_events
+    # changed contact sets accepted (within the set tolerance, or cycling within
+    # contact.cycle_rtol): decided on global maxima and set names, so on any rank count
+    assert acc == s_acc and s_acc[0] > 0
     assert len(rows) == len(s_rows) and rows[-1][1] == 5.0
-    # the same steps; the pressure held agrees to round-off over the first two steps, and
-    # later within 2 % (the re-solves accept alternating contact sets, where round-off
-    # picks the member, and parallel MUMPS' round-off differs from run to run: from the
-    # third step on, 2- and 3-rank runs differ from each other by 1e-7 to 1e-3), well
-    # inside the servo's 5 % band
     r, s_r = np.array(rows), np.array(s_rows)
     assert np.array_equal(r[:, :2], s_r[:, :2])
-    assert np.allclose(r[:2], s_r[:2], rtol=1e-9, atol=1e-12)
-    assert np.allclose(r[:, 2], s_r[:, 2], rtol=0.02)
+    assert np.allclose(r, s_r, rtol=1e-9, atol=1e-12)

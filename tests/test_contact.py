@@ -6,7 +6,7 @@ import pytest
 from hpccell import mesh as M
 from hpccell.cells import CellStore
 from hpccell.neighbours import node_triangle_candidates
-from hpccell.physics.contact import NodeSurfaceContact, closest_feature
+from hpccell.physics.contact import TIE, NodeSurfaceContact, closest_feature, snap_feature
 from tests.test_terms import _check_term
 
 
@@ -39,6 +39,35 @@ def test_closest_feature_regions():
     assert f == 1 and np.allclose(p, [0.5, 0, 0])
     f, p = closest_feature(np.array([1.0, 1, 0.0]), a, b, c)
     assert f == 2 and np.allclose(p, [0.5, 0.5, 0])
+
+
+def test_snap_feature_gives_edges_and_vertices_one_answer_whatever_the_round_off():
+    a, b, c = np.array([0.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0.0, 1, 0])
+    for eps in (-1e-13, 0.0, 1e-13):
+        # right above edge ab (inside the face, or just outside it, by round-off)
+        x = np.array([0.4, eps, -0.3])
+        f, p = snap_feature(x, a, b, c, *closest_feature(x, a, b, c), TIE)
+        assert f == 1 and np.allclose(p, [0.4, 0, 0], atol=1e-12)
+        # right above vertex b, and on edge bc near its end
+        x = np.array([1.0 + eps, eps, 0.2])
+        f, p = snap_feature(x, a, b, c, *closest_feature(x, a, b, c), TIE)
+        assert f == 5 and np.array_equal(p, b)
+    x = np.array([0.4, 1e-6, -0.3])  # beyond the tie band: the face
+    assert snap_feature(x, a, b, c, *closest_feature(x, a, b, c), TIE)[0] == 0
+
+
+def test_a_point_equidistant_from_two_faces_takes_the_first_whatever_the_round_off():
+    """A penetrating slave point below a ridge, the same depth under both faces (as in
+    mirrored, aligned cells): the first triangle in the cell's order, for any round-off."""
+    tris = np.array([[0, 1, 2], [0, 3, 1]])  # ridge 0-1 along x, faces sloping down to ±y
+    found = set()
+    for eps in (-1e-13, 0.0, 1e-13):
+        x = np.array([[0.0, 0, 0], [2.0, 0, 0], [1.0, 1.0, -0.5], [1.0, -1.0, -0.5], [1.0, eps, -0.2]])
+        t = NodeSurfaceContact([4], [1.0], tris, np.array([0, 2]), np.array([0, 1]), 10.0)
+        an, at, af = t.active(x)[:3]
+        assert len(an) == 1  # inside: penetrating
+        found.add((int(at[0]), int(af[0])))
+    assert found == {(0, 0)}
 
 
 def test_penetration_found_and_signed():

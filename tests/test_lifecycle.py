@@ -59,6 +59,74 @@ def test_hertwig_division_halves_the_volume_across_the_longest_axis():
     assert hi1 > -0.05 and lo2 < 0.05  # and touching it
 
 
+def _round_mother(perturb=0.0, seed=0):
+    """A free-grown round mother: the 42-node icosphere cell, whose principal variances
+    are equal (icosahedral symmetry), its nodes moved by perturb µm at random."""
+    m = M.ellipsoid_mesh((2.8, 2.8, 2.8), 1, 1, centre=(1.0, 2.0, -0.5))
+    x = m.nodes + perturb * np.random.default_rng(seed).standard_normal(m.nodes.shape)
+    return x, m.tets
+
+
+def test_a_round_mother_divides_along_a_keyed_random_axis_that_round_off_cannot_change():
+    x, tets = _round_mother()
+    _, _, w, _ = lc.principal_axes(x, tets)
+    assert (w[-1] - w[0]) / w[-1] < 1e-12  # degenerate: eigh's eigenvector is round-off's choice
+    a, n = lc.daughter_ellipsoids(x, tets, key=(5, 0, 21))
+    for k in range(3):  # positions that differ by round-off (as between rank counts)
+        b, m = lc.daughter_ellipsoids(*_round_mother(1e-13, k), key=(5, 0, 21))
+        assert np.abs(n - m).max() < 1e-9
+        for (ax1, c1, r1), (ax2, c2, r2) in zip(a, b):  # and the daughters' frames with it
+            assert np.allclose(ax1, ax2, rtol=1e-9) and np.allclose(c1, c2, atol=1e-9)
+            assert np.allclose(r1, r2, atol=1e-8) and np.linalg.det(r1) > 0
+    assert np.abs(lc.daughter_ellipsoids(x, tets, key=(5, 0, 21))[1] - n).max() == 0  # reproducible
+    assert abs(lc.daughter_ellipsoids(x, tets, key=(5, 0, 22))[1] @ n) < 0.999  # another tick: another axis
+    # over many keys the axis is uniform on the sphere: mean 0, second moment I/3
+    ns = np.array([lc.daughter_ellipsoids(x, tets, key=(1, i, 3))[1] for i in range(300)])
+    assert np.abs(ns.mean(axis=0)).max() < 0.12
+    assert np.abs(ns.T @ ns / len(ns) - np.eye(3) / 3).max() < 0.08
+
+
+@pytest.mark.parametrize("stretch, random_axis", [(1.002, True), (1.02, False)])
+def test_the_axis_tolerance_separates_round_from_elongated(stretch, random_axis):
+    """Variances within lifecycle.axis_tolerance (1 %) of the largest count as equal: an
+    axis 0.2 % longer (variance +0.4 %) is still round; 2 % longer (+4 %) is the cut's
+    normal, with a keyed sign."""
+    m = M.ellipsoid_mesh((2.8 * stretch, 2.8, 2.8), 1, 1)
+    ns = np.array([lc.daughter_ellipsoids(m.nodes, m.tets, key=(1, i, 3))[1] for i in range(40)])
+    along = np.abs(ns[:, 0])
+    if random_axis:
+        assert along.min() < 0.9
+    else:
+        assert np.allclose(along, 1.0, atol=1e-9)
+        assert 5 < (ns[:, 0] > 0).sum() < 35  # both signs occur
+
+
+def test_stable_frame_is_the_reference_inside_a_degenerate_eigenspace():
+    rng = np.random.default_rng(2)
+    Q = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+    w = np.array([1.0, 4.0, 4.0])  # one short axis, two equal long ones (a hemisphere)
+    ref = rng.standard_normal((3, 3))
+    frames = []
+    for k in range(4):
+        C = Q @ np.diag(w) @ Q.T + 1e-14 * rng.standard_normal((3, 3))
+        ww, vv = np.linalg.eigh(0.5 * (C + C.T))
+        frames.append(lc.stable_frame(ww, vv, ref, 0.01))
+    for F in frames:
+        assert np.allclose(F, frames[0], atol=1e-10)
+        assert np.allclose(F.T @ F, np.eye(3), atol=1e-12) and np.linalg.det(F) > 0
+        assert abs(abs(F[:, 0] @ Q[:, 0]) - 1) < 1e-10  # the distinct axis is kept
+        C = Q @ np.diag(w) @ Q.T
+        assert np.allclose(F.T @ C @ F, np.diag(w), atol=1e-9)  # and it is an eigenframe
+
+
+def test_keyed_normals_are_reproducible_standard_normals():
+    z = lc.keyed_normals(3, 7, 11, "division_axis", (2, 3))
+    assert np.array_equal(z, lc.keyed_normals(3, 7, 11, "division_axis", (2, 3)))
+    assert not np.allclose(z, lc.keyed_normals(3, 7, 12, "division_axis", (2, 3)))
+    big = np.concatenate([lc.keyed_normals(1, i, 0, "division_frame", (9,)) for i in range(2000)])
+    assert abs(big.mean()) < 0.03 and abs(big.std() - 1) < 0.03
+
+
 def simulate_population(rates, seed, t_end, interval):
     """The decision process alone (no mechanics): ages advance, cells divide."""
     r = lc.Rates(**{**rates.__dict__, "seed": seed})

@@ -61,6 +61,11 @@ def series_without_wall(folder):
     return [ln.rsplit(",", 1)[0] for ln in lines]
 
 
+def series_columns(folder):
+    """series.csv without its wall-time column, as numbers."""
+    return np.loadtxt(Path(folder) / "series.csv", delimiter=",", skiprows=1)[:, :-1]
+
+
 def final_checkpoint(folder):
     return sorted((Path(folder) / "checkpoints").glob("ckpt_*.h5"))[-1]
 
@@ -163,7 +168,11 @@ def test_restart_on_other_rank_counts_agrees_within_tolerance(tmp_path):
         assert r.returncode == 0, r.stderr
         got = state(final_checkpoint(out))
         assert np.array_equal(got["/cells/id"], ref["/cells/id"])
-        assert np.abs(got["/nodes/x"] - ref["/nodes/x"]).max() < 1e-4  # µm, on cells of 5.6 µm
+        # the mechanics within round-off (issue 13's bar: 1e-6 µm, 1e-6 relative)
+        assert np.abs(got["/nodes/x"] - ref["/nodes/x"]).max() < 1e-6  # µm, on cells of 5.6 µm
+        rows, ref_rows = series_columns(out), series_columns(two)
+        assert rows.shape == ref_rows.shape and np.array_equal(rows[:, :5], ref_rows[:, :5])
+        assert np.allclose(rows[:, 5:8], ref_rows[:, 5:8], rtol=1e-6, atol=1e-9)
         assert (out / "lineage.csv").read_text() == (two / "lineage.csv").read_text()
         from hpccell.checkpoint import read_meta
         assert read_meta(final_checkpoint(out))["n_ranks_written"] == ranks

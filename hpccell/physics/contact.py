@@ -112,34 +112,128 @@ def _signed_distance_grad(p, feature, nrm, tpar, g):
     return dist
 
 
+#: ties that round-off must not decide (relative to the triangle's longest edge): a
+#: closest point within TIE of an edge or vertex of its triangle is that edge or vertex
+#: (:func:`snap_feature`), and among candidate triangles whose distances are within TIE of
+#: the smallest the first in the cell's triangle order is taken (:func:`find_active`).
+#: Aligned or mirrored surfaces put slave points exactly on such boundaries, where the
+#: 1e-12 differences between rank counts would otherwise pick other features (and
+#: pseudo-normals) on other rank counts
+TIE = 1e-8
+
+
+@njit(cache=True)
+def _edge_point(x, p, q, tol):
+    """Closest point of segment p→q to x, snapped to an end within tol: (τ, point)."""
+    e = q - p
+    tau = ((x - p) @ e) / (e @ e)
+    if tau <= tol:
+        return 0.0, p.copy()
+    if tau >= 1.0 - tol:
+        return 1.0, q.copy()
+    return tau, p + tau * e
+
+
+@njit(cache=True)
+def snap_feature(x, a, b, c, f, pt, tol):
+    """The closest feature (f, point) of :func:`closest_feature`, moved to the edge or
+    vertex it lies on within ``tol`` (barycentric weight, or edge parameter): a face point
+    whose weight of one vertex is at most tol is on the opposite edge, one with two such
+    weights is on the remaining vertex, an edge point within tol of an end is that vertex.
+    Exact ties between regions (a point right above an edge) get one answer whatever the
+    round-off."""
+    if f == FACE:
+        v0 = b - a
+        v1 = c - a
+        v2 = pt - a
+        d00 = v0 @ v0
+        d01 = v0 @ v1
+        d11 = v1 @ v1
+        d20 = v2 @ v0
+        d21 = v2 @ v1
+        den = d00 * d11 - d01 * d01
+        wb = (d11 * d20 - d01 * d21) / den
+        wc = (d00 * d21 - d01 * d20) / den
+        wa = 1.0 - wb - wc
+        sa, sb, sc = wa <= tol, wb <= tol, wc <= tol
+        n = int(sa) + int(sb) + int(sc)
+        if n >= 2:
+            if not sa:
+                return VERT0, a.copy()
+            if not sb:
+                return VERT1, b.copy()
+            return VERT2, c.copy()
+        if n == 0:
+            return FACE, pt
+        if sc:
+            f, p, q = EDGE01, a, b
+        elif sa:
+            f, p, q = EDGE12, b, c
+        else:
+            f, p, q = EDGE20, c, a
+        tau, pt = _edge_point(x, p, q, tol)
+    elif f <= EDGE20:
+        if f == EDGE01:
+            p, q = a, b
+        elif f == EDGE12:
+            p, q = b, c
+        else:
+            p, q = c, a
+        tau, pt = _edge_point(x, p, q, tol)
+    else:
+        return f, pt
+    if tau == 0.0:  # the segment's start
+        return VERT0 + (f - EDGE01), pt
+    if tau == 1.0:  # its end
+        return VERT0 + (f - EDGE01 + 1) % 3, pt
+    return f, pt
+
+
 @njit(cache=True)
 def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert, edge_of,
                 margin=0.0):
     """For each slave point: closest candidate triangle, feature and sign; returns the
     active ones (penetrating, or with margin > 0 closer than margin outside) as (point
-    index, triangle, feature, unit pseudo-normal, edge parameter)."""
+    index, triangle, feature, unit pseudo-normal, edge parameter). Ties within
+    :data:`TIE` are decided by the triangle order and by :func:`snap_feature`, not by
+    round-off."""
     n = len(pts)
     act_node = np.empty(n, dtype=np.int64)
     act_tri = np.empty(n, dtype=np.int64)
     act_feat = np.empty(n, dtype=np.int64)
     act_nrm = np.empty((n, 3))
     act_t = np.zeros(n)
+    width = 0
+    for k in range(n):
+        width = max(width, cand_ptr[k + 1] - cand_ptr[k])
+    feats = np.empty(width, dtype=np.int64)
+    dists = np.empty(width)
+    scales = np.empty(width)
+    points = np.empty((width, 3))
     m = 0
     for k in range(n):
         xa = wts[k, 0] * x[pts[k, 0]] + wts[k, 1] * x[pts[k, 1]]
-        best = 1e300
-        bt = -1
-        bf = -1
-        bp = np.zeros(3)
-        for q in range(cand_ptr[k], cand_ptr[k + 1]):
-            t = cand_tri[q]
-            f, pt = closest_feature(xa, x[tris[t, 0]], x[tris[t, 1]], x[tris[t, 2]])
-            d = xa - pt
-            dd = d @ d
-            if dd < best:
-                best, bt, bf, bp = dd, t, f, pt
-        if bt < 0:
+        q0 = cand_ptr[k]
+        nq = cand_ptr[k + 1] - q0
+        if nq == 0:
             continue
+        best = 1e300
+        for j in range(nq):
+            t = cand_tri[q0 + j]
+            a, b, c = x[tris[t, 0]], x[tris[t, 1]], x[tris[t, 2]]
+            f, pt = closest_feature(xa, a, b, c)
+            f, pt = snap_feature(xa, a, b, c, f, pt, TIE)
+            d = xa - pt
+            feats[j] = f
+            points[j] = pt
+            dists[j] = np.sqrt(d @ d)
+            scales[j] = np.sqrt(max((b - a) @ (b - a), (c - b) @ (c - b), (a - c) @ (a - c)))
+            best = min(best, dists[j])
+        # the first triangle (in the cell's order) within TIE of the closest
+        j = 0
+        while dists[j] > best + TIE * scales[j]:
+            j += 1
+        bt, bf, bp = cand_tri[q0 + j], feats[j], points[j]
         if bf == FACE:
             nrm = pseudo_face[bt]
         elif bf >= VERT0:
@@ -147,7 +241,7 @@ def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, 
         else:
             nrm = pseudo_edge[edge_of[bt, bf - EDGE01]]
         s = 1.0 if (xa - bp) @ nrm >= 0.0 else -1.0
-        if s < 0.0 or (margin > 0.0 and best < margin * margin):
+        if s < 0.0 or (margin > 0.0 and dists[j] < margin):
             act_node[m], act_tri[m], act_feat[m] = k, bt, bf
             act_nrm[m] = nrm / np.sqrt(nrm @ nrm)
             if bf >= EDGE01 and bf <= EDGE20:
