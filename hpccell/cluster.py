@@ -129,7 +129,7 @@ class ClusterRun(QuasiStaticRun):
         # dragged modes, and unbounded steps there cost cuts and make the path depend on
         # round-off (docs/parallel.md); -newton_max_step overrides
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=self.prefix, exchange=self.exchange,
-                                      max_step=sc.contact.max_step)
+                                      max_step=sc.contact.max_step, cells=st.node_ptr)
         self._last = None if x_last is None else (x_last, self._last[1])
 
     def _extra_terms(self, store: CellStore) -> list:

@@ -282,6 +282,9 @@ class GrowingClusterRun(ClusterRun):
     def _apply_growth(self, t: float) -> None:  # ages are per cell here, see _set_state
         pass
 
+    def _trial_growth(self) -> np.ndarray:
+        return self._g_trial
+
     # -- one accepted step's life-cycle events ----------------------------------------------
     def _events(self, k: int, t: float, dt: float, cell_p: np.ndarray) -> int:
         """Collective. The decisions of tick k (over the interval dt ending at t), made

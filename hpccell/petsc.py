@@ -12,7 +12,10 @@ from functools import lru_cache
 
 import numpy as np
 
+from mpi4py import MPI
 from petsc4py import PETSc  # the CLI calls petsc4py.init(argv) before this import
+
+MPI_DOUBLE = MPI.DOUBLE
 
 IntType = PETSc.IntType
 
@@ -73,17 +76,23 @@ class Layout:
         return A
 
     def set_matrix_values(self, A: PETSc.Mat, pattern, vals: np.ndarray) -> None:
-        """Collective. Overwrite the own rows' values on the fixed pattern, add the ghost
-        rows' values into their owners' rows, and assemble."""
+        """Collective. The own rows' values on the fixed pattern plus the ghost rows'
+        values other ranks computed for them, inserted and assembled.
+
+        The ghost rows travel by :class:`GhostRowPlan` and are added in a fixed order
+        (the owner's own values, then each sender's in rank order), not through PETSc's
+        assembly stash, which adds messages in their order of arrival: with three or more
+        ranks that made two runs differ in the last bits."""
         ensure_petsc_arrays(pattern, self.n_local)
         own = len(pattern.indices_petsc)
-        A.setValuesCSR(pattern.indptr_petsc, pattern.indices_petsc, vals[:own])
-        if self.mpi.size > 1:  # insert and add may not mix within one assembly
-            A.assemblyBegin(PETSc.Mat.AssemblyType.FLUSH)
-            A.assemblyEnd(PETSc.Mat.AssemblyType.FLUSH)
-            if pattern.ghost_rows_petsc is not None:
-                A.setValuesRCV(pattern.ghost_rows_petsc, pattern.ghost_cols_petsc, vals[own:].reshape(-1, 1),
-                               addv=PETSc.InsertMode.ADD_VALUES)
+        if self.mpi.size > 1:
+            plan = getattr(pattern, "ghost_plan", None)
+            if plan is None or plan.layout is not self:
+                plan = pattern.ghost_plan = GhostRowPlan(self, pattern)
+            local = plan.add_into(vals[:own], vals[own:])
+        else:
+            local = vals[:own]
+        A.setValuesCSR(pattern.indptr_petsc, pattern.indices_petsc, local)
         A.assemble()
 
     def rigid_body_modes(self, x_local: np.ndarray) -> PETSc.NullSpace:
@@ -91,6 +100,49 @@ class Layout:
         c = self.create_vec()
         c.array[:] = np.asarray(x_local).ravel()
         return PETSc.NullSpace().createRigidBody(c)
+
+
+class GhostRowPlan:
+    """Collective (construction, :meth:`add_into`). Where each ghost-row value of this
+    rank's pattern lands in its owner's CSR values: built once per pattern from the
+    (row, column) lists, then one Alltoallv of values per assembly."""
+
+    def __init__(self, layout: "Layout", pattern):
+        mpi = layout.mpi
+        self.layout = layout
+        size = mpi.size
+        rows = pattern.ghost_rows_petsc.ravel().astype(np.int64) if pattern.ghost_rows_petsc is not None else \
+            np.empty(0, np.int64)
+        cols = pattern.ghost_cols_petsc.ravel().astype(np.int64) if pattern.ghost_cols_petsc is not None else \
+            np.empty(0, np.int64)
+        starts = 3 * np.concatenate([[0], np.cumsum(layout.counts)])
+        owner = np.searchsorted(starts, rows, side="right") - 1
+        self.order = np.argsort(owner, kind="stable")  # ghost values grouped by owner
+        self.send_counts = np.bincount(owner, minlength=size).astype(np.int64)
+        got = mpi.alltoall([np.column_stack([rows[owner == q], cols[owner == q]]) for q in range(size)])
+        self.recv_counts = np.array([len(g) for g in got], np.int64)
+        pairs = np.concatenate(got) if got else np.empty((0, 2), np.int64)
+        ip = pattern.indptr_petsc.astype(np.int64)
+        ix = pattern.indices_petsc.astype(np.int64)
+        # (row, column) keys of the own CSR, sorted (rows ascending, columns within rows)
+        width = 3 * int(layout.n_global) + 1
+        key = np.repeat(np.arange(len(ip) - 1, dtype=np.int64), np.diff(ip)) * width + ix
+        want = (pairs[:, 0] - 3 * layout.start) * width + pairs[:, 1]
+        pos = np.searchsorted(key, want)
+        if len(want) and (pos.max() >= len(key) or not np.array_equal(key[np.minimum(pos, len(key) - 1)], want)):
+            raise RuntimeError("a ghost-row coupling is not in its owner's pattern")
+        self.positions = pos
+        self._recv = np.empty(len(pairs))
+
+    def add_into(self, own_vals: np.ndarray, ghost_vals: np.ndarray) -> np.ndarray:
+        """The own rows' values plus the ghost values other ranks computed for them."""
+        mpi = self.layout.mpi
+        send = np.ascontiguousarray(ghost_vals[self.order])
+        mpi.Alltoallv([send, (self.send_counts, None), MPI_DOUBLE],
+                      [self._recv, (self.recv_counts, None), MPI_DOUBLE])
+        out = np.array(own_vals, dtype=float)
+        np.add.at(out, self.positions, self._recv)
+        return out
 
 
 def ensure_petsc_arrays(pattern, n_own: int | None = None) -> None:

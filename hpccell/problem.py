@@ -133,11 +133,16 @@ class Problem:
         flat[self.ghost_fixed] = 0.0  # the owner's row: x − x̄ there
         return True
 
-    def tangent(self, x: np.ndarray, vals: np.ndarray) -> None:
+    def tangent(self, x: np.ndarray, vals: np.ndarray, psd: bool = False) -> None:
+        """The tangent's values on the pattern; ``psd``: each term's positive
+        semi-definite version (Term.add_tangent_psd)."""
         vals[:] = 0.0
         for t in self.terms:
             self.counts[t.name]["tangent"] += 1
-            t.add_tangent(x, vals)
+            if psd:
+                t.add_tangent_psd(x, vals)
+            else:
+                t.add_tangent(x, vals)
         vals[self._zero_pos] = 0.0
         vals[self._diag_pos] = 1.0
 

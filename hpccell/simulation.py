@@ -108,12 +108,14 @@ class QuasiStaticRun:
         third fewer Newton iterations than starting from the previous state).
         """
         x0 = self.store.x
+        g0 = self.store.g.copy()
         self._set_state(t1, t1 - t0, x0)
         if self._last is not None:
             x_before, dt_before = self._last
             guess = x0 + (x0 - x_before) * ((t1 - t0) / dt_before)
         else:
             guess = x0.copy()
+        self._grow_guess(guess, g0)
         self._before_solve(x0)
         res = self.solver.solve(guess)
         its, lits = res.newton_its, res.linear_its
@@ -138,6 +140,29 @@ class QuasiStaticRun:
         if not res.converged:
             return res, None
         return res, guess
+
+    def _trial_growth(self) -> np.ndarray:
+        """Every own cell's growth stretch g for the step being tried."""
+        return self.store.g
+
+    def _grow_guess(self, guess: np.ndarray, g0: np.ndarray) -> None:
+        """A growth-consistent first guess where the motion predictor has no history (the
+        first step, after a division or a restart without it): each cell scaled about its
+        node centroid by its growth ratio over the step (g_new / g_old), so that F_d ≈ I
+        where the cell was stress-free. Positions that lag the growth put every element
+        into compression, out of equilibrium, and make the tangent indefinite (the
+        geometric stiffness of its rotations turns negative; docs/solvers.md#two-level).
+        With a history the predictor already carries the growth as the cells took it
+        (confined cells grow less than g), and scaling it again would overlap them."""
+        st = self.store
+        ratio = self._trial_growth() / g0
+        if self._last is not None or st.n_cells == 0 or np.all(ratio == 1.0):
+            return
+        ptr = st.node_ptr
+        counts = np.diff(ptr)
+        cell = np.repeat(np.arange(st.n_cells), counts)
+        c = np.add.reduceat(guess, ptr[:-1], axis=0) / counts[:, None]
+        guess[:] = c[cell] + ratio[cell, None] * (guess - c[cell])
 
     def advance(self, k: int, t: float, t_target: float, max_cuts: int, where) -> tuple[float, int, int, int]:
         """Collective. Take the time from t to t_target, halving the step on failure.

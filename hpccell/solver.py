@@ -12,9 +12,14 @@ Defaults (set before ``setFromOptions``, so options override them) are those cho
 """
 from __future__ import annotations
 
+import atexit
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
+from mpi4py import MPI
+
+_MPI_MAX = MPI.MAX
 
 from hpccell.petsc import PETSc, Layout, ensure_petsc_arrays, event, has_package, set_function_domain_error
 from hpccell.problem import Problem
@@ -43,6 +48,21 @@ FLOOR_FACTOR = 1e3
 
 _REASONS = {v: k for k, v in vars(PETSc.SNES.ConvergedReason).items() if isinstance(v, int)}
 
+#: solvers not yet destroyed: their PETSc objects hold Python contexts (the two-level
+#: solver's KSP and PC), which PETSc's own finalisation, after the interpreter is gone,
+#: must not reach (a segmentation fault); they are destroyed at the interpreter's exit
+_LIVE: "weakref.WeakSet[NonlinearSolver]" = weakref.WeakSet()
+
+
+@atexit.register
+def _destroy_live() -> None:
+    """Collective (every rank runs it at a normal exit): the live solvers, then the PETSc
+    objects whose Python handles were collected (petsc4py defers their destruction)."""
+    for s in list(_LIVE):
+        s.destroy()
+    if hasattr(PETSc, "garbage_cleanup"):
+        PETSc.garbage_cleanup()
+
 
 class NonlinearSolver:
     """Owns the SNES, its KSP/PC and the Jacobian; ``problem`` supplies local physics.
@@ -51,15 +71,44 @@ class NonlinearSolver:
     """
 
     def __init__(self, problem: Problem, layout: Layout, prefix: str = "", near_null_space: bool = True,
-                 exchange=None, max_step: float = np.inf):
+                 exchange=None, max_step: float = np.inf, cells: np.ndarray | None = None):
+        """``cells``: the own cells' node ranges (``node_ptr``, own-node numbering) of a
+        problem made of cells; it makes the two-level cell-block preconditioner with
+        truncated CG the default linear solver (:mod:`hpccell.cellpc`)."""
         self.problem = problem
         self.layout = layout
         self.exchange = exchange  # hpccell.halo.GhostExchange when the problem has ghost nodes
         self.mpi = layout.mpi
+        self.prefix = prefix
+        self._destroyed = False
+        _LIVE.add(self)
+        self.cells = None
+        self.prolongation = None
+        if cells is not None:
+            from hpccell import cellpc
+            largest = int(np.diff(cells).max()) if len(cells) > 1 else 0
+            if 3 * self.mpi.allreduce(largest, op=_MPI_MAX) > cellpc.MAX_BLOCK:
+                cells = None  # fine cells: dense blocks would not fit; the direct solver
+        if cells is not None:
+            self.cells = cellpc.CellLayout(cells)
+            self.prolongation = cellpc.Prolongation(self.cells, layout.petsc_comm)
+            self.krylov = cellpc.TruncatedCG()
+            self.blocks = None
         pat = problem.pattern
         ensure_petsc_arrays(pat, layout.n_local)
         self.vals = np.zeros(pat.nnz)
         self.A = layout.create_matrix(pat)
+        opts = PETSc.Options(prefix)
+        # the Newton matrix: the exact tangent, or its element-wise positive semi-definite
+        # projection; the preconditioner's matrix likewise (a second matrix when they differ)
+        self.tangent_mode = opts.getString("newton_tangent", "exact")
+        self._pc_tangent_set = opts.hasName("newton_pc_tangent")
+        self.pc_tangent = opts.getString("newton_pc_tangent", "projected" if cells is not None else "exact")
+        for key, v in (("newton_tangent", self.tangent_mode), ("newton_pc_tangent", self.pc_tangent)):
+            if v not in ("exact", "projected"):
+                raise ValueError(f"-{prefix}{key}: expected exact or projected, got {v!r}")
+        self.Pm = layout.create_matrix(pat) if self.pc_tangent != self.tangent_mode else None
+        self.pvals = np.zeros(pat.nnz) if self.Pm is not None else None
         self.x = layout.create_vec()
         self.r = layout.create_vec()
         self._x_loc = np.empty((problem.n_nodes, 3))
@@ -71,7 +120,7 @@ class NonlinearSolver:
         self.snes.setTolerances(rtol=1e-10, atol=ATOL, stol=1e-12, max_it=40)
         self.snes.setObjective(self._objective)
         self.snes.setFunction(self._function, self.r)
-        self.snes.setJacobian(self._jacobian, self.A, self.A)
+        self.snes.setJacobian(self._jacobian, self.A, self.Pm if self.Pm is not None else self.A)
         # backtracking on the objective (energy); newtonls' default, made explicit
         if hasattr(self.snes, "getLineSearch"):  # petsc4py >= 3.19
             self.snes.getLineSearch().setType("bt")
@@ -80,10 +129,16 @@ class NonlinearSolver:
             if not opts.hasName("snes_linesearch_type"):
                 opts["snes_linesearch_type"] = "bt"
         ksp = self.snes.getKSP()
-        self._set_default_linear_solver(ksp)
+        self._configure_ksp(ksp)
         self._near_null = near_null_space
         self.snes.setLineSearchPreCheck(self._precheck)
         self.snes.setFromOptions()
+        if self.Pm is not None and not self._pc_tangent_set and self.snes.getKSP().getType() != PETSc.KSP.Type.PYTHON:
+            # another linear solver chosen by option (e.g. the direct one): it solves with
+            # the preconditioner's matrix, which must then be the Newton matrix
+            self.Pm.destroy()
+            self.Pm, self.pvals, self.pc_tangent = None, None, self.tangent_mode
+            self.snes.setJacobian(self._jacobian, self.A, self.A)
         # the shifted solve of non-descent directions (see _precheck): its own KSP
         self._shift_ksp = PETSc.KSP().create(comm=layout.petsc_comm)
         self._shift_ksp.setOptionsPrefix(prefix + "shift_")
@@ -96,11 +151,34 @@ class NonlinearSolver:
         self.max_step = PETSc.Options(prefix).getReal("newton_max_step", max_step)
         # a descent step longer than max_step: "scale" it down, or "shift" (solve again
         # with the Levenberg-Marquardt shift, one factorisation per try)
-        self.step_mode = PETSc.Options(prefix).getString("newton_max_step_mode", "shift")
-        if self.step_mode not in ("scale", "shift"):
-            raise ValueError(f"-{prefix}newton_max_step_mode: expected scale or shift, got {self.step_mode!r}")
+        # the two-level solver's default is "scale" (its Newton direction scaled to the
+        # bound), or "truncate" (truncated CG stops on the bound); "shift" refactorises
+        krylov = self.cells is not None and self.snes.getKSP().getType() == PETSc.KSP.Type.PYTHON
+        self.step_mode = PETSc.Options(prefix).getString("newton_max_step_mode", "scale" if krylov else "shift")
+        modes = ("scale", "shift", "truncate") if krylov else ("scale", "shift")
+        if self.step_mode not in modes:
+            raise ValueError(f"-{prefix}newton_max_step_mode: expected {' or '.join(modes)}, got {self.step_mode!r}")
         self.n_scaled = 0
         self._last_tau = 1e-3
+        if self.cells is not None:
+            self.krylov.radius = self.max_step if self.step_mode == "truncate" else np.inf
+
+    def _configure_ksp(self, ksp: PETSc.KSP) -> None:
+        """The default linear solver on ksp: the two-level cell-block preconditioner with
+        truncated CG for a problem of cells, else the direct solver (options may change
+        either before setFromOptions)."""
+        self._set_default_linear_solver(ksp)
+        if self.cells is not None:
+            from hpccell import cellpc
+            self.blocks = cellpc.configure_two_level(ksp, self.cells, self.prolongation, self.krylov)
+
+    def linear_stats(self) -> dict:
+        """Counts of the Krylov solver's exits and the cell blocks clamped (two-level
+        solver only; empty otherwise)."""
+        if self.cells is None:
+            return {}
+        return {"krylov_exits": dict(self.krylov.exits),
+                "blocks_clamped": 0 if self.blocks is None else self.blocks.clamped}
 
     # -- defaults -------------------------------------------------------------------
     def _set_default_linear_solver(self, ksp: PETSc.KSP) -> None:
@@ -173,10 +251,16 @@ class NonlinearSolver:
 
     def _jacobian(self, snes, X, J, P) -> None:
         with _Event("Assembly"):
-            self.problem.tangent(self._local(X), self.vals)
-            self.layout.set_matrix_values(P, self.problem.pattern, self.vals)
-        if J != P:  # pragma: no cover - matrix-free operators not used yet
-            J.assemble()
+            x = self._local(X)
+            self.problem.tangent(x, self.vals, psd=self.tangent_mode == "projected")
+            self.layout.set_matrix_values(J, self.problem.pattern, self.vals)
+            if P != J:
+                self.problem.tangent(x, self.pvals, psd=self.pc_tangent == "projected")
+                self.layout.set_matrix_values(P, self.problem.pattern, self.pvals)
+        if self.cells is not None:  # the coarse space: each cell's rigid modes at X
+            x_own = X.getArray(readonly=True).reshape(-1, 3)
+            self.cells.x = x_own
+            self.prolongation.update(x_own)
 
     def _precheck(self, X, Y, *args) -> bool:
         """Make the Newton direction a descent direction of the energy, of bounded length.
@@ -233,8 +317,25 @@ class NonlinearSolver:
         self.vals = np.zeros(pat.nnz)
         old = self.A
         self.A = self.layout.create_matrix(pat)
-        self.snes.setJacobian(self._jacobian, self.A, self.A)
-        self.snes.getKSP().reset()
+        old_p = self.Pm
+        if old_p is not None:
+            self.Pm = self.layout.create_matrix(pat)
+            self.pvals = np.zeros(pat.nnz)
+            old_p.destroy()
+        self.snes.setJacobian(self._jacobian, self.A, self.Pm if self.Pm is not None else self.A)
+        if self.cells is not None:  # a fresh two-level solver on the new pattern
+            ksp = PETSc.KSP().create(comm=self.layout.petsc_comm)
+            ksp.setOptionsPrefix(self.prefix)
+            self._configure_ksp(ksp)
+            ksp.setFromOptions()
+            old_ksp = self.snes.getKSP()
+            self.snes.setKSP(ksp)
+            if self.snes.getUseEW():
+                self.snes.setUseEW(True)  # re-attach Eisenstat-Walker to the new KSP
+            old_ksp.destroy()
+            ksp.destroy()  # the SNES holds its reference
+        else:
+            self.snes.getKSP().reset()
         self._shift_ksp.reset()
         old.destroy()
         if self._shifted is not None:
@@ -290,10 +391,17 @@ class NonlinearSolver:
             if any(np.isfinite(v) for v in e[1:]) else False
 
     def destroy(self) -> None:
-        for obj in (self.snes, self._shift_ksp, self._shifted, self._y, self.A, self.x, self.r):
-            if obj is None:
-                continue
-            obj.destroy()
+        if self._destroyed:
+            return
+        self._destroyed = True
+        _LIVE.discard(self)
+        if getattr(self, "prolongation", None) is not None:
+            self.prolongation.destroy()
+        # (getattr: also a solver whose construction failed half-way)
+        for name in ("snes", "_shift_ksp", "_shifted", "_y", "A", "Pm", "x", "r"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                obj.destroy()
 
 
 class _Event:

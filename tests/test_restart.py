@@ -125,6 +125,45 @@ def test_kill_9_at_a_random_step_then_restart_equals_the_uninterrupted_run(unint
     assert_same_run(uninterrupted, out)
 
 
+@pytest.mark.parametrize("ranks", [2, 3])
+def test_two_runs_on_the_same_ranks_are_bit_identical(tmp_path, ranks):
+    """Same scene, same rank count: the same bits (the linear solver's parts are
+    rank-local or redundant, ghost rows are added in a fixed order)."""
+    for k in "ab":
+        r = hpccell("run", "cluster", "--out", str(tmp_path / k), *SCENE, ranks=ranks, timeout=600)
+        assert r.returncode == 0, r.stderr
+    assert_same_run(tmp_path / "a", tmp_path / "b")
+
+
+def test_kill_9_on_2_ranks_then_restart_equals_the_uninterrupted_2_rank_run(tmp_path):
+    ref = tmp_path / "ref"
+    r = hpccell("run", "cluster", "--out", str(ref), *SCENE, ranks=2, timeout=600)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "k"
+    n_rows = len(series_without_wall(ref)) - 1
+    kill_at = random.Random(os.getpid()).randint(4, n_rows - 3)
+    cmd = MPIRUN[:1] + ["-n", "2"] + MPIRUN[1:] + [sys.executable, "-m", "hpccell.cli", "run", "cluster", "--out",
+                                                    str(out), *SCENE]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=clean_env(),
+                            start_new_session=True)
+    t0 = time.time()
+    try:
+        while proc.poll() is None and time.time() - t0 < 300:
+            s = out / "series.csv"
+            if s.exists() and len(s.read_text().splitlines()) - 1 >= kill_at:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.killpg(proc.pid, signal.SIGKILL)  # mpirun and both ranks at once
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    r = hpccell("run", "--restart", "latest", "--out", str(out), "--quiet", ranks=2, timeout=600)
+    assert r.returncode == 0, f"killed at row {kill_at}: {r.stderr}"
+    assert_same_run(ref, out)
+
+
 def test_sigterm_checkpoints_exits_4_and_the_restart_has_the_same_history(uninterrupted, tmp_path):
     out = tmp_path / "t"
     proc = subprocess.Popen([sys.executable, "-m", "hpccell.cli", "run", "cluster", "--out", str(out), *SCENE],

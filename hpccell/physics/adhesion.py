@@ -155,6 +155,50 @@ def adhesion_tangent(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
                 vals[kmap[k, row * 18 + col]] += gc[row // 3, row % 3].imag / _H
 
 
+@njit(cache=True)
+def adhesion_tangent_psd(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
+    """A positive semi-definite part of each pair's Hessian (for the preconditioner):
+    the central force between the two triangle centres at fixed areas,
+    κ A_i A_j [⟨φ''⟩ u uᵀ + ⟨φ'/r⟩ (I − u uᵀ)] (⟨·⟩ = max(·, 0): the smoothed cut-off's
+    φ'' < 0 is clamped), spread onto the six nodes with the centres' weights ∓1/3. Left
+    out: the terms of the areas' derivatives (a few per cent of it on the cluster's
+    coarse cells)."""
+    c = CORE * d0
+    H = np.empty((3, 3))
+    for k in range(len(tri_i)):
+        ti, tj = tri_i[k], tri_j[k]
+        d = np.empty(3)
+        for q in range(3):
+            d[q] = (x[tj[0], q] + x[tj[1], q] + x[tj[2], q] - x[ti[0], q] - x[ti[1], q] - x[ti[2], q]) / 3.0
+        r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        if r >= d0:
+            continue
+        if w > 0.0 and r > d0 - w:
+            d1, d2 = (d0 - r) / w, -1.0 / w
+        elif r < c:
+            d1, d2 = r / c, 1.0 / c
+        else:
+            d1, d2 = 1.0, 0.0
+        a0, a1, a2 = x[ti[0]], x[ti[1]], x[ti[2]]
+        b0, b1, b2 = x[tj[0]], x[tj[1]], x[tj[2]]
+        n1 = np.cross(a1 - a0, a2 - a0)
+        n2 = np.cross(b1 - b0, b2 - b0)
+        AA = 0.25 * np.sqrt(n1 @ n1) * np.sqrt(n2 @ n2)
+        u = d / max(r, 1e-300)
+        trans = max(d1 / max(r, 1e-300), 0.0) if r >= c else 1.0 / c
+        along = max(d2, 0.0)
+        for p in range(3):
+            for q in range(3):
+                H[p, q] = kappa * AA * ((along - trans) * u[p] * u[q] + (trans if p == q else 0.0))
+        for a in range(6):
+            sa = -1.0 / 3.0 if a < 3 else 1.0 / 3.0
+            for b in range(6):
+                sb = -1.0 / 3.0 if b < 3 else 1.0 / 3.0
+                for p in range(3):
+                    for q in range(3):
+                        vals[kmap[k, (3 * a + p) * 18 + 3 * b + q]] += sa * sb * H[p, q]
+
+
 class Adhesion(Term):
     """Adhesion over fixed candidate triangle pairs (store-local node ids)."""
 
@@ -186,6 +230,9 @@ class Adhesion(Term):
 
     def add_tangent(self, x, vals):
         adhesion_tangent(x, self.tri_i, self.tri_j, self.kappa, self.d0, self.w, vals, self.kmap)
+
+    def add_tangent_psd(self, x, vals):
+        adhesion_tangent_psd(x, self.tri_i, self.tri_j, self.kappa, self.d0, self.w, vals, self.kmap)
 
     def pair_forces(self, x) -> np.ndarray:
         """(k, 6, 3) force on each node of each pair (−gradient), for checks and output."""

@@ -57,3 +57,8 @@ class Term(ABC):
     @abstractmethod
     def add_tangent(self, x: np.ndarray, vals: np.ndarray) -> None:
         """Add the Hessian into the CSR values array of ``self.pattern``."""
+
+    def add_tangent_psd(self, x: np.ndarray, vals: np.ndarray) -> None:
+        """Add a positive semi-definite version of the Hessian (for the preconditioner or
+        a projected Newton step); default: the Hessian itself (a term that is convex)."""
+        self.add_tangent(x, vals)

@@ -332,12 +332,17 @@ def active_distances(x, pts, wts, tris, act_node, act_tri, act_feat, act_nrm, ac
 
 
 @njit(cache=True)
-def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, kmap, clip=True):
+def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, kmap, clip=True,
+                    gauss_newton=False):
     """Hessian of the active entries into ``vals``: the (12 x 12) one of κ A Δ²/2 over
     (slave point, t0, t1, t2) by complex step of the analytic gradient, expanded onto the
-    element (a0, a1, t0, t1, t2) with the slave point's weights (kmap: (m, 15 * 15))."""
+    element (a0, a1, t0, t1, t2) with the slave point's weights (kmap: (m, 15 * 15)).
+    ``gauss_newton``: κ A ∇Δ ∇Δᵀ only (positive semi-definite: the curvature term
+    κ A Δ ∇²Δ of a face whose normal turns is left out)."""
     pc = np.empty((4, 3), dtype=np.complex128)
     gc = np.empty((4, 3), dtype=np.complex128)
+    pr = np.empty((4, 3))
+    gr = np.empty((4, 3))
     h = np.empty((12, 12))
     we = np.empty(5)
     blk = np.array([0, 0, 1, 2, 3])
@@ -353,7 +358,20 @@ def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
                 pc[1 + k, c] = x[tris[t, k], c]
         A = areas[s]
         inactive = False
-        for col in range(12):
+        # an edge or vertex feature's Δ = ν·(x − p*) is linear in the positions (ν and
+        # the edge parameter frozen): its Hessian is κ A ∇Δ ∇Δᵀ exactly, no complex step
+        linear = gauss_newton or act_feat[m] != FACE
+        if linear:
+            for q in range(4):
+                for c in range(3):
+                    pr[q, c] = pc[q, c].real
+            dist = _signed_distance_grad(pr, act_feat[m], act_nrm[m], act_t[m], gr)
+            if clip and dist >= 0.0:
+                continue
+            for row in range(12):
+                for col in range(12):
+                    h[row, col] = kappa * A * gr[row // 3, row % 3] * gr[col // 3, col % 3]
+        for col in range(0 if linear else 12):
             q, c = col // 3, col % 3
             pc[q, c] += 1j * _H
             dist = _signed_distance_grad(pc, act_feat[m], act_nrm[m], act_t[m], gc)
@@ -510,6 +528,20 @@ class NodeSurfaceContact(Term):
                 self._frozen_kmap = kmap
         contact_tangent(x, self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa, vals, kmap,
                         self._clip)
+
+    def add_tangent_psd(self, x, vals):
+        """The Gauss-Newton part κ A ∇Δ ∇Δᵀ of the tangent (positive semi-definite)."""
+        an, at, af, nr, tp = self.active(x)
+        if len(an) == 0:
+            return
+        if self.frozen and self._frozen_kmap is not None:
+            kmap = self._frozen_kmap
+        else:
+            kmap = self.pattern.element_map(np.column_stack([self.pts[an], self.tris[at]]))
+            if self.frozen:
+                self._frozen_kmap = kmap
+        contact_tangent(x, self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa, vals, kmap,
+                        self._clip, True)
 
     def penetration(self, x) -> np.ndarray:
         """Penetration π of every slave point (µm; 0 where not in contact), measured afresh."""

@@ -147,6 +147,163 @@ def residual_tangent_kernel(x, tet, G, vol, g, lam, mu, r, vals, kmap, want_tang
     return bad
 
 
+@njit(cache=True, inline="always")
+def _sym_eig3(A, w, V):
+    """Eigen-decomposition of a symmetric 3 × 3 matrix by cyclic Jacobi rotations (A is
+    overwritten): eigenvalues w, eigenvectors as the columns of V (not sorted)."""
+    for i in range(3):
+        for j in range(3):
+            V[i, j] = 1.0 if i == j else 0.0
+    for sweep in range(12):
+        off = A[0, 1] * A[0, 1] + A[0, 2] * A[0, 2] + A[1, 2] * A[1, 2]
+        scale = A[0, 0] * A[0, 0] + A[1, 1] * A[1, 1] + A[2, 2] * A[2, 2]
+        if off <= 1e-30 * scale or off == 0.0:
+            break
+        for p in range(2):
+            for q in range(p + 1, 3):
+                if A[p, q] == 0.0:
+                    continue
+                theta = (A[q, q] - A[p, p]) / (2.0 * A[p, q])
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(3):  # A <- Jᵀ A J
+                    akp, akq = A[k, p], A[k, q]
+                    A[k, p] = c * akp - s * akq
+                    A[k, q] = s * akp + c * akq
+                for k in range(3):
+                    apk, aqk = A[p, k], A[q, k]
+                    A[p, k] = c * apk - s * aqk
+                    A[q, k] = s * apk + c * aqk
+                for k in range(3):
+                    vkp, vkq = V[k, p], V[k, q]
+                    V[k, p] = c * vkp - s * vkq
+                    V[k, q] = s * vkp + c * vkq
+    for i in range(3):
+        w[i] = A[i, i]
+
+
+@njit(cache=True)
+def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, kmap):
+    """The tangent with each element's stress derivative 𝔸 = ∂P/∂F_d projected onto
+    positive semi-definite (negative eigenvalues clamped to zero): K⁺ = V_g Dᵀ 𝔸⁺ D, the
+    projected Hessian of projected-Newton methods (Teran et al. 2005). The eigensystem of
+    𝔸 = μ I + (μ − λ ln J) T + λ f fᵀ is analytic in the singular values σ of F_d
+    (F_d = U Σ Vᵀ): the twist/flip pairs μ ∓ (μ − λ ln J)/(σ_i σ_k) with eigenmatrices
+    U (e_i e_kᵀ ∓ e_k e_iᵀ) Vᵀ/√2, and the 3 × 3 block μ I + (μ − λ ln J) Σ⁻² + λ s sᵀ
+    (s = 1/σ) on U diag(·) Vᵀ (Smith, de Goes, Kim 2019). Only the negative modes are
+    subtracted from the exact element matrix. Returns the elements changed, or −1 on a
+    domain error."""
+    F = np.empty((3, 3))
+    Finv = np.empty((3, 3))
+    Gd = np.empty((4, 3))
+    B = np.empty((4, 3))
+    K = np.empty((12, 12))
+    C = np.empty((3, 3))
+    V = np.empty((3, 3))
+    U = np.empty((3, 3))
+    sig2 = np.empty(3)
+    sig = np.empty(3)
+    M = np.empty((3, 3))
+    wM = np.empty(3)
+    VM = np.empty((3, 3))
+    Q = np.empty((3, 3))
+    gv = np.empty(12)
+    clamped = 0
+    r2 = 1.0 / math.sqrt(2.0)
+    for e in range(tet.shape[0]):
+        ge = g[e]
+        ginv = 1.0 / ge
+        _deformation(x, tet, G, e, ginv, F)
+        J = _det_inv(F, Finv)
+        if J <= 0.0:
+            return -1
+        lnJ = math.log(J)
+        m = mu[e]
+        l = lam[e]
+        Vg = vol[e] * ge * ge * ge
+        for a in range(4):
+            for k in range(3):
+                Gd[a, k] = G[e, a, k] * ginv
+            for i in range(3):
+                b = 0.0
+                for k in range(3):
+                    b += Finv[k, i] * Gd[a, k]
+                B[a, i] = b
+        c1 = Vg * m
+        c2 = Vg * (m - l * lnJ)
+        c3 = Vg * l
+        for a in range(4):
+            for b in range(4):
+                gg = Gd[a, 0] * Gd[b, 0] + Gd[a, 1] * Gd[b, 1] + Gd[a, 2] * Gd[b, 2]
+                for i in range(3):
+                    for j in range(3):
+                        v = c2 * B[a, j] * B[b, i] + c3 * B[a, i] * B[b, j]
+                        if i == j:
+                            v += c1 * gg
+                        K[3 * a + i, 3 * b + j] = v
+        # singular values and vectors of F_d from C = FᵀF
+        for i in range(3):
+            for j in range(3):
+                s_ = 0.0
+                for k in range(3):
+                    s_ += F[k, i] * F[k, j]
+                C[i, j] = s_
+        _sym_eig3(C, sig2, V)
+        for i in range(3):
+            sig[i] = math.sqrt(max(sig2[i], 1e-300))
+            for k in range(3):
+                U[k, i] = (F[k, 0] * V[0, i] + F[k, 1] * V[1, i] + F[k, 2] * V[2, i]) / sig[i]
+        cm = m - l * lnJ
+        changed = False
+        # twist (−) and flip (+) pairs
+        for i in range(2):
+            for k in range(i + 1, 3):
+                for sgn in (-1.0, 1.0):
+                    nu = m + sgn * cm / (sig[i] * sig[k])
+                    if nu >= 0.0:
+                        continue
+                    for p in range(3):
+                        for q in range(3):
+                            Q[p, q] = r2 * (U[p, i] * V[q, k] + sgn * U[p, k] * V[q, i])
+                    _add_mode(K, Q, Gd, -Vg * nu, gv)
+                    changed = True
+        # the 3 × 3 block on the diagonal modes
+        for i in range(3):
+            for k in range(3):
+                M[i, k] = l / (sig[i] * sig[k])
+            M[i, i] += m + cm / (sig[i] * sig[i])
+        _sym_eig3(M, wM, VM)
+        for n in range(3):
+            nu = wM[n]
+            if nu >= 0.0:
+                continue
+            for p in range(3):
+                for q in range(3):
+                    Q[p, q] = U[p, 0] * VM[0, n] * V[q, 0] + U[p, 1] * VM[1, n] * V[q, 1] + U[p, 2] * VM[2, n] * V[q, 2]
+            _add_mode(K, Q, Gd, -Vg * nu, gv)
+            changed = True
+        if changed:
+            clamped += 1
+        for r in range(12):
+            for c in range(12):
+                vals[kmap[e, r * 12 + c]] += K[r, c]
+    return clamped
+
+
+@njit(cache=True, inline="always")
+def _add_mode(K, Q, Gd, coef, gv):
+    """K += coef g gᵀ with g_(a, i) = (Q Gd_a)_i: an eigenmode Q of ∂P/∂F mapped onto the
+    element's nodes."""
+    for a in range(4):
+        for i in range(3):
+            gv[3 * a + i] = Q[i, 0] * Gd[a, 0] + Q[i, 1] * Gd[a, 1] + Q[i, 2] * Gd[a, 2]
+    for r in range(12):
+        cr = coef * gv[r]
+        for c in range(12):
+            K[r, c] += cr * gv[c]
+
+
 @njit(cache=True)
 def min_jacobian(x, tet, G, g):
     """Smallest det F_d over the tets (how close a state is to inversion)."""
@@ -206,6 +363,14 @@ class NeoHookeanGrowth(Term):
                                       np.empty((0, 3)), vals, self.kmap, True, False)
         if bad:
             raise FloatingPointError("tangent requested outside the domain (J <= 0)")
+
+    def add_tangent_psd(self, x, vals):
+        """The tangent projected onto positive semi-definite element by element (for the
+        preconditioner, or projected Newton); ``self.clamped`` counts the elements."""
+        n = tangent_psd_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu, vals, self.kmap)
+        if n < 0:
+            raise FloatingPointError("tangent requested outside the domain (J <= 0)")
+        self.clamped = n
 
     def add_residual_tangent(self, x, r, vals) -> bool:
         """Both at once (one pass over the tets); False on a domain error."""

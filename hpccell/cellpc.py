@@ -1,0 +1,402 @@
+"""The cluster's linear solver: a two-level preconditioner that knows the cells, and a
+truncated conjugate gradient (docs/solvers.md#two-level).
+
+A cluster's tangent is a sparse graph of cell blocks (129 DOFs for a 43-node cell)
+coupled through contact and adhesion; each cell's rigid motions are held only by the
+weak drag and by its neighbours (a condition number of about 1e7 for one-level methods).
+The preconditioner has two levels (PETSc's PCMG, two levels, Galerkin coarse operator):
+
+* **fine**: an exact solve with each cell's own diagonal block (:class:`CellBlocks`, a
+  Python PC in a one-step Richardson smoother). A cell never spans ranks, so this is
+  rank-local and O(DOFs per cell) per cell: the blocks are taken from the assembled
+  matrix's own-rows diagonal part, factorised in batches (Cholesky; a block that is not
+  positive definite is made so by clamping its eigenvalues, counted) and applied as
+  dense inverses;
+* **coarse**: the six rigid-body modes of every cell at the current positions
+  (orthonormalised per cell, :func:`rigid_modes`), the Galerkin operator PᵀAP (6 unknowns
+  per cell, coupled through contact and adhesion), solved by default redundantly on every
+  rank with a sequential Cholesky factorisation (deterministic for a rank count, unlike
+  parallel MUMPS), or by any PETSc solver from the options database
+  (``-mg_coarse_pc_type gamg``).
+
+:class:`TruncatedCG` is the Krylov method (a Python KSP): preconditioned CG on the Newton
+system that stops where the model turns out not to be convex along a search direction
+(negative curvature: the step so far, or the preconditioned gradient scaled to the bound)
+or where the step would leave the box ‖y‖∞ ≤ radius (the Newton step bound,
+``contact.max_step``): Steihaug's truncated CG with the bound enforced inside the Krylov
+solve, so every direction it returns is a descent direction of the energy of bounded
+length. Each part stays configurable from the options database under the solver's
+prefix (``-ksp_type``, ``-pc_type``, ``-mg_levels_1_*``, ``-mg_coarse_*``); the direct
+solver is ``-ksp_type preonly -pc_type cholesky``.
+
+petsc4py is imported here and in :mod:`hpccell.solver` only (the plumbing layer).
+"""
+from __future__ import annotations
+
+import ctypes
+
+import numpy as np
+from numba import njit
+
+from mpi4py import MPI
+
+from hpccell.petsc import PETSc, IntType, _libpetsc, has_package
+
+#: PCMGGalerkinType values (petscpctypes.h): PC_MG_GALERKIN_BOTH
+_PC_MG_GALERKIN_BOTH = 0
+#: the largest cell (DOFs) the two-level solver is the default for: its blocks are
+#: factorised dense (a 43-node cell has 129 DOFs, a 163-node one 489); clusters of finer
+#: cells keep the direct solver
+MAX_BLOCK = 1500
+#: the default linear tolerance and iteration cap (-ksp_rtol, -ksp_max_it override)
+LINEAR_RTOL = 1e-8
+LINEAR_MAX_IT = 2000
+
+
+# -- cell blocks -------------------------------------------------------------------------
+@njit(cache=True)
+def _gather_blocks(indptr, indices, data, starts, size, out):
+    """Dense diagonal blocks out[c] (size × size) of the rows starts[c] ... starts[c] + size
+    of a CSR matrix with local column numbers (the blocks of one size group)."""
+    for c in range(len(starts)):
+        s = starts[c]
+        for i in range(size):
+            for j in range(size):
+                out[c, i, j] = 0.0
+            for q in range(indptr[s + i], indptr[s + i + 1]):
+                col = indices[q] - s
+                if 0 <= col < size:
+                    out[c, i, col] = data[q]
+
+
+class CellLayout:
+    """The own cells' DOF ranges: cell c owns local DOFs [3 node_ptr[c], 3 node_ptr[c+1]).
+    Shared by the solver (which updates the positions at every Jacobian) and the PCs."""
+
+    def __init__(self, node_ptr: np.ndarray):
+        self.node_ptr = np.asarray(node_ptr, dtype=np.int64)
+        self.dof_ptr = 3 * self.node_ptr
+        self.n_cells = len(self.node_ptr) - 1
+        self.x = None  # own positions (n_own, 3) where the last Jacobian was evaluated
+        sizes = np.diff(self.dof_ptr)
+        self.groups = [(int(m), np.flatnonzero(sizes == m)) for m in np.unique(sizes)]
+
+
+@njit(cache=True)
+def _cholesky_apply(L, rows_start, x, y):
+    """y = (L Lᵀ)⁻¹ x block by block: cell c's rows start at rows_start[c] (size m = L's);
+    forward, then backward substitution, both reading L by rows."""
+    k, m, _ = L.shape
+    t = np.empty(m)
+    for c in range(k):
+        Lc = L[c]
+        s0 = rows_start[c]
+        for i in range(m):
+            s = x[s0 + i]
+            for j in range(i):
+                s -= Lc[i, j] * t[j]
+            t[i] = s / Lc[i, i]
+        for i in range(m - 1, -1, -1):
+            yi = t[i] / Lc[i, i]
+            y[s0 + i] = yi
+            for j in range(i):
+                t[j] -= Lc[i, j] * yi
+
+
+class CellBlocks:
+    """Python PC: the exact solve with every own cell's diagonal block of the operator
+    (batched Cholesky factors, forward and backward substitution).
+
+    ``clamped`` counts the blocks (at the last set-up) that were not positive definite
+    and were made so (|eigenvalue|, at least 1e-8 of the largest), ``setups`` the
+    set-ups."""
+
+    def __init__(self, cells: CellLayout):
+        self.cells = cells
+        self.factors = []  # per size group: (first rows of its cells, Cholesky factors (k, m, m))
+        self.clamped = 0
+        self.setups = 0
+
+    def setUp(self, pc):
+        _, P = pc.getOperators()
+        D = P.getDiagonalBlock() if P.getComm().getSize() > 1 else P
+        indptr, indices, data = D.getValuesCSR()
+        cells = self.cells
+        self.factors = []
+        self.clamped = 0
+        for m, idx in cells.groups:
+            starts = np.ascontiguousarray(cells.dof_ptr[idx])
+            blocks = np.empty((len(idx), m, m))
+            _gather_blocks(indptr, indices, data, starts, m, blocks)
+            blocks = 0.5 * (blocks + np.transpose(blocks, (0, 2, 1)))
+            self.factors.append((starts, self._factor(blocks)))
+        self.setups += 1
+
+    def _factor(self, blocks: np.ndarray) -> np.ndarray:
+        try:
+            return np.linalg.cholesky(blocks)
+        except np.linalg.LinAlgError:
+            pass
+        out = np.empty_like(blocks)
+        for k in range(len(blocks)):
+            try:
+                out[k] = np.linalg.cholesky(blocks[k])
+            except np.linalg.LinAlgError:
+                w, v = np.linalg.eigh(blocks[k])
+                w = np.maximum(np.abs(w), 1e-8 * np.abs(w).max())
+                out[k] = np.linalg.cholesky((v * w) @ v.T)
+                self.clamped += 1
+        return out
+
+    def apply(self, pc, x, y):
+        xa = x.getArray(readonly=True)
+        ya = y.getArray()
+        for starts, L in self.factors:
+            if len(starts):
+                _cholesky_apply(L, starts, xa, ya)
+
+    applySymmetricLeft = apply
+    applySymmetricRight = apply
+
+    def view(self, pc, viewer):
+        viewer.printfASCII(f"  hpccell cell blocks: {self.cells.n_cells} own cells, "
+                           f"{self.clamped} clamped at the last set-up\n")
+
+
+# -- the coarse space ----------------------------------------------------------------------
+def rigid_modes(x: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
+    """(3 n, 6) per-cell orthonormal bases of the rigid-body modes at positions x (n, 3):
+    rows of cell c span its 3 translations and 3 rotations about its node centroid, only
+    on its own rows (the prolongation's values, cell by cell)."""
+    n = len(x)
+    out = np.zeros((3 * n, 6))
+    sizes = np.diff(node_ptr)
+    for m in np.unique(sizes):
+        idx = np.flatnonzero(sizes == m)
+        if m == 0 or len(idx) == 0:
+            continue
+        rows = node_ptr[idx][:, None] + np.arange(m)[None, :]  # (k, m) node rows
+        d = x[rows] - x[rows].mean(axis=1, keepdims=True)  # (k, m, 3)
+        B = np.zeros((len(idx), m, 3, 6))
+        for i in range(3):
+            B[:, :, i, i] = 1.0
+        # rotations e_j × d: (ω × d)_i = ε_ijk ω_j d_k
+        B[:, :, 0, 4], B[:, :, 0, 5] = d[:, :, 2], -d[:, :, 1]
+        B[:, :, 1, 3], B[:, :, 1, 5] = -d[:, :, 2], d[:, :, 0]
+        B[:, :, 2, 3], B[:, :, 2, 4] = d[:, :, 1], -d[:, :, 0]
+        Q, _ = np.linalg.qr(B.reshape(len(idx), 3 * m, 6))
+        dofs = (3 * rows[:, :, None] + np.arange(3)[None, None, :]).reshape(len(idx), -1)
+        out[dofs] = Q
+    return out
+
+
+class Prolongation:
+    """The fine × coarse AIJ matrix of the cells' rigid modes (6 columns per own cell),
+    created once per cell layout and refilled (same pattern) at each Jacobian."""
+
+    def __init__(self, cells: CellLayout, comm):
+        self.cells = cells
+        n = int(cells.dof_ptr[-1])
+        nc = cells.n_cells
+        mpi = comm.tompi4py()
+        counts = mpi.allgather(nc)
+        c0 = sum(counts[:mpi.rank])
+        self.N, self.Nc = mpi.allreduce(n), 6 * sum(counts)
+        cell_of_row = np.repeat(np.arange(nc), np.diff(cells.dof_ptr))
+        self.indptr = (6 * np.arange(n + 1)).astype(IntType)
+        self.indices = (6 * (c0 + cell_of_row)[:, None] + np.arange(6)[None, :]).ravel().astype(IntType)
+        self.P = PETSc.Mat().createAIJ(size=((n, self.N), (6 * nc, self.Nc)),
+                                       csr=(self.indptr, self.indices, np.zeros(len(self.indices))), comm=comm)
+        self.P.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        self.P.assemble()
+
+    def update(self, x: np.ndarray) -> None:
+        """Collective. The rigid modes at the own positions x (n_own, 3)."""
+        vals = rigid_modes(x, self.cells.node_ptr)
+        self.P.setValuesCSR(self.indptr, self.indices, vals.ravel())
+        self.P.assemble()
+
+    def destroy(self) -> None:
+        self.P.destroy()
+
+
+# -- the Krylov method ---------------------------------------------------------------------
+class TruncatedCG:
+    """Python KSP: preconditioned CG for the Newton system J y = F that returns a descent
+    direction of bounded length (Steihaug-Toint), for any J:
+
+    * converged: ‖r‖ ≤ max(rtol ‖F‖, atol) (the KSP's tolerances; Eisenstat-Walker sets
+      rtol per Newton iteration);
+    * negative curvature pᵀJp ≤ 0: the iterate so far (at the first iteration the
+      preconditioned gradient, scaled to the bound); reason CONVERGED_CG_NEG_CURVE;
+    * the next iterate would leave ‖y‖∞ ≤ ``radius``: the point where the segment meets
+      the box; reason CONVERGED_CG_CONSTRAINED;
+    * max_it: the iterate so far (reason CONVERGED_ITS: still a descent direction).
+
+    ``radius`` (µm) is read from the attribute at each solve (the solver sets it). The
+    counts by exit are kept in ``exits``."""
+
+    def __init__(self, radius: float = np.inf, fallback: bool = True):
+        self.radius = float(radius)
+        self.fallback = fallback
+        #: iterations allowed on the exact tangent before the projected one takes over
+        #: (an indefinite tangent can keep CG from converging without showing pᵀJp ≤ 0)
+        self.exact_max_it = 100
+        self.exits = {"converged": 0, "negative_curvature": 0, "bound": 0, "max_it": 0, "projected": 0}
+        self.iterations = 0
+        self._work = None
+
+    def _vecs(self, b):
+        if self._work is None or self._work[0].getSize() != b.getSize() \
+                or self._work[0].getLocalSize() != b.getLocalSize():
+            self._work = [b.duplicate() for _ in range(4)]
+        return self._work
+
+    def reset(self, ksp):
+        self._work = None  # the Vecs go with their Python handles (also at PETSc's finalize)
+
+    def solve(self, ksp, b, x):
+        A, P = ksp.getOperators()
+        if self.fallback and P.handle != A.handle:
+            if self._cg(ksp, A, b, x, self.exact_max_it) not in ("negative_curvature", "max_it"):
+                return
+            # the exact tangent is not convex along the search: the projected Newton step
+            self._cg(ksp, P, b, x)
+            self.exits["projected"] += 1
+            return
+        self._cg(ksp, A, b, x)
+
+    def _cg(self, ksp, A, b, x, max_it: int | None = None) -> str:
+        pc = ksp.getPC()
+        rtol, atol, _, ksp_max_it = ksp.getTolerances()
+        max_it = ksp_max_it if max_it is None else min(max_it, ksp_max_it)
+        r, z, p, q = self._vecs(b)
+        mpi = b.getComm().tompi4py()
+        x.set(0.0)
+        b.copy(r)
+        pc.apply(r, z)
+        z.copy(p)
+        rz = r.dot(z)
+        rnorm = r.norm()
+        stop = max(rtol * rnorm, atol)
+        R = self.radius
+        k = 0
+        reason = PETSc.KSP.ConvergedReason.CONVERGED_ITS
+        exit = "max_it"
+        ksp.setResidualNorm(rnorm)
+        ksp.monitor(0, rnorm)
+        while True:
+            if rnorm <= stop:
+                reason = PETSc.KSP.ConvergedReason.CONVERGED_RTOL
+                exit = "converged"
+                break
+            if k >= max_it:
+                break
+            A.mult(p, q)
+            pq = p.dot(q)
+            if not pq > 0.0 or not np.isfinite(pq):
+                if k == 0:  # the preconditioned gradient, to the bound
+                    p.copy(x)
+                    if np.isfinite(R):
+                        x.scale(R / max(x.norm(PETSc.NormType.NORM_INFINITY), 1e-300))
+                reason = PETSc.KSP.ConvergedReason.CONVERGED_CG_NEG_CURVE
+                exit = "negative_curvature"
+                break
+            alpha = rz / pq
+            if np.isfinite(R):
+                xa, pa = x.getArray(readonly=True), p.getArray(readonly=True)
+                top = np.abs(xa + alpha * pa).max() if len(xa) else 0.0
+                if mpi.allreduce(top, op=MPI.MAX) > R:
+                    x.axpy(_to_box(xa, pa, R, alpha, mpi), p)
+                    reason = PETSc.KSP.ConvergedReason.CONVERGED_CG_CONSTRAINED
+                    exit = "bound"
+                    k += 1
+                    break
+            x.axpy(alpha, p)
+            r.axpy(-alpha, q)
+            k += 1
+            rnorm = r.norm()
+            ksp.setIterationNumber(k)
+            ksp.setResidualNorm(rnorm)
+            ksp.monitor(k, rnorm)
+            if rnorm <= stop:
+                continue
+            pc.apply(r, z)
+            rz_new = r.dot(z)
+            beta = rz_new / rz
+            rz = rz_new
+            p.aypx(beta, z)  # p = z + β p
+        ksp.setIterationNumber(k)
+        ksp.setResidualNorm(rnorm)
+        ksp.setConvergedReason(reason)
+        self.exits[exit] += 1
+        self.iterations += k
+        return exit
+
+
+def _to_box(xa, pa, R, alpha, mpi) -> float:
+    """The largest step t ≤ alpha along p from x (‖x‖∞ ≤ R) that stays in ‖·‖∞ ≤ R."""
+    nz = pa != 0.0
+    t = ((np.sign(pa[nz]) * R - xa[nz]) / pa[nz]).min() if nz.any() else alpha
+    return float(min(mpi.allreduce(float(t), op=MPI.MIN), alpha))
+
+
+# -- assembling the default -----------------------------------------------------------------
+def set_mg_galerkin(pc) -> None:
+    """PCMGSetGalerkin(pc, PC_MG_GALERKIN_BOTH): petsc4py 3.18 has no setter (newer ones
+    have ``setMGGalerkin``?), the C library has."""
+    fn = getattr(pc, "setMGGalerkin", None)
+    if fn is not None:  # pragma: no cover - newer petsc4py
+        try:
+            fn(True)
+            return
+        except TypeError:
+            pass
+    f = _libpetsc().PCMGSetGalerkin
+    f.argtypes = [ctypes.c_void_p, ctypes.c_int]
+    f.restype = ctypes.c_int
+    err = f(ctypes.c_void_p(pc.handle), _PC_MG_GALERKIN_BOTH)
+    if err:
+        raise RuntimeError(f"PCMGSetGalerkin returned {err}")
+
+
+def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, krylov: TruncatedCG) -> CellBlocks:
+    """Collective. The default cluster solver on ``ksp`` (before its setFromOptions):
+    TruncatedCG, PCMG with two levels, the rigid-mode prolongation, Galerkin coarse
+    operator, a one-step Richardson smoother with :class:`CellBlocks`, and a redundant
+    sequential Cholesky on the coarse level. Returns the cell-block context."""
+    ksp.setType(PETSc.KSP.Type.PYTHON)
+    ksp.setPythonContext(krylov)
+    ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+    # a fixed relative tolerance: Eisenstat-Walker (-snes_ksp_ew) saves about a third of
+    # the Krylov iterations, but its loose solves let round-off flip the CG stopping test
+    # and so the Newton path between rank counts (docs/solvers.md#two-level)
+    ksp.setTolerances(rtol=LINEAR_RTOL, max_it=LINEAR_MAX_IT)
+    pc = ksp.getPC()
+    pc.setType(PETSc.PC.Type.MG)
+    pc.setMGLevels(2)
+    # additive: B + P A_c⁻¹ Pᵀ is symmetric positive definite whenever the blocks and the
+    # coarse operator are; the multiplicative cycle is not when the contact couplings
+    # are stiff against the blocks (one-step block Jacobi is then no convergent smoother)
+    pc.setMGType(PETSc.PC.MGType.ADDITIVE)
+    pc.setMGInterpolation(1, prolongation.P)
+    set_mg_galerkin(pc)
+    smoother = pc.getMGSmoother(1)
+    smoother.setType(PETSc.KSP.Type.RICHARDSON)
+    smoother.setTolerances(max_it=1)
+    smoother.setNormType(PETSc.KSP.NormType.NONE)
+    blocks = CellBlocks(cells)
+    spc = smoother.getPC()
+    spc.setType(PETSc.PC.Type.PYTHON)
+    spc.setPythonContext(blocks)
+    coarse = pc.getMGCoarseSolve()
+    coarse.setType(PETSc.KSP.Type.PREONLY)
+    coarse.getPC().setType(PETSc.PC.Type.REDUNDANT)
+    prefix = ksp.getOptionsPrefix() or ""
+    opts = PETSc.Options(prefix + "mg_coarse_redundant_")
+    if not opts.hasName("pc_type"):
+        opts["pc_type"] = "cholesky"
+    if not opts.hasName("pc_factor_mat_solver_type"):
+        if has_package("mumps"):
+            opts["pc_factor_mat_solver_type"] = "mumps"
+    return blocks

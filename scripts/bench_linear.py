@@ -1,0 +1,192 @@
+#!/usr/bin/env python3
+"""Cost of the cluster's linear solver per Newton iteration against the cell count: the
+two-level cell-block preconditioner with truncated CG (the default) and MUMPS' LDLᵀ
+(``-ksp_type preonly -pc_type cholesky``), side by side, on 1 and 2 ranks.
+
+    .venv/bin/python scripts/bench_linear.py --cells 64 216 512 1000 4096 --ranks 1 2 \\
+        --json docs/data/bench_linear.json
+
+Each case is one step (``--hours``, default 1 h of the lattice scene's growth) of a packed
+cubic lattice of coarse cells (43 nodes) spaced ``--spacing`` (0.97) diameters apart, so
+that every cell presses on its neighbours from the start, adhesion on, in its own
+``mpirun -n P`` process. Variants (``--variants``): ``base``; ``penalty10`` (κ_p x10);
+``loose30`` (30 % of the cells moved out of the lattice onto a sparse grid, in contact
+with nothing: held only by the drag); ``noadhesion``. Reported per case: Newton
+iterations, step cuts, Krylov iterations per Newton iteration, the Krylov exits
+(converged, negative curvature, bound, projected fallback), blocks clamped, MUMPS'
+negative pivots per factorisation (direct), time per Newton iteration (SNESSolve / its)
+and per cell, the linear solver's set-up and solve times (PCSetUp, KSPSolve), assembly,
+and the peak resident memory per rank. A case that passes ``--timeout`` is reported as
+such. Writes JSON and prints a table.
+"""
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+
+SOLVERS = {"twolevel": [], "direct": ["-ksp_type", "preonly", "-pc_type", "cholesky"]}
+VARIANTS = {"base": [], "penalty10": ["contact.penalty_factor=1000.0"], "loose30": [], "noadhesion":
+            ["adhesion.kappa=0.0"]}
+EVENTS = ("SNESSolve", "KSPSolve", "PCSetUp", "PCApply", "MatMult", "Assembly", "Residual", "Energy",
+          "ContactSearch", "PatternRebuild")
+
+
+def worker(a):
+    import numpy as np
+    import petsc4py
+    petsc4py.init([sys.argv[0]] + a.petsc)
+    from mpi4py import MPI
+    from petsc4py import PETSc
+    from hpccell import mesh as meshmod
+    from hpccell.lattice import lattice_centres
+    from hpccell.scene import load_scene
+    from hpccell.simulation import StepFailure
+    from hpccell.cluster import ClusterRun
+    from hpccell.twocells import distribute
+
+    comm = MPI.COMM_WORLD
+    side = round(a.n ** (1 / 3))
+    sc = load_scene("lattice", [f"lattice.n={side}", f"lattice.spacing={a.spacing}", "output.every=0"]
+                    + VARIANTS[a.variant])
+    R = sc.radius
+    template = meshmod.ellipsoid_mesh(sc.semi_axes(), sc.mesh.surface_level, sc.mesh.layers)
+    centres = lattice_centres(sc)
+    if a.variant == "loose30":  # 30 % of the cells (every id with id % 10 < 3) far out, each alone
+        loose = np.flatnonzero(np.arange(len(centres)) % 10 < 3)
+        grid = np.array(np.unravel_index(np.arange(len(loose)), (side, side, side))).T * 4.0 * R
+        centres[loose] = grid + np.array([centres[:, 0].max() + 10.0 * R, 0.0, 0.0])
+    meshes = [meshmod.Mesh(template.nodes + c, template.tets, template.tris, template.node_sets) for c in centres]
+    reach = sc.adhesion.delta0 + sc.contact.skin
+    mine = distribute(comm, meshes, reach)
+    run = ClusterRun(sc, comm, mine)
+    stats = {"ksp_its": [], "neg_pivots": []}
+    solver = run.solver
+
+    def monitor(snes, its, fnorm):
+        if its == 0:
+            return
+        ksp = snes.getKSP()
+        stats["ksp_its"].append(int(ksp.getIterationNumber()))
+        pc = ksp.getPC()
+        if pc.getType() == "cholesky" and pc.getFactorSolverType() == "mumps":
+            stats["neg_pivots"].append(int(pc.getFactorMatrix().getMumpsInfog(12)))
+
+    run.solver.snes.setMonitor(monitor)
+    PETSc.Log.begin()
+    t0 = time.perf_counter()
+    failure, cuts = None, None
+    try:
+        run._apply_growth(0.0)
+        cuts_allowed = sc.loading.max_cuts if a.max_cuts is None else a.max_cuts
+        _, _, _, cuts = run.advance(1, 0.0, a.hours, cuts_allowed, str)
+    except StepFailure as exc:
+        failure = str(exc)
+    wall = time.perf_counter() - t0
+    ev = {name: comm.allreduce(float(PETSc.Log.Event(name).getPerfInfo()["time"]), op=MPI.MAX) for name in EVENTS}
+    its = int(solver.snes.getIterationNumber())
+    total_its = len(stats["ksp_its"])
+    rss = comm.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, op=MPI.MAX)
+    lin = run.solver.linear_stats()
+    out = {"cells": len(meshes), "ranks": comm.size, "variant": a.variant, "solver": a.solver,
+           "dofs": 3 * int(comm.allreduce(run.store.n_nodes)), "wall_s": wall, "failure": failure,
+           "newton_its": total_its, "cuts": cuts, "last_solve_its": its, "ksp_its_per_newton": stats["ksp_its"],
+           "neg_pivots": stats["neg_pivots"], "events_s": ev, "peak_rss_bytes_per_rank": rss, **lin}
+    n = max(total_its, 1)
+    out["s_per_newton_it"] = ev["SNESSolve"] / n
+    out["ms_per_cell_per_newton_it"] = 1e3 * ev["SNESSolve"] / n / len(meshes)
+    if comm.rank == 0:
+        Path(a.out).write_text(json.dumps(out))
+    run.destroy()
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cells", type=int, nargs="+", default=[64, 216, 512, 1000, 4096])
+    ap.add_argument("--ranks", type=int, nargs="+", default=[1])
+    ap.add_argument("--solvers", nargs="+", default=["twolevel", "direct"], choices=sorted(SOLVERS))
+    ap.add_argument("--variants", nargs="+", default=["base"], choices=sorted(VARIANTS))
+    ap.add_argument("--spacing", type=float, default=0.97)
+    ap.add_argument("--hours", type=float, default=1.0)
+    ap.add_argument("--max-cuts", type=int, default=None,
+                    help="step cuts allowed (default the scene's); with -snes_max_it N: the cost of N iterations")
+    ap.add_argument("--timeout", type=float, default=1800.0, help="per case (s)")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--solver", help=argparse.SUPPRESS)
+    ap.add_argument("--variant", help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
+    a, petsc = ap.parse_known_args()
+    a.petsc = petsc
+    if a.worker:
+        a.petsc = SOLVERS[a.solver] + petsc
+        return worker(a)
+    from _benchlib import git_commit, mpirun_cmd, mpirun_env
+    rows = []
+    for variant in a.variants:
+        for n in a.cells:
+            for ranks in a.ranks:
+                for solver in a.solvers:
+                    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+                        out = f.name
+                    cmd = mpirun_cmd(ranks) + [sys.executable, str(Path(__file__).resolve()), "--worker", "--n",
+                                               str(n), "--solver", solver, "--variant", variant, "--out", out,
+                                               "--spacing", str(a.spacing), "--hours", str(a.hours)] \
+                        + (["--max-cuts", str(a.max_cuts)] if a.max_cuts is not None else []) + petsc
+                    t0 = time.perf_counter()
+                    try:
+                        r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout, env=mpirun_env())
+                        ok = r.returncode == 0 and os.path.getsize(out) > 0
+                        row = json.loads(Path(out).read_text()) if ok else {
+                            "cells": n, "ranks": ranks, "variant": variant, "solver": solver,
+                            "error": (r.stderr or r.stdout)[-1500:]}
+                    except subprocess.TimeoutExpired:
+                        row = {"cells": n, "ranks": ranks, "variant": variant, "solver": solver,
+                               "error": f"timeout after {a.timeout:g} s"}
+                    os.unlink(out)
+                    row["process_s"] = time.perf_counter() - t0
+                    rows.append(row)
+                    _print_row(row, header=len(rows) == 1)
+                    if a.json:
+                        a.json.parent.mkdir(parents=True, exist_ok=True)
+                        a.json.write_text(json.dumps({"commit": git_commit(), "spacing": a.spacing, "hours": a.hours,
+                                                      "petsc_options": petsc, "max_cuts": a.max_cuts, "rows": rows}, indent=2) + "\n")
+    return 0
+
+
+def _print_row(r, header=False):
+    if header:
+        print(f"{'variant':>10} {'cells':>6} {'P':>2} {'solver':>9} {'Newton':>6} {'cuts':>4} {'Krylov/N':>8} "
+              f"{'s/N it':>8} {'ms/cell/N':>9} {'PCSetUp':>8} {'KSPSolve':>8} {'assembly':>8} {'RSS MB':>7}  notes")
+    if "error" in r:
+        print(f"{r['variant']:>10} {r['cells']:6d} {r['ranks']:2d} {r['solver']:>9}  {r['error'].splitlines()[-1][:90]}",
+              flush=True)
+        return
+    k = r["ksp_its_per_newton"]
+    kr = sum(k) / max(len(k), 1)
+    ev = r["events_s"]
+    notes = []
+    if r.get("krylov_exits"):
+        e = r["krylov_exits"]
+        notes.append(f"neg.curv {e['negative_curvature']} bound {e['bound']} proj {e['projected']}")
+    if r["neg_pivots"]:
+        notes.append(f"neg. pivots {min(r['neg_pivots'])}-{max(r['neg_pivots'])}")
+    if r["failure"]:
+        notes.append("FAILED: " + r["failure"][:60])
+    print(f"{r['variant']:>10} {r['cells']:6d} {r['ranks']:2d} {r['solver']:>9} {r['newton_its']:6d} "
+          f"{r['cuts'] if r['cuts'] is not None else '-':>4} {kr:8.1f} {r['s_per_newton_it']:8.3f} {r['ms_per_cell_per_newton_it']:9.3f} "
+          f"{ev['PCSetUp']:8.2f} {ev['KSPSolve']:8.2f} {ev['Assembly']:8.2f} "
+          f"{r['peak_rss_bytes_per_rank'] / 1e6:7.0f}  {'; '.join(notes)}", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,221 @@
+"""The cluster's linear solver (hpccell.cellpc) and the positive semi-definite tangents it
+preconditions with: the analytic projection of the elastic stress derivative, the
+contact's Gauss-Newton part, adhesion's central-force part; the cell blocks, the rigid
+modes, the truncated CG."""
+import numpy as np
+import pytest
+from petsc4py import PETSc
+
+from hpccell import mesh as M
+from hpccell.cellpc import CellBlocks, CellLayout, TruncatedCG, rigid_modes
+from hpccell.physics.adhesion import Adhesion
+from hpccell.physics.elastic import NeoHookeanGrowth, reference_gradients
+from hpccell.sparsity import Pattern
+from tests.test_contact import contact_of, pressed_pair
+
+LAM, MU = 40.3, 4.48
+
+
+def _dense(term, n_nodes, x, psd):
+    pat = Pattern(n_nodes, term.node_pairs())
+    term.bind(pat)
+    vals = np.zeros(pat.nnz)
+    (term.add_tangent_psd if psd else term.add_tangent)(x, vals)
+    K = np.zeros((3 * n_nodes, 3 * n_nodes))
+    rows = np.repeat(np.arange(3 * n_nodes), np.diff(pat.indptr))
+    K[rows, pat.indices] = vals
+    return K
+
+
+def _projected_reference(x, X, g):
+    """V_g Dᵀ 𝔸⁺ D with 𝔸 = ∂P/∂F_d assembled as a 9 × 9 matrix and clamped by eigh."""
+    G, vol = reference_gradients(X, np.array([[0, 1, 2, 3]]))
+    Gd = G[0] / g
+    F = x.T @ Gd
+    J = np.linalg.det(F)
+    Fi = np.linalg.inv(F)
+    A = MU * np.eye(9)
+    for i in range(3):
+        for K in range(3):
+            for j in range(3):
+                for L in range(3):
+                    A[3 * i + K, 3 * j + L] += (MU - LAM * np.log(J)) * Fi[K, j] * Fi[L, i] + LAM * Fi[K, i] * Fi[L, j]
+    w, Q = np.linalg.eigh(A)
+    D = np.zeros((9, 12))
+    for a in range(4):
+        for i in range(3):
+            D[3 * i:3 * i + 3, 3 * a + i] = Gd[a]
+    return vol[0] * g ** 3 * D.T @ ((Q * np.maximum(w, 0.0)) @ Q.T) @ D, w.min()
+
+
+def test_the_analytic_projection_of_the_elastic_tangent_is_the_numeric_one():
+    X = M.ellipsoid_mesh((2.8, 2.8, 2.8), 1, 1).nodes[[0, 5, 9, 12]]
+    rng = np.random.default_rng(3)
+    seen_negative = 0
+    for _ in range(200):
+        x = X @ (np.eye(3) + 0.3 * rng.standard_normal((3, 3))).T
+        g = 1.0 + 0.1 * rng.random()
+        if np.linalg.det(x[1:] - x[0]) * np.linalg.det(X[1:] - X[0]) <= 0:
+            continue
+        term = NeoHookeanGrowth(X, np.array([[0, 1, 2, 3]]), LAM, MU)
+        term.set_growth(np.array([g]))
+        K_psd = _dense(term, 4, x, psd=True)
+        ref, wmin = _projected_reference(x, X, g)
+        seen_negative += wmin < 0
+        assert np.abs(K_psd - ref).max() <= 1e-12 * np.abs(ref).max()
+        if wmin >= 0:  # nothing to clamp: the exact tangent
+            assert np.allclose(K_psd, _dense(term, 4, x, psd=False), rtol=0, atol=1e-12 * np.abs(ref).max())
+    assert seen_negative > 20  # the random states do include indefinite ones
+
+
+def test_a_compressed_growing_cell_is_indefinite_and_its_projection_is_not():
+    """A cell left at its reference shape while g grows by 2 % (the first guess of a step
+    that lags the growth): its exact tangent has negative eigenvalues (rotations under
+    compression), the projected one none, and both agree on a stress-free state."""
+    m = M.ellipsoid_mesh((2.8, 2.8, 2.8), 1, 1)
+    term = NeoHookeanGrowth(m.nodes, m.tets, LAM, MU)
+    term.set_growth(np.full(len(m.tets), 1.02))
+    w_exact = np.linalg.eigvalsh(_dense(term, m.n_nodes, m.nodes, psd=False))
+    w_psd = np.linalg.eigvalsh(_dense(term, m.n_nodes, m.nodes, psd=True))
+    assert w_exact.min() < -1e-3 * w_exact.max()
+    assert w_psd.min() > -1e-12 * w_psd.max()
+    term.set_growth(np.ones(len(m.tets)))
+    rot = np.linalg.qr(np.random.default_rng(1).standard_normal((3, 3)))[0]
+    rot *= np.sign(np.linalg.det(rot))
+    x = m.nodes @ rot.T
+    assert np.allclose(_dense(term, m.n_nodes, x, psd=True), _dense(term, m.n_nodes, x, psd=False), atol=1e-9)
+
+
+def test_contact_and_adhesion_psd_tangents_are_positive_semi_definite():
+    st = pressed_pair()
+    x = st.x + 0.01 * np.random.default_rng(5).standard_normal(st.x.shape)
+    t = contact_of(st, 0, 1)
+    assert (t.penetration(x) > 0).sum() >= 3
+    K = _dense(t, st.n_nodes, x, psd=True)
+    w = np.linalg.eigvalsh(0.5 * (K + K.T))
+    assert w.min() > -1e-10 * w.max() and w.max() > 0
+    ta = st.tris[st.tri_ptr[0]:st.tri_ptr[1]]
+    tb = st.tris[st.tri_ptr[1]:st.tri_ptr[2]]
+    ca, cb = x[ta].mean(axis=1), x[tb].mean(axis=1)
+    i, j = np.nonzero(np.linalg.norm(ca[:, None] - cb[None], axis=2) < 1.0)  # pairs inside δ₀ and its ramp
+    assert len(i) > 10
+    a = Adhesion(ta[i], tb[j], 0.5, 1.0, 0.3)
+    Ka = _dense(a, st.n_nodes, x, psd=True)
+    wa = np.linalg.eigvalsh(Ka)
+    assert wa.max() > 0 and wa.min() > -1e-10 * wa.max()
+
+
+def test_rigid_modes_are_orthonormal_per_cell_and_null_for_elasticity():
+    m = M.ellipsoid_mesh((2.8, 2.4, 2.0), 1, 1)
+    x = np.concatenate([m.nodes, m.nodes + 7.0])
+    ptr = np.array([0, m.n_nodes, 2 * m.n_nodes])
+    R = rigid_modes(x, ptr)
+    n = 3 * m.n_nodes
+    assert np.allclose(R[:n].T @ R[:n], np.eye(6)) and np.allclose(R[n:].T @ R[n:], np.eye(6))
+    term = NeoHookeanGrowth(m.nodes, m.tets, LAM, MU)
+    K = _dense(term, m.n_nodes, m.nodes, psd=False)  # stress-free: rigid motions cost nothing
+    assert np.abs(K @ R[:n]).max() < 1e-9 * np.abs(K).max()
+
+
+def _petsc_matrix(K):
+    A = PETSc.Mat().createAIJ(size=K.shape, comm=PETSc.COMM_SELF)
+    A.setUp()
+    r, c = np.nonzero(K)
+    for i, j in zip(r, c):
+        A.setValue(i, j, K[i, j])
+    A.assemble()
+    return A
+
+
+def _ksp(A, pc_type="jacobi", krylov=None):
+    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+    ksp.setOperators(A)
+    krylov = krylov or TruncatedCG()
+    ksp.setType(PETSc.KSP.Type.PYTHON)
+    ksp.setPythonContext(krylov)
+    ksp.getPC().setType(pc_type)
+    ksp.setTolerances(rtol=1e-12, atol=0.0, max_it=500)
+    return ksp, krylov
+
+
+def test_cell_blocks_invert_each_cells_diagonal_block():
+    rng = np.random.default_rng(0)
+    sizes = [6, 9, 6]
+    n = sum(sizes)
+    K = 0.1 * rng.standard_normal((n, n))
+    K = K + K.T
+    ptr = np.concatenate([[0], np.cumsum(sizes)]) // 3
+    for c in range(3):
+        s, e = 3 * ptr[c], 3 * ptr[c + 1]
+        B = rng.standard_normal((e - s, e - s))
+        K[s:e, s:e] = B @ B.T + (e - s) * np.eye(e - s)
+    A = _petsc_matrix(K)
+    pc = PETSc.PC().create(comm=PETSc.COMM_SELF)
+    pc.setOperators(A)
+    blocks = CellBlocks(CellLayout(ptr))
+    pc.setType(PETSc.PC.Type.PYTHON)
+    pc.setPythonContext(blocks)
+    pc.setUp()
+    b = A.createVecLeft()
+    b.setArray(rng.standard_normal(n))
+    y = b.duplicate()
+    pc.apply(b, y)
+    for c in range(3):
+        s, e = 3 * ptr[c], 3 * ptr[c + 1]
+        assert np.allclose(y.getArray()[s:e], np.linalg.solve(K[s:e, s:e], b.getArray()[s:e]))
+    assert blocks.clamped == 0
+
+
+def test_truncated_cg_solves_spd_systems_and_bounds_indefinite_ones():
+    rng = np.random.default_rng(1)
+    n = 30
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    b_np = rng.standard_normal(n)
+    # positive definite: the solution
+    K = (Q * np.linspace(1.0, 50.0, n)) @ Q.T
+    ksp, kr = _ksp(_petsc_matrix(K))
+    b = PETSc.Vec().createWithArray(b_np.copy(), comm=PETSc.COMM_SELF)
+    y = b.duplicate()
+    ksp.solve(b, y)
+    assert np.allclose(y.getArray(), np.linalg.solve(K, b_np), rtol=1e-8)
+    assert ksp.getConvergedReason() > 0 and kr.exits["converged"] == 1
+    # indefinite: a descent direction (bᵀy > 0), within the box
+    K2 = (Q * np.linspace(-5.0, 50.0, n)) @ Q.T
+    kr2 = TruncatedCG(radius=0.05)
+    ksp2, _ = _ksp(_petsc_matrix(K2), krylov=kr2)
+    ksp2.solve(b, y)
+    assert b.dot(y) > 0 and np.abs(y.getArray()).max() <= 0.05 + 1e-12
+    assert kr2.exits["negative_curvature"] + kr2.exits["bound"] == 1
+    # a tight bound on the positive definite one: stops on the box
+    kr3 = TruncatedCG(radius=1e-3)
+    ksp3, _ = _ksp(_petsc_matrix(K), krylov=kr3)
+    ksp3.solve(b, y)
+    assert kr3.exits["bound"] == 1 and abs(np.abs(y.getArray()).max() - 1e-3) < 1e-12 and b.dot(y) > 0
+
+
+@pytest.mark.parametrize("fallback", [True, False])
+def test_truncated_cg_falls_back_to_the_preconditioner_matrix_on_negative_curvature(fallback):
+    """With an indefinite Newton matrix and a positive definite preconditioning matrix,
+    the step is the preconditioning matrix's (projected Newton) solution."""
+    rng = np.random.default_rng(2)
+    n = 24
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    K = (Q * np.linspace(-3.0, 20.0, n)) @ Q.T
+    P = (Q * np.linspace(0.5, 20.0, n)) @ Q.T
+    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+    ksp.setOperators(_petsc_matrix(K), _petsc_matrix(P))
+    kr = TruncatedCG(fallback=fallback)
+    ksp.setType(PETSc.KSP.Type.PYTHON)
+    ksp.setPythonContext(kr)
+    ksp.getPC().setType("jacobi")
+    ksp.setTolerances(rtol=1e-12, atol=0.0, max_it=500)
+    b_np = rng.standard_normal(n)
+    b = PETSc.Vec().createWithArray(b_np.copy(), comm=PETSc.COMM_SELF)
+    y = b.duplicate()
+    ksp.solve(b, y)
+    assert b.dot(y) > 0
+    if fallback:
+        assert kr.exits["projected"] == 1
+        assert np.allclose(y.getArray(), np.linalg.solve(P, b_np), rtol=1e-8)
+    else:
+        assert kr.exits["negative_curvature"] == 1 and kr.exits["projected"] == 0
