@@ -41,13 +41,14 @@ from numba import njit
 from mpi4py import MPI
 
 from hpccell.petsc import PETSc, IntType, _libpetsc, has_package
+from hpccell.scene import TWO_LEVEL_MAX_DOFS
 
 #: PCMGGalerkinType values (petscpctypes.h): PC_MG_GALERKIN_BOTH
 _PC_MG_GALERKIN_BOTH = 0
 #: the largest cell (DOFs) the two-level solver is the default for: its blocks are
 #: factorised dense (a 43-node cell has 129 DOFs, a 163-node one 489); clusters of finer
 #: cells keep the direct solver
-MAX_BLOCK = 1500
+MAX_BLOCK = TWO_LEVEL_MAX_DOFS
 #: the default linear tolerance and iteration cap (-ksp_rtol, -ksp_max_it override)
 LINEAR_RTOL = 1e-8
 LINEAR_MAX_IT = 2000
@@ -118,18 +119,32 @@ class CellBlocks:
         self.setups = 0
 
     def setUp(self, pc):
+        """Collective: a failure on any rank (memory, a non-finite block) fails the set-up
+        on every rank, so that none waits in the coarse level's collectives; the solver
+        then cuts the step."""
         _, P = pc.getOperators()
-        D = P.getDiagonalBlock() if P.getComm().getSize() > 1 else P
-        indptr, indices, data = D.getValuesCSR()
-        cells = self.cells
-        self.factors = []
-        self.clamped = 0
-        for m, idx in cells.groups:
-            starts = np.ascontiguousarray(cells.dof_ptr[idx])
-            blocks = np.empty((len(idx), m, m))
-            _gather_blocks(indptr, indices, data, starts, m, blocks)
-            blocks = 0.5 * (blocks + np.transpose(blocks, (0, 2, 1)))
-            self.factors.append((starts, self._factor(blocks)))
+        comm = P.getComm()
+        error = None
+        try:
+            D = P.getDiagonalBlock() if comm.getSize() > 1 else P
+            indptr, indices, data = D.getValuesCSR()
+            cells = self.cells
+            self.factors = []
+            self.clamped = 0
+            for m, idx in cells.groups:
+                starts = np.ascontiguousarray(cells.dof_ptr[idx])
+                blocks = np.empty((len(idx), m, m))
+                _gather_blocks(indptr, indices, data, starts, m, blocks)
+                if not np.isfinite(blocks).all():
+                    raise FloatingPointError("a cell block is not finite")
+                blocks = 0.5 * (blocks + np.transpose(blocks, (0, 2, 1)))
+                self.factors.append((starts, self._factor(blocks)))
+        except Exception as exc:  # noqa: BLE001 - reported on every rank below
+            error = f"{type(exc).__name__}: {exc}"
+        errors = comm.tompi4py().allgather(error)
+        if any(e is not None for e in errors):
+            raise RuntimeError("cell-block set-up failed: " + "; ".join(f"rank {r}: {e}" for r, e in enumerate(errors)
+                                                                         if e is not None))
         self.setups += 1
 
     def _factor(self, blocks: np.ndarray) -> np.ndarray:

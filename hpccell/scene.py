@@ -345,8 +345,9 @@ def reference_markdown() -> str:
                        f"{', '.join(allowed)} | {m.get('doc', '')} |")
         out.append("")
     out += ["A mesh whose estimated peak memory (`estimate_run_bytes`: about 60 kB per node, growing like",
-            "n^(4/3) beyond 10^4 nodes with the direct solver's fill) exceeds 80 % of this machine's",
-            "memory is refused with the largest surface level that fits.", ""]
+            "n^(4/3) beyond 10^4 nodes with the direct solver's fill; 25 kB per node, linear, for clusters",
+            "of cells of at most 1,500 DOFs, which the two-level solver takes) exceeds 80 % of this",
+            "machine's memory is refused with the largest surface level that fits.", ""]
     return "\n".join(out)
 
 
@@ -502,14 +503,28 @@ def _coerce_scalar(raw, tp, meta, label, key):
     return value
 
 
-def estimate_run_bytes(nodes: int) -> float:
-    """Peak memory of a single-cell run with the default direct solver (bytes).
+#: the largest cell (DOFs) for which a cluster's default linear solver is the two-level
+#: cell-block preconditioner (hpccell.cellpc: dense cell blocks); finer cells keep the
+#: direct solver
+TWO_LEVEL_MAX_DOFS = 1500
+
+
+def estimate_run_bytes(nodes: int, cells: int = 1) -> float:
+    """Peak memory of a run of ``cells`` cells of ``nodes`` nodes each (bytes).
+
+    Clusters of coarse cells (the two-level solver, at most TWO_LEVEL_MAX_DOFS per cell):
+    measured peak RSS of ``scripts/bench_linear.py``'s lattices, 1,300 MB at 1,000 cells
+    of 43 nodes, about 25 kB per node above a ~300 MB baseline, linear in the cell count.
+    Otherwise the direct solver on the whole mesh, as follows.
 
     Measured peak RSS of the compression scene with MUMPS LU (``/usr/bin/time -f %M``):
     572 MB at 9,187 nodes (s=4, r=8) and 1,043 MB at 16,381 nodes (s=4, r=10, pole
     refinement 3), about 60 kB per node above a ~150 MB interpreter baseline; LU fill of a
     3-D mesh grows like n^(4/3), hence the cube-root factor beyond 10^4 nodes.
     """
+    if cells > 1 and 3 * nodes <= TWO_LEVEL_MAX_DOFS:
+        return 300e6 + 25e3 * nodes * cells
+    nodes = nodes * cells
     return 150e6 + 60e3 * nodes * max(1.0, nodes / 1e4) ** (1.0 / 3.0)
 
 
@@ -535,12 +550,12 @@ def _check_scene(scene: Scene, label: str) -> None:
         raise SceneError(label, "mesh.surface_level", f"expected at most 12, got {s}")
     nodes, _ = meshmod.estimate_counts(s, r, scene.mesh.pole_refinement)
     n_cells = {"two_cells": 2, "lattice": scene.lattice.n ** 3}.get(scene.scene.kind, 1)
-    need = estimate_run_bytes(nodes * n_cells)
+    need = estimate_run_bytes(nodes, n_cells)
     have = machine_memory_bytes()
     if need > 0.8 * have:
         top = max((lvl for lvl in range(0, 13)
-                   if estimate_run_bytes(meshmod.estimate_counts(lvl, r, scene.mesh.pole_refinement)[0]) <= 0.8 * have),
-                  default=0)
+                   if estimate_run_bytes(meshmod.estimate_counts(lvl, r, scene.mesh.pole_refinement)[0], n_cells)
+                   <= 0.8 * have), default=0)
         raise SceneError(label, "mesh.surface_level",
                          f"a mesh of level {s} with {r} layers ({nodes:,} nodes) needs about "
                          f"{need / 2**30:.0f} GiB, more than this machine's {have / 2**30:.0f} GiB can hold; "

@@ -275,10 +275,11 @@ class NonlinearSolver:
         """
         self._line_energies = []  # the line search that follows evaluates E(X), then trials
         F = self.r
+        exact_rows = self._exact_constrained_rows(Y, F)
         descent = Y.dot(F) > 0.0
         longest = Y.norm(PETSc.NormType.NORM_INFINITY)
         if descent and longest <= self.max_step:
-            return False
+            return exact_rows
         if descent and self.step_mode == "scale":  # a descent direction, only too long: shorten it
             Y.scale(self.max_step / longest)
             self.n_scaled += 1
@@ -304,6 +305,21 @@ class NonlinearSolver:
                 return True
             tau *= 10.0
         return False
+
+    def _exact_constrained_rows(self, Y, F) -> bool:
+        """Collective. The constrained DOFs' rows of J are the identity, so their exact
+        Newton step is F there (x − x̄). An iterative solve leaves round-off of the order
+        of rtol·‖F‖ in them (the coarse space couples every DOF of a cell): put the exact
+        value back. Otherwise the constrained DOFs drift off x̄ by that round-off, and
+        near convergence the work of their reaction forces along the drift outweighs
+        the energy decrease of the free DOFs: the line search stalls at a residual that
+        depends on the rank count. True when any rank has constrained DOFs."""
+        fixed = self.problem.fixed_dofs
+        if self.mpi.allreduce(len(fixed), op=MPI.MAX) == 0:
+            return False
+        if len(fixed):
+            Y.getArray()[fixed] = F.getArray(readonly=True)[fixed]
+        return True
 
     def reset_pattern(self, exchange=None) -> None:
         """Collective. A new Jacobian matrix for the problem's rebuilt pattern (and the

@@ -33,7 +33,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-SOLVERS = {"twolevel": [], "direct": ["-ksp_type", "preonly", "-pc_type", "cholesky"]}
+SOLVERS = {"twolevel": [], "direct": ["-ksp_type", "preonly", "-pc_type", "cholesky"],
+           "projected": ["-newton_tangent", "projected"]}
 VARIANTS = {"base": [], "penalty10": ["contact.penalty_factor=1000.0"], "loose30": [], "noadhesion":
             ["adhesion.kappa=0.0"]}
 EVENTS = ("SNESSolve", "KSPSolve", "PCSetUp", "PCApply", "MatMult", "Assembly", "Residual", "Energy",

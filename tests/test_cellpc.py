@@ -219,3 +219,24 @@ def test_truncated_cg_falls_back_to_the_preconditioner_matrix_on_negative_curvat
         assert np.allclose(y.getArray(), np.linalg.solve(P, b_np), rtol=1e-8)
     else:
         assert kr.exits["negative_curvature"] == 1 and kr.exits["projected"] == 0
+
+
+def test_constrained_dofs_stay_exactly_where_the_two_level_solver_is_told():
+    """The identity rows of the constrained DOFs are solved exactly, not to the Krylov
+    tolerance: else they drift off x̄ by round-off, and the reaction forces' work along
+    the drift stalls the line search at a rank-dependent residual (two_cells on 2 ranks
+    took 20 instead of 16 Newton iterations at its second step)."""
+    from mpi4py import MPI
+    from hpccell.scene import load_scene
+    from hpccell.twocells import TwoCellRun
+    sc = load_scene("two_cells", ["loading.steps=6", "loading.duration=12.0", "output.every=0"])
+    run = TwoCellRun(sc, MPI.COMM_SELF)
+    try:
+        assert run.solver.cells is not None  # the two-level solver
+        run.run(writers=False)
+        pb = run.problem
+        assert len(pb.fixed_dofs) > 0
+        x = run.store.x.reshape(-1)
+        assert np.array_equal(x[pb.fixed_dofs], pb.fixed_values)
+    finally:
+        run.destroy()

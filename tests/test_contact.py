@@ -6,7 +6,8 @@ import pytest
 from hpccell import mesh as M
 from hpccell.cells import CellStore
 from hpccell.neighbours import node_triangle_candidates
-from hpccell.physics.contact import TIE, NodeSurfaceContact, closest_feature, snap_feature
+from hpccell.physics.contact import (FACE, TIE, NodeSurfaceContact, _signed_distance_grad, closest_feature,
+                                     face_distance_hessian, snap_feature)
 from tests.test_terms import _check_term
 
 
@@ -68,6 +69,23 @@ def test_a_point_equidistant_from_two_faces_takes_the_first_whatever_the_round_o
         assert len(an) == 1  # inside: penetrating
         found.add((int(at[0]), int(af[0])))
     assert found == {(0, 0)}
+
+
+def test_face_distance_hessian_is_the_complex_step_one():
+    rng = np.random.default_rng(0)
+    g = np.empty((4, 3), complex)
+    for _ in range(50):
+        p = rng.standard_normal((4, 3))
+        H = np.empty((12, 12))
+        face_distance_hessian(p, H, np.empty((14, 3, 3)))
+        Hc = np.empty((12, 12))
+        for col in range(12):
+            pc = p.astype(complex)
+            pc[col // 3, col % 3] += 1e-30j
+            _signed_distance_grad(pc, FACE, np.zeros(3), 0.0, g)
+            Hc[:, col] = g.ravel().imag / 1e-30
+        assert np.abs(H - Hc).max() <= 1e-12 * np.abs(Hc).max()
+        assert np.allclose(H, H.T, atol=1e-12 * np.abs(H).max())
 
 
 def test_penetration_found_and_signed():

@@ -331,12 +331,127 @@ def active_distances(x, pts, wts, tris, act_node, act_tri, act_feat, act_nrm, ac
     return out
 
 
+@njit(cache=True, inline="always")
+def _cross_matrix(v, M):
+    """M = [v]×, the matrix of u ↦ v × u."""
+    M[0, 0] = 0.0
+    M[0, 1] = -v[2]
+    M[0, 2] = v[1]
+    M[1, 0] = v[2]
+    M[1, 1] = 0.0
+    M[1, 2] = -v[0]
+    M[2, 0] = -v[1]
+    M[2, 1] = v[0]
+    M[2, 2] = 0.0
+
+
+@njit(cache=True, inline="always")
+def _mm(A, B, out, sign=1.0, acc=False):
+    """out (+)= sign · A @ B for 3 × 3 matrices, no allocation."""
+    for i in range(3):
+        for j in range(3):
+            v = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+            out[i, j] = out[i, j] + sign * v if acc else sign * v
+
+
+@njit(cache=True)
+def face_distance_hessian(p, H, work):
+    """∇²Δ (12 × 12, over (x, a, b, c)) of a face's signed distance Δ = n̂·(x − a),
+    n = (b − a) × (c − a); returns Δ. With q = (I − n̂n̂ᵀ)(x − a)/|n| (∂Δ/∂n) and
+    Q = −(Δ P + n̂ wᵀ + w n̂ᵀ)/|n|² (∂q/∂n; P = I − n̂n̂ᵀ, w = P(x − a)), the rows of x,
+    b, c are n̂ = n/|n|, [e₂]× q and −[e₁]× q differentiated; a's row closes each column
+    (translation invariance: the four gradients sum to zero). ``work``: (14, 3, 3)
+    scratch (no allocation in the loop of contact_tangent)."""
+    x, a, b, c = p[0], p[1], p[2], p[3]
+    P, Q, E1, E2, CB, Xq, T = work[0], work[1], work[2], work[3], work[4], work[5], work[6]
+    PL, QA, QB, QC = work[7], work[8], work[9], work[10]
+    e1, e2, nh = work[11, 0], work[11, 1], work[11, 2]
+    w, cb, qv = work[12, 0], work[12, 1], work[12, 2]
+    for k in range(3):
+        e1[k] = b[k] - a[k]
+        e2[k] = c[k] - a[k]
+        cb[k] = c[k] - b[k]
+    n0 = e1[1] * e2[2] - e1[2] * e2[1]
+    n1 = e1[2] * e2[0] - e1[0] * e2[2]
+    n2 = e1[0] * e2[1] - e1[1] * e2[0]
+    L = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    nh[0], nh[1], nh[2] = n0 / L, n1 / L, n2 / L
+    d0, d1, d2 = x[0] - a[0], x[1] - a[1], x[2] - a[2]
+    dist = nh[0] * d0 + nh[1] * d1 + nh[2] * d2
+    for i in range(3):
+        for j in range(3):
+            P[i, j] = (1.0 if i == j else 0.0) - nh[i] * nh[j]
+    for i in range(3):
+        w[i] = P[i, 0] * d0 + P[i, 1] * d1 + P[i, 2] * d2
+        qv[i] = w[i] / L
+    L2 = L * L
+    for i in range(3):
+        for j in range(3):
+            Q[i, j] = -(dist * P[i, j] + nh[i] * w[j] + w[i] * nh[j]) / L2
+            PL[i, j] = P[i, j] / L
+    _cross_matrix(e1, E1)
+    _cross_matrix(e2, E2)
+    _cross_matrix(cb, CB)
+    _cross_matrix(qv, Xq)
+    # Q ∂n/∂a = Q [c − b]×, Q ∂n/∂b = −Q [e2]×, Q ∂n/∂c = Q [e1]×
+    _mm(Q, CB, QA)
+    _mm(Q, E2, QB, -1.0)
+    _mm(Q, E1, QC)
+    for i in range(12):
+        for j in range(12):
+            H[i, j] = 0.0
+    # row x (0): ∂n̂ = P ∂n / |n|
+    _mm(PL, CB, T)
+    _put(H, 0, 1, T, 1.0)
+    _mm(PL, E2, T, -1.0)
+    _put(H, 0, 2, T, 1.0)
+    _mm(PL, E1, T)
+    _put(H, 0, 3, T, 1.0)
+    # row b (2): g_b = [e2]× q
+    _mm(E2, PL, T)
+    _put(H, 2, 0, T, 1.0)
+    _mm(E2, QA, T)
+    _mm(E2, PL, T, -1.0, True)
+    _put(H, 2, 1, T, 1.0)
+    _put(H, 2, 1, Xq, 1.0)
+    _mm(E2, QB, T)
+    _put(H, 2, 2, T, 1.0)
+    _mm(E2, QC, T)
+    _put(H, 2, 3, T, 1.0)
+    _put(H, 2, 3, Xq, -1.0)
+    # row c (3): g_c = −[e1]× q
+    _mm(E1, PL, T, -1.0)
+    _put(H, 3, 0, T, 1.0)
+    _mm(E1, QA, T, -1.0)
+    _mm(E1, PL, T, 1.0, True)
+    _put(H, 3, 1, T, 1.0)
+    _put(H, 3, 1, Xq, -1.0)
+    _mm(E1, QB, T, -1.0)
+    _put(H, 3, 2, T, 1.0)
+    _put(H, 3, 2, Xq, 1.0)
+    _mm(E1, QC, T, -1.0)
+    _put(H, 3, 3, T, 1.0)
+    # row a (1) closes each column
+    for j in range(12):
+        for r in range(3):
+            H[3 + r, j] = -(H[r, j] + H[6 + r, j] + H[9 + r, j])
+    return dist
+
+
+@njit(cache=True, inline="always")
+def _put(H, bi, bj, T, sign):
+    for r in range(3):
+        for k in range(3):
+            H[3 * bi + r, 3 * bj + k] += sign * T[r, k]
+
+
 @njit(cache=True)
 def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, kmap, clip=True,
                     gauss_newton=False):
     """Hessian of the active entries into ``vals``: the (12 x 12) one of κ A Δ²/2 over
-    (slave point, t0, t1, t2) by complex step of the analytic gradient, expanded onto the
-    element (a0, a1, t0, t1, t2) with the slave point's weights (kmap: (m, 15 * 15)).
+    (slave point, t0, t1, t2), κ A (∇Δ ∇Δᵀ + Δ ∇²Δ) with ∇²Δ = 0 for an edge or vertex
+    feature and :func:`face_distance_hessian` for a face, expanded onto the element
+    (a0, a1, t0, t1, t2) with the slave point's weights (kmap: (m, 15 * 15)).
     ``gauss_newton``: κ A ∇Δ ∇Δᵀ only (positive semi-definite: the curvature term
     κ A Δ ∇²Δ of a face whose normal turns is left out)."""
     pc = np.empty((4, 3), dtype=np.complex128)
@@ -344,6 +459,8 @@ def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
     pr = np.empty((4, 3))
     gr = np.empty((4, 3))
     h = np.empty((12, 12))
+    hf = np.empty((12, 12))
+    work = np.empty((14, 3, 3))
     we = np.empty(5)
     blk = np.array([0, 0, 1, 2, 3])
     for m in range(len(act_node)):
@@ -357,7 +474,6 @@ def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
             for k in range(3):
                 pc[1 + k, c] = x[tris[t, k], c]
         A = areas[s]
-        inactive = False
         # an edge or vertex feature's Δ = ν·(x − p*) is linear in the positions (ν and
         # the edge parameter frozen): its Hessian is κ A ∇Δ ∇Δᵀ exactly, no complex step
         linear = gauss_newton or act_feat[m] != FACE
@@ -371,19 +487,17 @@ def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
             for row in range(12):
                 for col in range(12):
                     h[row, col] = kappa * A * gr[row // 3, row % 3] * gr[col // 3, col % 3]
-        for col in range(0 if linear else 12):
-            q, c = col // 3, col % 3
-            pc[q, c] += 1j * _H
-            dist = _signed_distance_grad(pc, act_feat[m], act_nrm[m], act_t[m], gc)
-            pc[q, c] -= 1j * _H
-            if clip and dist.real >= 0.0:
-                inactive = True
-                break
-            # gradient of κ A Δ²/2 is κ A Δ ∇Δ
+        else:  # a face: κ A (∇Δ ∇Δᵀ + Δ ∇²Δ), analytic
+            for q in range(4):
+                for c in range(3):
+                    pr[q, c] = pc[q, c].real
+            dist = _signed_distance_grad(pr, FACE, act_nrm[m], act_t[m], gr)
+            if clip and dist >= 0.0:
+                continue
+            face_distance_hessian(pr, hf, work)
             for row in range(12):
-                h[row, col] = (kappa * A * dist * gc[row // 3, row % 3]).imag / _H
-        if inactive:
-            continue
+                for col in range(12):
+                    h[row, col] = kappa * A * (gr[row // 3, row % 3] * gr[col // 3, col % 3] + dist * hf[row, col])
         for p in range(5):
             if we[p] == 0.0:
                 continue
