@@ -130,6 +130,10 @@ class NonlinearSolver:
                 opts["snes_linesearch_type"] = "bt"
         ksp = self.snes.getKSP()
         self._configure_ksp(ksp)
+        if self.cells is not None:
+            # inexact Newton: the linear tolerance follows the residual (Eisenstat-Walker);
+            # -snes_ksp_ew false gives the fixed LINEAR_RTOL
+            self.snes.setUseEW(True)
         self._near_null = near_null_space
         self.snes.setLineSearchPreCheck(self._precheck)
         self.snes.setFromOptions()

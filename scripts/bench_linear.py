@@ -17,7 +17,13 @@ iterations, step cuts, Krylov iterations per Newton iteration, the Krylov exits
 negative pivots per factorisation (direct), time per Newton iteration (SNESSolve / its)
 and per cell, the linear solver's set-up and solve times (PCSetUp, KSPSolve), assembly,
 and the peak resident memory per rank. A case that passes ``--timeout`` is reported as
-such. Writes JSON and prints a table.
+such. Writes JSON and prints a table; ``--plot`` draws ms per cell per Newton iteration
+against N, and ``--from A.json B.json --plot P.png`` redraws it from saved runs.
+
+Solvers (``--solvers``): ``twolevel`` (the default: the two-level cell-block PC, truncated
+CG, Eisenstat-Walker tolerances), ``fixedtol`` (the same at the fixed relative tolerance
+1e-8), ``projected`` (the same with the projected tangent as the Newton matrix too),
+``direct`` (MUMPS LDLᵀ).
 """
 import argparse
 import json
@@ -34,7 +40,7 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
 SOLVERS = {"twolevel": [], "direct": ["-ksp_type", "preonly", "-pc_type", "cholesky"],
-           "projected": ["-newton_tangent", "projected"]}
+           "projected": ["-newton_tangent", "projected"], "fixedtol": ["-snes_ksp_ew", "false"]}
 VARIANTS = {"base": [], "penalty10": ["contact.penalty_factor=1000.0"], "loose30": [], "noadhesion":
             ["adhesion.kappa=0.0"]}
 EVENTS = ("SNESSolve", "KSPSolve", "PCSetUp", "PCApply", "MatMult", "Assembly", "Residual", "Energy",
@@ -121,6 +127,11 @@ def main():
                     help="step cuts allowed (default the scene's); with -snes_max_it N: the cost of N iterations")
     ap.add_argument("--timeout", type=float, default=1800.0, help="per case (s)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--plot", type=Path, default=None,
+                    help="PNG of ms per cell per Newton iteration against N, per solver (from --json files given "
+                         "with --from, or this run's rows)")
+    ap.add_argument("--from", dest="sources", type=Path, nargs="+", default=None,
+                    help="no run: merge these JSON files for --plot and the table")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--solver", help=argparse.SUPPRESS)
@@ -133,6 +144,14 @@ def main():
         return worker(a)
     from _benchlib import git_commit, mpirun_cmd, mpirun_env
     rows = []
+    if a.sources:
+        for src in a.sources:
+            for r in json.loads(src.read_text())["rows"]:
+                rows.append(r)
+                _print_row(r, header=len(rows) == 1)
+        if a.plot:
+            plot(rows, a.plot)
+        return 0
     for variant in a.variants:
         for n in a.cells:
             for ranks in a.ranks:
@@ -161,7 +180,38 @@ def main():
                         a.json.parent.mkdir(parents=True, exist_ok=True)
                         a.json.write_text(json.dumps({"commit": git_commit(), "spacing": a.spacing, "hours": a.hours,
                                                       "petsc_options": petsc, "max_cuts": a.max_cuts, "rows": rows}, indent=2) + "\n")
+    if a.plot:
+        plot(rows, a.plot)
     return 0
+
+
+def plot(rows, path: Path) -> None:
+    """ms per cell per Newton iteration against the cell count, one line per (solver,
+    variant, ranks)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    lines = {}
+    for r in rows:
+        if "error" in r or not r.get("newton_its"):
+            continue
+        lines.setdefault((r["solver"], r["variant"], r["ranks"]), []).append((r["cells"], r["ms_per_cell_per_newton_it"]))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for (solver, variant, ranks), pts in sorted(lines.items()):
+        pts.sort()
+        label = {"twolevel": "two-level (default)", "direct": "MUMPS LDLᵀ"}.get(solver, solver)
+        label += ("" if variant == "base" else f", {variant}") + ("" if ranks == 1 else f", {ranks} ranks")
+        ax.plot(*zip(*pts), "o-", label=label)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("cells")
+    ax.set_ylabel("ms per cell per Newton iteration")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    print(f"plot: {path}")
 
 
 def _print_row(r, header=False):
