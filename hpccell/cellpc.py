@@ -383,9 +383,8 @@ def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, kryl
     ksp.setType(PETSc.KSP.Type.PYTHON)
     ksp.setPythonContext(krylov)
     ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
-    # a fixed relative tolerance: Eisenstat-Walker (-snes_ksp_ew) saves about a third of
-    # the Krylov iterations, but its loose solves let round-off flip the CG stopping test
-    # and so the Newton path between rank counts (docs/solvers.md#two-level)
+    # the relative tolerance without Eisenstat-Walker; with it (the default) the
+    # NonlinearSolver sets rtol at every Jacobian (docs/solvers.md#two-level)
     ksp.setTolerances(rtol=LINEAR_RTOL, max_it=LINEAR_MAX_IT)
     pc = ksp.getPC()
     pc.setType(PETSc.PC.Type.MG)

@@ -44,6 +44,8 @@ ATOL = 1e-5
 #: round-off (|ΔE| <= FLOOR_RTOL |E|) counts as converged if the residual is below
 #: FLOOR_FACTOR times the absolute tolerance
 FLOOR_RTOL = 1e-12
+#: the loosest linear tolerance Eisenstat-Walker may set (the two-level solver)
+EW_RTOL_MAX = 1e-2
 FLOOR_FACTOR = 1e3
 
 _REASONS = {v: k for k, v in vars(PETSc.SNES.ConvergedReason).items() if isinstance(v, int)}
@@ -130,10 +132,14 @@ class NonlinearSolver:
                 opts["snes_linesearch_type"] = "bt"
         ksp = self.snes.getKSP()
         self._configure_ksp(ksp)
-        if self.cells is not None:
-            # inexact Newton: the linear tolerance follows the residual (Eisenstat-Walker);
-            # -snes_ksp_ew false gives the fixed LINEAR_RTOL
-            self.snes.setUseEW(True)
+        # inexact Newton for the two-level solver, -newton_ksp_ew (off by default: its
+        # final iterates differ between rank counts by more than the MPI tests' 1e-8): the
+        # linear tolerance follows the residual (Eisenstat-Walker, set per Newton
+        # iteration in _jacobian; PETSc's own -snes_ksp_ew is attached at SNES set-up to a
+        # KSP that a pattern rebuild replaces); else the fixed cellpc.LINEAR_RTOL
+        self.ew = self.cells is not None and opts.getBool("newton_ksp_ew", False)
+        self._ew_last = (np.nan, np.nan)
+        self.ew_max = opts.getReal("newton_ksp_ew_rtol_max", EW_RTOL_MAX)
         self._near_null = near_null_space
         self.snes.setLineSearchPreCheck(self._precheck)
         self.snes.setFromOptions()
@@ -265,6 +271,30 @@ class NonlinearSolver:
             x_own = X.getArray(readonly=True).reshape(-1, 3)
             self.cells.x = x_own
             self.prolongation.update(x_own)
+        if self.ew:
+            self._set_ew_tolerance(snes)
+
+    def _set_ew_tolerance(self, snes) -> None:
+        """Eisenstat-Walker's choice 2 (PETSc's defaults): η₀ = 0.3, then
+        η_k = (‖F_k‖/‖F_k−1‖)^α, α = (1 + √5)/2, kept ≥ η_k−1^α when that exceeds 0.1,
+        at most 0.9 and at least cellpc.LINEAR_RTOL. The norms are global reductions, so
+        every rank sets the same tolerance."""
+        from hpccell.cellpc import LINEAR_RTOL
+        fnorm = float(snes.getFunctionNorm())
+        its = snes.getIterationNumber()
+        prev_f, prev_eta = self._ew_last
+        alpha = 0.5 * (1.0 + np.sqrt(5.0))
+        if its == 0 or not np.isfinite(prev_f) or prev_f <= 0.0:
+            eta = self.ew_max
+        else:
+            eta = (fnorm / prev_f) ** alpha
+            guard = prev_eta ** alpha
+            if guard > 0.1:
+                eta = max(eta, guard)
+            eta = min(eta, self.ew_max)
+        eta = max(eta, LINEAR_RTOL)
+        self._ew_last = (fnorm, eta)
+        snes.getKSP().setTolerances(rtol=eta)
 
     def _precheck(self, X, Y, *args) -> bool:
         """Make the Newton direction a descent direction of the energy, of bounded length.
@@ -350,8 +380,6 @@ class NonlinearSolver:
             ksp.setFromOptions()
             old_ksp = self.snes.getKSP()
             self.snes.setKSP(ksp)
-            if self.snes.getUseEW():
-                self.snes.setUseEW(True)  # re-attach Eisenstat-Walker to the new KSP
             old_ksp.destroy()
             ksp.destroy()  # the SNES holds its reference
         else:

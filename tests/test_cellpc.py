@@ -233,7 +233,6 @@ def test_constrained_dofs_stay_exactly_where_the_two_level_solver_is_told():
     run = TwoCellRun(sc, MPI.COMM_SELF)
     try:
         assert run.solver.cells is not None  # the two-level solver
-        assert run.solver.snes.getUseEW()  # with Eisenstat-Walker tolerances
         run.run(writers=False)
         pb = run.problem
         assert len(pb.fixed_dofs) > 0
