@@ -46,6 +46,9 @@ ATOL = 1e-5
 FLOOR_RTOL = 1e-12
 #: the loosest linear tolerance Eisenstat-Walker may set (the two-level solver)
 EW_RTOL_MAX = 1e-2
+#: below EW_FINISH times the absolute tolerance, Eisenstat-Walker hands over to the
+#: fixed tolerance, so that the last Newton steps are exact ones
+EW_FINISH = 1e3
 FLOOR_FACTOR = 1e3
 
 _REASONS = {v: k for k, v in vars(PETSc.SNES.ConvergedReason).items() if isinstance(v, int)}
@@ -132,14 +135,16 @@ class NonlinearSolver:
                 opts["snes_linesearch_type"] = "bt"
         ksp = self.snes.getKSP()
         self._configure_ksp(ksp)
-        # inexact Newton for the two-level solver, -newton_ksp_ew (off by default: its
-        # final iterates differ between rank counts by more than the MPI tests' 1e-8): the
+        # inexact Newton for the two-level solver (-newton_ksp_ew, on by default): the
         # linear tolerance follows the residual (Eisenstat-Walker, set per Newton
         # iteration in _jacobian; PETSc's own -snes_ksp_ew is attached at SNES set-up to a
-        # KSP that a pattern rebuild replaces); else the fixed cellpc.LINEAR_RTOL
-        self.ew = self.cells is not None and opts.getBool("newton_ksp_ew", False)
+        # KSP that a pattern rebuild replaces), and the last steps, below EW_FINISH times
+        # the absolute tolerance, are exact ones at cellpc.LINEAR_RTOL, so that rank
+        # counts end on the same converged state to round-off
+        self.ew = self.cells is not None and opts.getBool("newton_ksp_ew", True)
         self._ew_last = (np.nan, np.nan)
         self.ew_max = opts.getReal("newton_ksp_ew_rtol_max", EW_RTOL_MAX)
+        self.ew_finish = opts.getReal("newton_ksp_ew_finish", EW_FINISH)
         self._near_null = near_null_space
         self.snes.setLineSearchPreCheck(self._precheck)
         self.snes.setFromOptions()
@@ -277,8 +282,10 @@ class NonlinearSolver:
     def _set_ew_tolerance(self, snes) -> None:
         """Eisenstat-Walker's choice 2 (PETSc's defaults): η₀ = 0.3, then
         η_k = (‖F_k‖/‖F_k−1‖)^α, α = (1 + √5)/2, kept ≥ η_k−1^α when that exceeds 0.1,
-        at most 0.9 and at least cellpc.LINEAR_RTOL. The norms are global reductions, so
-        every rank sets the same tolerance."""
+        at most ``-newton_ksp_ew_rtol_max`` (EW_RTOL_MAX) and at least
+        cellpc.LINEAR_RTOL, which it is once ‖F‖ ≤ ``-newton_ksp_ew_finish`` (EW_FINISH)
+        times the absolute tolerance. The norms are global reductions, so every rank sets
+        the same tolerance."""
         from hpccell.cellpc import LINEAR_RTOL
         fnorm = float(snes.getFunctionNorm())
         its = snes.getIterationNumber()
@@ -293,6 +300,8 @@ class NonlinearSolver:
                 eta = max(eta, guard)
             eta = min(eta, self.ew_max)
         eta = max(eta, LINEAR_RTOL)
+        if fnorm <= self.ew_finish * snes.getTolerances()[1]:
+            eta = LINEAR_RTOL
         self._ew_last = (fnorm, eta)
         snes.getKSP().setTolerances(rtol=eta)
 

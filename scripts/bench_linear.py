@@ -21,8 +21,9 @@ such. Writes JSON and prints a table; ``--plot`` draws ms per cell per Newton it
 against N, and ``--from A.json B.json --plot P.png`` redraws it from saved runs.
 
 Solvers (``--solvers``): ``twolevel`` (the default: the two-level cell-block PC, truncated
-CG at the relative tolerance 1e-8), ``ew`` (the same with Eisenstat-Walker tolerances,
-``-newton_ksp_ew true``), ``projected`` (the same with the projected tangent as the Newton matrix too),
+CG, Eisenstat-Walker tolerances), ``fixedtol`` (the same at the fixed relative tolerance
+1e-8, ``-newton_ksp_ew false``), ``ew`` (``-newton_ksp_ew true``: the default, by name,
+as the saved runs call it), ``projected`` (the same with the projected tangent as the Newton matrix too),
 ``direct`` (MUMPS LDLᵀ).
 """
 import argparse
@@ -40,7 +41,8 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
 SOLVERS = {"twolevel": [], "direct": ["-ksp_type", "preonly", "-pc_type", "cholesky"],
-           "projected": ["-newton_tangent", "projected"], "ew": ["-newton_ksp_ew", "true"]}
+           "projected": ["-newton_tangent", "projected"], "fixedtol": ["-newton_ksp_ew", "false"],
+           "ew": ["-newton_ksp_ew", "true"]}
 VARIANTS = {"base": [], "penalty10": ["contact.penalty_factor=1000.0"], "loose30": [], "noadhesion":
             ["adhesion.kappa=0.0"]}
 EVENTS = ("SNESSolve", "KSPSolve", "PCSetUp", "PCApply", "MatMult", "Assembly", "Residual", "Energy",
@@ -199,7 +201,8 @@ def plot(rows, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for (solver, variant, ranks), pts in sorted(lines.items()):
         pts.sort()
-        label = {"twolevel": "two-level (default)", "direct": "MUMPS LDLᵀ", "ew": "two-level, Eisenstat-Walker",
+        label = {"twolevel": "two-level", "direct": "MUMPS LDLᵀ", "ew": "two-level, Eisenstat-Walker (default)",
+                 "fixedtol": "two-level, rtol 1e-8",
                  "projected": "two-level, projected Newton matrix"}.get(solver, solver)
         label += ("" if variant == "base" else f", {variant}") + ("" if ranks == 1 else f", {ranks} ranks")
         ax.plot(*zip(*pts), "o-", label=label)

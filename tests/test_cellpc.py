@@ -232,7 +232,7 @@ def test_constrained_dofs_stay_exactly_where_the_two_level_solver_is_told():
     sc = load_scene("two_cells", ["loading.steps=6", "loading.duration=12.0", "output.every=0"])
     run = TwoCellRun(sc, MPI.COMM_SELF)
     try:
-        assert run.solver.cells is not None  # the two-level solver
+        assert run.solver.cells is not None and run.solver.ew  # the two-level solver, inexact Newton
         run.run(writers=False)
         pb = run.problem
         assert len(pb.fixed_dofs) > 0
