@@ -1,4 +1,4 @@
-"""Closed-form checks of MODEL.md §6 (units: µm, kPa, nN)."""
+"""Closed-form checks of docs/model.md §6 (units: µm, kPa, nN)."""
 from __future__ import annotations
 
 import numpy as np
@@ -20,7 +20,7 @@ def hertz_force(strain, radius: float, lam: float, mu: float):
 def confined_growth_stress(g: float, lam: float, mu: float) -> float:
     """Pressure-free cell grown by g with its surface held: σ = g³[μ(g⁻² − 1) − 3λ ln g] I.
 
-    (MODEL.md §6, the Cauchy stress of F_d = I/g, expressed per reference volume.)"""
+    (docs/model.md §6, the Cauchy stress of F_d = I/g, expressed per reference volume.)"""
     return g**3 * (mu * (g**-2 - 1.0) - 3.0 * lam * np.log(g))
 
 

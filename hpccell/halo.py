@@ -1,5 +1,5 @@
 """The halo: which foreign cells a rank needs, and the ghost exchange of their surface
-nodes (DESIGN.md's parallel rules).
+nodes (the parallel rules of docs/design.md).
 
 Broad phase across ranks (:func:`exchange_spheres`): every rank allgathers one box per
 rank (its cells' bounding boxes inflated by the interaction range + skin: 6 doubles per

@@ -1,4 +1,4 @@
-"""The life cycle of a cell (MODEL.md §5): growing, quiescent, dividing, dead — pure
+"""The life cycle of a cell (docs/model.md §5): growing, quiescent, dividing, dead — pure
 numpy/scipy, no PETSc, no MPI.
 
 Decisions are taken once per accepted step for every cell, from its age a, its mean

@@ -14,7 +14,7 @@ cells at the end, the mean cell pressure, the quiescent fraction, and the pressu
 shell held (its force over its area, mean over the window's steps). The table gives
 the mean and standard deviation over the seeds and the rate relative to 0 kPa; the
 plot shows ln N(t) per pressure and the rate against the pressure, next to the
-references of MODEL.md §5 (inhibition by 6-16 kPa, Helmlinger et al. 1997; strongly
+references of docs/model.md §5 (inhibition by 6-16 kPa, Helmlinger et al. 1997; strongly
 reduced at 10 kPa, Montel et al. 2011).
 """
 import argparse

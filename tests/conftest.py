@@ -13,7 +13,6 @@ petsc4py.init([sys.argv[0]])
 import pytest  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
 TIMEOUT = float(os.environ.get("HPCCELL_TEST_TIMEOUT", "600"))
 
 

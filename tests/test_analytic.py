@@ -1,4 +1,4 @@
-"""Exact checks of MODEL.md §6 through the full solver (PETSc SNES on one rank)."""
+"""Exact checks of docs/model.md §6 through the full solver (PETSc SNES on one rank)."""
 import numpy as np
 import pytest
 from mpi4py import MPI

@@ -1,4 +1,4 @@
-"""Surface adhesion between cells (MODEL.md §3, chapter eq. 1.14), as a potential.
+"""Surface adhesion between cells (docs/model.md §3, chapter eq. 1.14), as a potential.
 
 Over candidate pairs (T_i on one cell, T_j on another) of surface triangles with current
 areas A and centres C, r = |C_j − C_i|:

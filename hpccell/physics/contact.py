@@ -1,4 +1,4 @@
-"""Cell-cell penalty contact, node to surface (MODEL.md §2, chapter eqs. 1.7-1.8).
+"""Cell-cell penalty contact, node to surface (docs/model.md §2, chapter eqs. 1.7-1.8).
 
 For a surface node a of one cell and the other cell's deformed triangulated surface, Δ_a
 is the signed distance (positive outside) and π_a = ⟨−Δ_a⟩ the penetration; the energy is

@@ -1,4 +1,4 @@
-"""Drag against the surrounding medium (MODEL.md §4), backward-Euler overdamped motion.
+"""Drag against the surrounding medium (docs/model.md §4), backward-Euler overdamped motion.
 
     E = η/(2Δt) Σ_a w_a |x_a − x_aⁿ|²
 

@@ -1,6 +1,6 @@
 """Compressible neo-Hookean elasticity with multiplicative isotropic growth.
 
-F = F_d F_g with F_g = g I (g per cell). The stored energy (MODEL.md §1) is
+F = F_d F_g with F_g = g I (g per cell). The stored energy (docs/model.md §1) is
     Π_el = Σ_e V0_e g³ W(F_d),  W = λ/2 (ln J)² + μ/2 (I₁ − 3) − μ ln J,  F_d = F/g,
 on linear tets. With G_a = ∇₀N_a (reference shape-function gradients) and Gd_a = G_a/g,
 F_d = Σ_a x_a ⊗ Gd_a, so growth is a rescaled reference configuration:

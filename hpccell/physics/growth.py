@@ -1,4 +1,4 @@
-"""Growth laws g(age): continuous, monotonically increasing from 1 to G (MODEL.md §1).
+"""Growth laws g(age): continuous, monotonically increasing from 1 to G (docs/model.md §1).
 
 ``linear``: g = 1 + (G − 1) min(a/T, 1); ``smooth``: g = 1 + (G − 1) s²(3 − 2s) with
 s = min(a/T, 1) (C¹, zero rate at both ends); ``none``: g = 1. Age a and duration T in
