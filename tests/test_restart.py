@@ -89,6 +89,23 @@ def assert_same_run(a, b):
     assert (Path(a) / "lineage.csv").read_text() == (Path(b) / "lineage.csv").read_text()
 
 
+def kill_at_row(proc, out, row: int, kill) -> None:
+    """kill() the run proc once its series.csv has ``row`` rows (at most 300 s), and wait."""
+    t0 = time.time()
+    try:
+        while proc.poll() is None and time.time() - t0 < 300:
+            s = out / "series.csv"
+            if s.exists() and len(s.read_text().splitlines()) - 1 >= row:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        kill()
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            kill()
+
+
 def test_a_restart_on_the_same_ranks_continues_bit_for_bit(uninterrupted, tmp_path):
     ckpts = sorted((uninterrupted / "checkpoints").glob("ckpt_*.h5"))
     middle = ckpts[len(ckpts) // 2]
@@ -106,19 +123,7 @@ def test_kill_9_at_a_random_step_then_restart_equals_the_uninterrupted_run(unint
     kill_at = random.Random(os.getpid()).randint(4, n_rows - 3)
     proc = subprocess.Popen([sys.executable, "-m", "hpccell.cli", "run", "cluster", "--out", str(out), *SCENE],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    t0 = time.time()
-    try:
-        while proc.poll() is None and time.time() - t0 < 300:
-            s = out / "series.csv"
-            if s.exists() and len(s.read_text().splitlines()) - 1 >= kill_at:
-                break
-            time.sleep(0.02)
-        assert proc.poll() is None, "the run ended before it could be killed"
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    kill_at_row(proc, out, kill_at, proc.kill)
     assert proc.returncode == -signal.SIGKILL
     r = hpccell("run", "--restart", "latest", "--out", str(out), "--quiet")
     assert r.returncode == 0, f"killed at row {kill_at}: {r.stderr}"
@@ -146,19 +151,7 @@ def test_kill_9_on_2_ranks_then_restart_equals_the_uninterrupted_2_rank_run(tmp_
                                                     str(out), *SCENE]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=clean_env(),
                             start_new_session=True)
-    t0 = time.time()
-    try:
-        while proc.poll() is None and time.time() - t0 < 300:
-            s = out / "series.csv"
-            if s.exists() and len(s.read_text().splitlines()) - 1 >= kill_at:
-                break
-            time.sleep(0.02)
-        assert proc.poll() is None, "the run ended before it could be killed"
-        os.killpg(proc.pid, signal.SIGKILL)  # mpirun and both ranks at once
-        proc.wait(30)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+    kill_at_row(proc, out, kill_at, lambda: os.killpg(proc.pid, signal.SIGKILL))  # mpirun and both ranks at once
     r = hpccell("run", "--restart", "latest", "--out", str(out), "--quiet", ranks=2, timeout=600)
     assert r.returncode == 0, f"killed at row {kill_at}: {r.stderr}"
     assert_same_run(ref, out)

@@ -631,20 +631,13 @@ class NodeSurfaceContact(Term):
         return True
 
     def add_tangent(self, x, vals):
-        an, at, af, nr, tp = self.active(x)
-        if len(an) == 0:
-            return
-        if self.frozen and self._frozen_kmap is not None:
-            kmap = self._frozen_kmap
-        else:
-            kmap = self.pattern.element_map(np.column_stack([self.pts[an], self.tris[at]]))
-            if self.frozen:
-                self._frozen_kmap = kmap
-        contact_tangent(x, self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa, vals, kmap,
-                        self._clip)
+        self._add_tangent(x, vals, False)
 
     def add_tangent_psd(self, x, vals):
         """The Gauss-Newton part κ A ∇Δ ∇Δᵀ of the tangent (positive semi-definite)."""
+        self._add_tangent(x, vals, True)
+
+    def _add_tangent(self, x, vals, gauss_newton: bool):
         an, at, af, nr, tp = self.active(x)
         if len(an) == 0:
             return
@@ -655,7 +648,7 @@ class NodeSurfaceContact(Term):
             if self.frozen:
                 self._frozen_kmap = kmap
         contact_tangent(x, self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa, vals, kmap,
-                        self._clip, True)
+                        self._clip, gauss_newton)
 
     def penetration(self, x) -> np.ndarray:
         """Penetration π of every slave point (µm; 0 where not in contact), measured afresh."""

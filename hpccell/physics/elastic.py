@@ -101,6 +101,7 @@ def residual_tangent_kernel(x, tet, G, vol, g, lam, mu, r, vals, kmap, want_tang
     Gd = np.empty((4, 3))
     B = np.empty((4, 3))
     P = np.empty((3, 3))
+    Ke = np.empty((12, 12))
     bad = 0
     for e in range(tet.shape[0]):
         ge = g[e]
@@ -131,20 +132,26 @@ def residual_tangent_kernel(x, tet, G, vol, g, lam, mu, r, vals, kmap, want_tang
                     r[tet[e, a], i] += Vg * s
                 B[a, i] = b
         if want_tangent:
-            c1 = Vg * m
-            c2 = Vg * (m - l * lnJ)
-            c3 = Vg * l
-            for a in range(4):
-                for b in range(4):
-                    gg = Gd[a, 0] * Gd[b, 0] + Gd[a, 1] * Gd[b, 1] + Gd[a, 2] * Gd[b, 2]
-                    for i in range(3):
-                        row = (3 * a + i) * 12 + 3 * b
-                        for j in range(3):
-                            v = c2 * B[a, j] * B[b, i] + c3 * B[a, i] * B[b, j]
-                            if i == j:
-                                v += c1 * gg
-                            vals[kmap[e, row + j]] += v
+            _element_stiffness(Gd, B, Vg * m, Vg * (m - l * lnJ), Vg * l, Ke)
+            for row in range(12):
+                for col in range(12):
+                    vals[kmap[e, row * 12 + col]] += Ke[row, col]
     return bad
+
+
+@njit(cache=True, inline="always")
+def _element_stiffness(Gd, B, c1, c2, c3, K):
+    """The exact element tangent K (12 × 12) of one tet: c1 = V μ, c2 = V (μ − λ ln J),
+    c3 = V λ, Gd the shape-function gradients over the grown reference, B = F⁻ᵀ Gd."""
+    for a in range(4):
+        for b in range(4):
+            gg = Gd[a, 0] * Gd[b, 0] + Gd[a, 1] * Gd[b, 1] + Gd[a, 2] * Gd[b, 2]
+            for i in range(3):
+                for j in range(3):
+                    v = c2 * B[a, j] * B[b, i] + c3 * B[a, i] * B[b, j]
+                    if i == j:
+                        v += c1 * gg
+                    K[3 * a + i, 3 * b + j] = v
 
 
 @njit(cache=True, inline="always")
@@ -230,18 +237,7 @@ def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, kmap):
                 for k in range(3):
                     b += Finv[k, i] * Gd[a, k]
                 B[a, i] = b
-        c1 = Vg * m
-        c2 = Vg * (m - l * lnJ)
-        c3 = Vg * l
-        for a in range(4):
-            for b in range(4):
-                gg = Gd[a, 0] * Gd[b, 0] + Gd[a, 1] * Gd[b, 1] + Gd[a, 2] * Gd[b, 2]
-                for i in range(3):
-                    for j in range(3):
-                        v = c2 * B[a, j] * B[b, i] + c3 * B[a, i] * B[b, j]
-                        if i == j:
-                            v += c1 * gg
-                        K[3 * a + i, 3 * b + j] = v
+        _element_stiffness(Gd, B, Vg * m, Vg * (m - l * lnJ), Vg * l, K)
         # singular values and vectors of F_d from C = FᵀF
         for i in range(3):
             for j in range(3):
