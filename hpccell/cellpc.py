@@ -10,8 +10,8 @@ The preconditioner has two levels (PETSc's PCMG, two levels, Galerkin coarse ope
   Python PC in a one-step Richardson smoother). A cell never spans ranks, so this is
   rank-local and O(DOFs per cell) per cell: the blocks are taken from the assembled
   matrix's own-rows diagonal part, factorised in batches (Cholesky; a block that is not
-  positive definite is made so by clamping its eigenvalues, counted) and applied as
-  dense inverses;
+  positive definite is made so by clamping its eigenvalues, counted) and applied by
+  forward and backward substitution;
 * **coarse**: the six rigid-body modes of every cell at the current positions
   (orthonormalised per cell, :func:`rigid_modes`), the Galerkin operator PᵀAP (6 unknowns
   per cell, coupled through contact and adhesion), solved by default redundantly on every
@@ -43,8 +43,9 @@ from mpi4py import MPI
 from hpccell.petsc import PETSc, IntType, _libpetsc, has_package
 from hpccell.scene import TWO_LEVEL_MAX_DOFS
 
-#: PCMGGalerkinType values (petscpctypes.h): PC_MG_GALERKIN_BOTH
+#: PCMGGalerkinType values (petscpctypes.h): PC_MG_GALERKIN_BOTH, PC_MG_GALERKIN_PMAT
 _PC_MG_GALERKIN_BOTH = 0
+_PC_MG_GALERKIN_PMAT = 1
 #: the largest cell (DOFs) the two-level solver is the default for: its blocks are
 #: factorised dense (a 43-node cell has 129 DOFs, a 163-node one 489); clusters of finer
 #: cells keep the direct solver
@@ -58,16 +59,31 @@ LINEAR_MAX_IT = 2000
 @njit(cache=True)
 def _gather_blocks(indptr, indices, data, starts, size, out):
     """Dense diagonal blocks out[c] (size × size) of the rows starts[c] ... starts[c] + size
-    of a CSR matrix with local column numbers (the blocks of one size group)."""
+    of a CSR matrix with local column numbers (the blocks of one size group), symmetrised
+    in place ((B + Bᵀ)/2); returns whether every entry is finite."""
+    finite = True
     for c in range(len(starts)):
         s = starts[c]
+        B = out[c]
         for i in range(size):
             for j in range(size):
-                out[c, i, j] = 0.0
+                B[i, j] = 0.0
             for q in range(indptr[s + i], indptr[s + i + 1]):
                 col = indices[q] - s
                 if 0 <= col < size:
-                    out[c, i, col] = data[q]
+                    B[i, col] = data[q]
+        for i in range(size):
+            for j in range(i):
+                v = 0.5 * (B[i, j] + B[j, i])
+                B[i, j] = v
+                B[j, i] = v
+            if not np.isfinite(B[i, i]):
+                finite = False
+        for i in range(size):
+            for j in range(i):
+                if not np.isfinite(B[i, j]):
+                    finite = False
+    return finite
 
 
 class CellLayout:
@@ -83,10 +99,43 @@ class CellLayout:
         self.groups = [(int(m), np.flatnonzero(sizes == m)) for m in np.unique(sizes)]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"reassoc", "contract"})
+def _cholesky_f32(B, out, ok):
+    """Lower Cholesky factor of every block B[c] (lower triangle read, B kept) into out[c]
+    (single precision, lower triangle; left-looking in double precision in a scratch
+    block); ok[c] False where B[c] is not positive definite (out[c] then undefined)."""
+    k, m, _ = B.shape
+    L = np.empty((m, m))
+    for c in range(k):
+        Bc = B[c]
+        ok[c] = True
+        for j in range(m):
+            s = Bc[j, j]
+            for q in range(j):
+                s -= L[j, q] * L[j, q]
+            if not s > 0.0:
+                ok[c] = False
+                break
+            d = np.sqrt(s)
+            L[j, j] = d
+            inv = 1.0 / d
+            for i in range(j + 1, m):
+                s2 = Bc[i, j]
+                for q in range(j):
+                    s2 -= L[i, q] * L[j, q]
+                L[i, j] = s2 * inv
+        if ok[c]:
+            for i in range(m):
+                for j in range(i + 1):
+                    out[c, i, j] = L[i, j]
+
+
+@njit(cache=True, fastmath={"reassoc", "contract"})
 def _cholesky_apply(L, rows_start, x, y):
     """y = (L Lᵀ)⁻¹ x block by block: cell c's rows start at rows_start[c] (size m = L's);
-    forward, then backward substitution, both reading L by rows."""
+    forward, then backward substitution, both reading L by rows, in double precision
+    whatever L's. Reassociated (SIMD) dot products: deterministic for a build,
+    round-off-level different from the sequential sums."""
     k, m, _ = L.shape
     t = np.empty(m)
     for c in range(k):
@@ -115,6 +164,10 @@ class CellBlocks:
     def __init__(self, cells: CellLayout):
         self.cells = cells
         self.factors = []  # per size group: (first rows of its cells, Cholesky factors (k, m, m))
+        self._buffers = {}  # per block size: the gather buffer
+        #: callable(P) -> (indptr, local columns, values) of P's own diagonal part without
+        #: a copy, or None (then P.getDiagonalBlock().getValuesCSR(), a copy)
+        self.source = None
         self.clamped = 0
         self.setups = 0
 
@@ -126,18 +179,19 @@ class CellBlocks:
         comm = P.getComm()
         error = None
         try:
-            D = P.getDiagonalBlock() if comm.getSize() > 1 else P
-            indptr, indices, data = D.getValuesCSR()
+            src = self.source(P) if self.source is not None else None
+            if src is None:
+                D = P.getDiagonalBlock() if comm.getSize() > 1 else P
+                src = D.getValuesCSR()
+            indptr, indices, data = src
             cells = self.cells
             self.factors = []
             self.clamped = 0
             for m, idx in cells.groups:
                 starts = np.ascontiguousarray(cells.dof_ptr[idx])
-                blocks = np.empty((len(idx), m, m))
-                _gather_blocks(indptr, indices, data, starts, m, blocks)
-                if not np.isfinite(blocks).all():
+                blocks = self._buffer(m, len(idx))
+                if not _gather_blocks(indptr, indices, data, starts, m, blocks):
                     raise FloatingPointError("a cell block is not finite")
-                blocks = 0.5 * (blocks + np.transpose(blocks, (0, 2, 1)))
                 self.factors.append((starts, self._factor(blocks)))
         except Exception as exc:  # noqa: BLE001 - reported on every rank below
             error = f"{type(exc).__name__}: {exc}"
@@ -147,20 +201,29 @@ class CellBlocks:
                                                                          if e is not None))
         self.setups += 1
 
+    def _buffer(self, m: int, k: int, dtype=np.float64) -> np.ndarray:
+        """A buffer (k, m, m) of one size group, kept between set-ups (at 4,096 cells the
+        gather buffer is 0.5 GB: allocating it anew cost as much as gathering)."""
+        key = (m, np.dtype(dtype).char)
+        buf = self._buffers.get(key)
+        if buf is None or buf.shape[0] != k:
+            buf = self._buffers[key] = np.empty((k, m, m), dtype=dtype)
+        return buf
+
     def _factor(self, blocks: np.ndarray) -> np.ndarray:
-        try:
-            return np.linalg.cholesky(blocks)
-        except np.linalg.LinAlgError:
-            pass
-        out = np.empty_like(blocks)
-        for k in range(len(blocks)):
-            try:
-                out[k] = np.linalg.cholesky(blocks[k])
-            except np.linalg.LinAlgError:
-                w, v = np.linalg.eigh(blocks[k])
-                w = np.maximum(np.abs(w), 1e-8 * np.abs(w).max())
-                out[k] = np.linalg.cholesky((v * w) @ v.T)
-                self.clamped += 1
+        """Cholesky factors of the blocks, stored in single precision and applied in
+        double: the exact inverse of L₃₂L₃₂ᵀ, an SPD matrix within 1e-7 of the block, at
+        half the memory traffic of the (memory-bound) substitutions. A block that is not
+        positive definite is clamped (|eigenvalue|, at least 1e-8 of the largest)."""
+        k, m, _ = blocks.shape
+        out = self._buffer(m, k, np.float32)
+        ok = np.empty(k, dtype=np.bool_)
+        _cholesky_f32(blocks, out, ok)
+        for c in np.flatnonzero(~ok):
+            w, v = np.linalg.eigh(blocks[c])
+            w = np.maximum(np.abs(w), 1e-8 * np.abs(w).max())
+            out[c] = np.linalg.cholesky((v * w) @ v.T)
+            self.clamped += 1
         return out
 
     def apply(self, pc, x, y):
@@ -233,6 +296,9 @@ class Prolongation:
 
     def destroy(self) -> None:
         self.P.destroy()
+        if getattr(self, "coarse_amat", None) is not None:
+            self.coarse_amat.destroy()
+            self.coarse_amat = None
 
 
 # -- the Krylov method ---------------------------------------------------------------------
@@ -357,22 +423,19 @@ def _to_box(xa, pa, R, alpha, mpi) -> float:
 
 
 # -- assembling the default -----------------------------------------------------------------
-def set_mg_galerkin(pc) -> None:
-    """PCMGSetGalerkin(pc, PC_MG_GALERKIN_BOTH): petsc4py 3.18 has no setter (newer ones
-    have ``setMGGalerkin``?), the C library has."""
-    fn = getattr(pc, "setMGGalerkin", None)
-    if fn is not None:  # pragma: no cover - newer petsc4py
-        try:
-            fn(True)
-            return
-        except TypeError:
-            pass
+def set_mg_galerkin(pc, which: int = _PC_MG_GALERKIN_BOTH) -> None:
+    """PCMGSetGalerkin(pc, which): petsc4py 3.18 has no setter, the C library has (every
+    PETSc since 3.8)."""
     f = _libpetsc().PCMGSetGalerkin
     f.argtypes = [ctypes.c_void_p, ctypes.c_int]
     f.restype = ctypes.c_int
-    err = f(ctypes.c_void_p(pc.handle), _PC_MG_GALERKIN_BOTH)
+    err = f(ctypes.c_void_p(pc.handle), int(which))
     if err:
         raise RuntimeError(f"PCMGSetGalerkin returned {err}")
+
+
+class _NoOperations:
+    """Context of the coarse KSP's Amat: a Python matrix without operations."""
 
 
 def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, krylov: TruncatedCG) -> CellBlocks:
@@ -394,7 +457,12 @@ def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, kryl
     # are stiff against the blocks (one-step block Jacobi is then no convergent smoother)
     pc.setMGType(PETSc.PC.MGType.ADDITIVE)
     pc.setMGInterpolation(1, prolongation.P)
-    set_mg_galerkin(pc)
+    # the Galerkin product of the preconditioning matrix only: the coarse level is a
+    # preconditioner, its Amat is never applied (PᵀJP as well cost a third of the
+    # set-up's products at 4,096 cells). PCMG then takes the coarse KSP's Amat as it is:
+    # a shell of the coarse size without operations (an error, not a wrong answer, if
+    # anything ever applied it)
+    set_mg_galerkin(pc, _PC_MG_GALERKIN_PMAT)
     smoother = pc.getMGSmoother(1)
     smoother.setType(PETSc.KSP.Type.RICHARDSON)
     smoother.setTolerances(max_it=1)
@@ -404,6 +472,11 @@ def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, kryl
     spc.setType(PETSc.PC.Type.PYTHON)
     spc.setPythonContext(blocks)
     coarse = pc.getMGCoarseSolve()
+    Pc = prolongation.P.getSizes()[1]
+    unused = PETSc.Mat().createPython((Pc, Pc), context=_NoOperations(), comm=prolongation.P.getComm())
+    unused.setUp()
+    coarse.setOperators(unused, unused)
+    prolongation.coarse_amat = unused
     coarse.setType(PETSc.KSP.Type.PREONLY)
     coarse.getPC().setType(PETSc.PC.Type.REDUNDANT)
     prefix = ksp.getOptionsPrefix() or ""

@@ -32,7 +32,7 @@ from hpccell.parallel import Log
 from hpccell.petsc import Layout, event
 from hpccell.physics.adhesion import Adhesion
 from hpccell.physics.base import TermContext
-from hpccell.physics.contact import NodeSurfaceContact, edge_topology
+from hpccell.physics.contact import ContactBatch, NodeSurfaceContact, edge_topology
 from hpccell.physics.dirichlet import Dirichlet
 from hpccell.physics.drag import Drag
 from hpccell.physics.elastic import NeoHookeanGrowth
@@ -215,7 +215,9 @@ class ClusterRun(QuasiStaticRun):
             self.halo_bytes = self.exchange.bytes_forward
         xe = self.ext_positions(x)
         self._build_terms(xe, mine)
-        self.problem.terms = self.base_terms + self.contacts + self.adhesions
+        # the contact terms evaluated as one (ContactBatch); the list stays the handles
+        batch = [ContactBatch(self.contacts)] if self.contacts else []
+        self.problem.terms = self.base_terms + batch + self.adhesions
         for t in self.problem.terms:
             self.problem.counts.setdefault(t.name, {"energy": 0, "residual": 0, "tangent": 0})
 
@@ -268,13 +270,20 @@ class ClusterRun(QuasiStaticRun):
             term.slave_names = sp["name"][pts]
             self.contacts.append(term)
         if self.with_adhesion:
+            # one term over every candidate triangle pair, cell pair after cell pair in
+            # the order of ``mine`` (the same values, added in the same order, as one
+            # term per cell pair, without a Python call per pair)
+            ti, tj = [], []
             for i, j in mine:
                 a, b = pos[int(i)], pos[int(j)]
                 tri = [self.ext_tris[self.ext_tri_ptr[c]:self.ext_tri_ptr[c + 1]] for c in (a, b)]
                 pairs = triangle_pair_candidates(xe, tri[0], tri[1], sc.adhesion.delta0 + skin)
                 if len(pairs):
-                    self.adhesions.append(Adhesion(tri[0][pairs[:, 0]], tri[1][pairs[:, 1]], sc.adhesion.kappa,
-                                                   sc.adhesion.delta0, sc.adhesion.smoothing))
+                    ti.append(tri[0][pairs[:, 0]])
+                    tj.append(tri[1][pairs[:, 1]])
+            if ti:
+                self.adhesions.append(Adhesion(np.concatenate(ti), np.concatenate(tj), sc.adhesion.kappa,
+                                               sc.adhesion.delta0, sc.adhesion.smoothing))
 
     def _slave_points(self) -> dict:
         """The contact slave points of every own and halo cell, in extended numbering:

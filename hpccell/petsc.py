@@ -92,8 +92,22 @@ class Layout:
             local = plan.add_into(vals[:own], vals[own:])
         else:
             local = vals[:own]
-        A.setValuesCSR(pattern.indptr_petsc, pattern.indices_petsc, local)
+        writer = _direct_writer(A, pattern)
+        if writer is not None:
+            writer.write(local)
+        else:
+            A.setValuesCSR(pattern.indptr_petsc, pattern.indices_petsc, local)
         A.assemble()
+
+    def diagonal_csr(self, A: PETSc.Mat, pattern):
+        """(indptr, local columns, values) of A's own rows and own columns without a
+        copy, for a matrix filled by :meth:`set_matrix_values` on ``pattern`` through
+        :class:`DirectValues`; None otherwise (then ``getDiagonalBlock().getValuesCSR()``)."""
+        w = pattern.__dict__.get("_direct_writers", {}).get(A.handle)
+        if w is None or w.A.handle != A.handle:
+            return None
+        indptr, cols = w.diagonal_csr(pattern)
+        return indptr, cols, w.values_of_diagonal()
 
     def rigid_body_modes(self, x_local: np.ndarray) -> PETSc.NullSpace:
         """Collective. The six rigid-body modes at positions x (for GAMG's near-null space)."""
@@ -143,6 +157,132 @@ class GhostRowPlan:
         out = np.array(own_vals, dtype=float)
         np.add.at(out, self.positions, self._recv)
         return out
+
+
+class DirectValues:
+    """Writes a pattern's own-row CSR values straight into an assembled (MPI)AIJ
+    matrix's value arrays (MatSeqAIJGetArray of the matrix, or of the diagonal and
+    off-diagonal parts of an MPIAIJ one): a copy of the values instead of
+    ``setValuesCSR``'s search of every entry's column, which took 0.2 s per assembly at
+    4,096 cells. The order is checked once per (matrix, pattern) by writing test values
+    and reading them back with ``getValuesCSR`` (:func:`_direct_writer`); a matrix of
+    another type or another order keeps ``setValuesCSR``."""
+
+    def __init__(self, A: PETSc.Mat, pattern):
+        lib = _libpetsc()
+        self.lib = lib
+        self.A = A
+        cols = np.asarray(pattern.indices_petsc, dtype=np.int64)
+        if A.getType() == PETSc.Mat.Type.SEQAIJ:
+            self.parts = [A.handle]
+            self.masks = [None]
+            counts = [len(cols)]
+        else:  # MPIAIJ: the own-column entries in the diagonal part, the rest off it
+            c0, c1 = A.getOwnershipRangeColumn()
+            own = (cols >= c0) & (cols < c1)
+            ad, ao = ctypes.c_void_p(), ctypes.c_void_p()
+            colmap = ctypes.c_void_p()
+            fn = lib.MatMPIAIJGetSeqAIJ
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+            fn.restype = ctypes.c_int
+            if fn(ctypes.c_void_p(A.handle), ctypes.byref(ad), ctypes.byref(ao), ctypes.byref(colmap)):
+                raise RuntimeError("MatMPIAIJGetSeqAIJ failed")
+            self.parts = [ad.value, ao.value]
+            self.masks = [own, ~own]
+            counts = [int(own.sum()), int((~own).sum())]
+        total = int(A.getInfo(PETSc.Mat.InfoType.LOCAL)["nz_used"])
+        if total != len(cols):
+            raise ValueError("the matrix's nonzeros are not the pattern's")
+        if len(self.parts) == 2:
+            d = int(A.getDiagonalBlock().getInfo(PETSc.Mat.InfoType.LOCAL)["nz_used"])
+            if d != counts[0]:
+                raise ValueError("the diagonal part's nonzeros are not the pattern's own columns")
+        self.counts = counts
+        for name in ("MatSeqAIJGetArray", "MatSeqAIJRestoreArray"):
+            f = getattr(lib, name)
+            f.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+            f.restype = ctypes.c_int
+
+    def diagonal_csr(self, pattern):
+        """(indptr, local columns, values) of the own rows' own-column part, as the
+        matrix holds it now (zero copy: read within a ``with self.reading()``), cached
+        structure; what :class:`hpccell.cellpc.CellBlocks` gathers its blocks from."""
+        if getattr(self, "_diag_structure", None) is None:
+            ip = np.asarray(pattern.indptr_petsc, dtype=np.int64)
+            cols = np.asarray(pattern.indices_petsc, dtype=np.int64)
+            if self.masks[0] is None:
+                self._diag_structure = (ip, cols)
+            else:
+                own = self.masks[0]
+                c0 = self.A.getOwnershipRangeColumn()[0]
+                kept = np.concatenate([[0], np.cumsum(own)])
+                self._diag_structure = (kept[ip], cols[own] - c0)
+        return self._diag_structure
+
+    def values_of_diagonal(self) -> np.ndarray:
+        """A read-only copy-free view of the diagonal part's values (the array the matrix
+        holds; valid until its next write)."""
+        handle, n = self.parts[0], self.counts[0]
+        ptr = ctypes.POINTER(ctypes.c_double)()
+        if n == 0:
+            return np.empty(0)
+        # the Read variants: GetArray/RestoreArray would raise the matrix's state, and
+        # every PC on it would set itself up again at its next apply
+        get, restore = self.lib.MatSeqAIJGetArrayRead, self.lib.MatSeqAIJRestoreArrayRead
+        for f in (get, restore):
+            f.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+            f.restype = ctypes.c_int
+        if get(ctypes.c_void_p(handle), ctypes.byref(ptr)):
+            raise RuntimeError("MatSeqAIJGetArrayRead failed")
+        arr = np.ctypeslib.as_array(ptr, shape=(n,))
+        restore(ctypes.c_void_p(handle), ctypes.byref(ptr))
+        arr.flags.writeable = False
+        return arr
+
+    def write(self, local: np.ndarray) -> None:
+        for handle, mask, n in zip(self.parts, self.masks, self.counts):
+            if handle is None or n == 0:
+                continue
+            ptr = ctypes.POINTER(ctypes.c_double)()
+            if self.lib.MatSeqAIJGetArray(ctypes.c_void_p(handle), ctypes.byref(ptr)):
+                raise RuntimeError("MatSeqAIJGetArray failed")
+            try:
+                arr = np.ctypeslib.as_array(ptr, shape=(n,))
+                if mask is None:
+                    arr[:] = local
+                else:
+                    np.compress(mask, local, out=arr)
+            finally:
+                self.lib.MatSeqAIJRestoreArray(ctypes.c_void_p(handle), ctypes.byref(ptr))
+
+
+def _direct_writer(A: PETSc.Mat, pattern) -> DirectValues | None:
+    """Collective (on the first call per matrix and pattern). The matrix's
+    :class:`DirectValues`, checked by a write-and-read-back of test values on every rank,
+    or None (then ``setValuesCSR``)."""
+    cache = pattern.__dict__.setdefault("_direct_writers", {})
+    key = A.handle
+    if key in cache:
+        return cache[key]
+    writer, ok = None, False
+    if PETSc.ScalarType == np.float64 and A.getType() in (PETSc.Mat.Type.SEQAIJ, PETSc.Mat.Type.MPIAIJ):
+        try:
+            writer = DirectValues(A, pattern)
+            ok = True
+        except (ValueError, RuntimeError, AttributeError):
+            writer = None
+    mpi = A.getComm().tompi4py()
+    ok = mpi.allreduce(ok, op=MPI.LAND)
+    if ok:
+        probe = np.arange(1, len(pattern.indices_petsc) + 1, dtype=float)
+        writer.write(probe)
+        A.assemble()
+        indptr, indices, back = A.getValuesCSR()
+        same = np.array_equal(indptr, pattern.indptr_petsc) and np.array_equal(indices, pattern.indices_petsc) \
+            and np.array_equal(back, probe)
+        ok = mpi.allreduce(same, op=MPI.LAND)
+    cache[key] = writer if ok else None
+    return cache[key]
 
 
 def ensure_petsc_arrays(pattern, n_own: int | None = None) -> None:

@@ -186,6 +186,7 @@ class NonlinearSolver:
         if self.cells is not None:
             from hpccell import cellpc
             self.blocks = cellpc.configure_two_level(ksp, self.cells, self.prolongation, self.krylov)
+            self.blocks.source = lambda P: self.layout.diagonal_csr(P, self.problem.pattern)
 
     def linear_stats(self) -> dict:
         """Counts of the Krylov solver's exits and the cell blocks clamped (two-level

@@ -5,7 +5,7 @@ import pytest
 from hpccell import mesh as M
 from hpccell.cells import CellStore
 from hpccell.neighbours import triangle_pair_candidates
-from hpccell.physics.adhesion import Adhesion
+from hpccell.physics.adhesion import CORE, Adhesion, adhesion_tangent, adhesion_tangent_cs
 from tests.test_terms import _check_term
 
 RNG = np.random.default_rng(3)
@@ -45,6 +45,31 @@ def test_adhesion_gradient_and_tangent(w):
     ci, cj = x[t.tri_i].mean(axis=1), x[t.tri_j].mean(axis=1)
     assert (np.linalg.norm(cj - ci, axis=1) < t.d0).sum() > 10  # many bonds active
     _check_term(t, x, h=1e-7)
+
+
+@pytest.mark.parametrize("w", [0.0, 0.1])
+def test_analytic_hessian_is_the_complex_step_one(w):
+    """The analytic pair Hessian against the complex-step one (exact to round-off) on
+    random triangle pairs in every branch of φ: the core (r < 0.1 δ₀), the linear part,
+    the smoothed cut-off and beyond δ₀ (nothing)."""
+    rng = np.random.default_rng(11)
+    d0 = 0.5
+    ti, tj = np.array([[0, 1, 2]]), np.array([[3, 4, 5]])
+    kmap = np.arange(18 * 18).reshape(1, -1)
+    seen = set()
+    for r_target in np.concatenate([rng.uniform(0.0, CORE * d0, 8), rng.uniform(CORE * d0, d0 - w, 8),
+                                    rng.uniform(d0 - w, d0, 8 if w else 0), [1.2 * d0]]):
+        x = 0.3 * rng.standard_normal((6, 3))
+        u = rng.standard_normal(3)
+        x[3:] += r_target * u / np.linalg.norm(u) - (x[3:].mean(axis=0) - x[:3].mean(axis=0))
+        exact, cs = np.zeros(18 * 18), np.zeros(18 * 18)
+        adhesion_tangent(x, ti, tj, 2.0, d0, w, exact, kmap)
+        adhesion_tangent_cs(x, ti, tj, 2.0, d0, w, cs, kmap)
+        r = np.linalg.norm(x[3:].mean(axis=0) - x[:3].mean(axis=0))
+        seen.add("core" if r < CORE * d0 else "linear" if r < d0 - w else "cutoff" if r < d0 else "beyond")
+        np.testing.assert_allclose(exact, cs, rtol=0, atol=1e-12 * max(np.abs(cs).max(), 1.0))
+        assert np.abs(exact - exact.reshape(18, 18).T.ravel()).max() <= 1e-12 * max(np.abs(exact).max(), 1.0)
+    assert seen == ({"core", "linear", "cutoff", "beyond"} if w else {"core", "linear", "beyond"})
 
 
 def test_action_reaction_per_pair_and_in_total():

@@ -240,3 +240,36 @@ def test_constrained_dofs_stay_exactly_where_the_two_level_solver_is_told():
         assert np.array_equal(x[pb.fixed_dofs], pb.fixed_values)
     finally:
         run.destroy()
+
+
+def test_cell_blocks_set_up_once_per_jacobian_and_read_the_matrix_in_place(monkeypatch):
+    """The matrices are filled in place (DirectValues) and the cell blocks read the
+    preconditioning matrix's values without a copy; reading must not raise the matrix's
+    state (a read through MatSeqAIJGetArray did: every PC apply then set the blocks up
+    again, 26 set-ups instead of 10)."""
+    from mpi4py import MPI
+    from hpccell.scene import load_scene
+    from hpccell.twocells import TwoCellRun
+    from hpccell.cellpc import CellBlocks
+    calls = []
+    setup = CellBlocks.setUp
+    monkeypatch.setattr(CellBlocks, "setUp", lambda self, pc: (calls.append(1), setup(self, pc)))
+    sc = load_scene("two_cells", ["loading.steps=3", "loading.duration=6.0", "output.every=0"])
+    run = TwoCellRun(sc, MPI.COMM_SELF)
+    try:
+        solver = run.solver
+        assert solver.blocks is not None and solver.Pm is not None
+        run.run(writers=False)
+        jacobians = run.problem.counts["elastic"]["tangent"] // 2  # the exact and the projected tangent
+        assert jacobians > 3
+        assert len(calls) == jacobians
+        state = solver.Pm.stateGet()
+        src = solver.layout.diagonal_csr(solver.Pm, run.problem.pattern)
+        assert solver.Pm.stateGet() == state
+        assert src is not None
+        indptr, cols, vals = src
+        ref = solver.Pm.getValuesCSR()
+        assert np.array_equal(indptr, ref[0]) and np.array_equal(cols, ref[1]) and np.array_equal(vals, ref[2])
+        assert not vals.flags.writeable
+    finally:
+        run.destroy()

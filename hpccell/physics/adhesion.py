@@ -24,9 +24,9 @@ so action and reaction cancel exactly in the discrete sum.
 
 Units: κ_a in nN/µm⁴ (force per unit area squared), lengths in µm, energy nN·µm.
 
-Tangent: the exact Hessian of each pair's energy by complex-step differentiation of the
-analytic gradient (18 complex gradient evaluations per pair, exact to round-off: no
-subtractive cancellation), computed only for pairs inside δ₀.
+Tangent: the exact Hessian of each pair's energy, analytic (the areas' gradients and
+Hessians, the centre distance's), computed only for pairs inside δ₀; the complex-step
+Hessian of the analytic gradient (exact to round-off) checks it in the tests.
 """
 from __future__ import annotations
 
@@ -130,8 +130,130 @@ def adhesion_residual(x, tri_i, tri_j, kappa, d0, w, r):
                 r[tri_j[k, a], c] += g[3 + a, c]
 
 
+@njit(cache=True, inline="always")
+def _phi_derivs(r, d0, w):
+    """φ(r), φ'(r)/r and φ''(r) for a real r (the branches of :func:`_phi`)."""
+    c = CORE * d0
+    if r >= d0:
+        return 0.0, 0.0, 0.0
+    if w > 0.0 and r > d0 - w:
+        s = d0 - r
+        return -s * s / (2.0 * w), s / (w * r), -1.0 / w
+    if r < c:
+        return r * r / (2.0 * c) + 0.5 * c - d0 + 0.5 * w, 1.0 / c, 1.0 / c
+    return r - d0 + 0.5 * w, 1.0 / r, 0.0
+
+
+@njit(cache=True, inline="always")
+def _cross_mat(v, M):
+    """M = [v]×, the matrix of u ↦ v × u."""
+    M[0, 0], M[0, 1], M[0, 2] = 0.0, -v[2], v[1]
+    M[1, 0], M[1, 1], M[1, 2] = v[2], 0.0, -v[0]
+    M[2, 0], M[2, 1], M[2, 2] = -v[1], v[0], 0.0
+
+
+@njit(cache=True, inline="always")
+def _area_parts(p, o, gA, HA, X, T):
+    """Area A of the triangle p[o], p[o+1], p[o+2], its gradient gA (3, 3) and Hessian HA
+    (9, 9). With n = (x1 − x0) × (x2 − x0), n̂ = n/|n|, P = I − n̂n̂ᵀ and c_k =
+    x_{k+1} − x_{k+2}: ∇_k A = ½ c_k × n̂ and
+    ∇²_{kl} A = ½ (−(δ_{l,k+1} − δ_{l,k+2}) [n̂]× − [c_k]× P [c_l]× / |n|).
+    Scratch: X (4, 3, 3) ([c_k]× for k = 0, 1, 2 and [n̂]×), T (4, 3, 3)."""
+    e1 = p[o + 1] - p[o]
+    e2 = p[o + 2] - p[o]
+    n = np.cross(e1, e2)
+    L = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    nh = n / L
+    for k in range(3):
+        ck = p[o + (k + 1) % 3] - p[o + (k + 2) % 3]
+        gA[k] = 0.5 * np.cross(ck, nh)
+        _cross_mat(ck, X[k])
+    _cross_mat(nh, X[3])
+    for k in range(3):  # T_k = [c_k]× P = [c_k]× − ([c_k]× n̂) n̂ᵀ
+        for i in range(3):
+            cn = X[k, i, 0] * nh[0] + X[k, i, 1] * nh[1] + X[k, i, 2] * nh[2]
+            for j in range(3):
+                T[k, i, j] = X[k, i, j] - cn * nh[j]
+    for k in range(3):
+        for l in range(3):
+            sgn = -1.0 if l == (k + 1) % 3 else (1.0 if l == (k + 2) % 3 else 0.0)
+            for i in range(3):
+                for j in range(3):
+                    v = T[k, i, 0] * X[l, 0, j] + T[k, i, 1] * X[l, 1, j] + T[k, i, 2] * X[l, 2, j]
+                    HA[3 * k + i, 3 * l + j] = 0.5 * (sgn * X[3, i, j] - v / L)
+    return 0.5 * L
+
+
 @njit(cache=True)
 def adhesion_tangent(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
+    """The exact Hessian (18 × 18) of each pair's energy U = κ A_i A_j φ(r), analytic:
+    κ [φ (A_j ∇²A_i + A_i ∇²A_j + ∇A_i ∇A_jᵀ + ∇A_j ∇A_iᵀ) + (A_j ∇A_i + A_i ∇A_j) vᵀ
+    + v (A_j ∇A_i + A_i ∇A_j)ᵀ + A_i A_j ((φ'' − φ'/r) u uᵀ + (φ'/r) I) ⊗ s sᵀ/9],
+    v = φ' ∇r (∇r = s_k u/3 on node k, s = −1 on triangle i's nodes, +1 on j's), only
+    for pairs inside δ₀. :func:`adhesion_tangent_cs` is the complex-step one."""
+    p = np.empty((6, 3))
+    gA1 = np.empty((3, 3))
+    gA2 = np.empty((3, 3))
+    HA1 = np.empty((9, 9))
+    HA2 = np.empty((9, 9))
+    X = np.empty((4, 3, 3))
+    T = np.empty((4, 3, 3))
+    gA = np.empty((6, 3))  # A_j ∇A_i + A_i ∇A_j, by node
+    v = np.empty((6, 3))
+    G1 = np.zeros((6, 3))
+    G2 = np.zeros((6, 3))
+    C = np.empty((3, 3))
+    H = np.empty((18, 18))
+    d = np.empty(3)
+    for k in range(len(tri_i)):
+        if _beyond_cutoff(x, tri_i[k], tri_j[k], d0):
+            continue
+        _gather(x, tri_i[k], tri_j[k], p)
+        for q in range(3):
+            d[q] = (p[3, q] + p[4, q] + p[5, q] - p[0, q] - p[1, q] - p[2, q]) / 3.0
+        r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        ph, dr_r, d2 = _phi_derivs(r, d0, w)
+        A1 = _area_parts(p, 0, gA1, HA1, X, T)
+        A2 = _area_parts(p, 3, gA2, HA2, X, T)
+        for a in range(3):
+            for q in range(3):
+                G1[a, q] = gA1[a, q]
+                G1[3 + a, q] = 0.0
+                G2[a, q] = 0.0
+                G2[3 + a, q] = gA2[a, q]
+                gA[a, q] = A2 * gA1[a, q]
+                gA[3 + a, q] = A1 * gA2[a, q]
+                v[a, q] = -dr_r * d[q] / 3.0
+                v[3 + a, q] = dr_r * d[q] / 3.0
+        # the centre term's 3 × 3 kernel: A_i A_j ((φ'' − φ'/r) u uᵀ + (φ'/r) I) / 9
+        cu = (d2 - dr_r) / (r * r) if r > 0.0 else 0.0
+        for i in range(3):
+            for j in range(3):
+                C[i, j] = A1 * A2 * (cu * d[i] * d[j] + (dr_r if i == j else 0.0)) / 9.0
+        for a in range(6):
+            sa = -1.0 if a < 3 else 1.0
+            for i in range(3):
+                row = 3 * a + i
+                for b in range(6):
+                    sb = -1.0 if b < 3 else 1.0
+                    for j in range(3):
+                        col = 3 * b + j
+                        h = ph * (G1[a, i] * G2[b, j] + G2[a, i] * G1[b, j]) + gA[a, i] * v[b, j] \
+                            + v[a, i] * gA[b, j] + sa * sb * C[i, j]
+                        if a < 3 and b < 3:
+                            h += ph * A2 * HA1[row, col]
+                        elif a >= 3 and b >= 3:
+                            h += ph * A1 * HA2[row - 9, col - 9]
+                        H[row, col] = kappa * h
+        for row in range(18):
+            for col in range(18):
+                vals[kmap[k, row * 18 + col]] += H[row, col]
+
+
+@njit(cache=True)
+def adhesion_tangent_cs(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
+    """The Hessian by complex-step differentiation of the analytic gradient (18 complex
+    gradients per pair, exact to round-off): the check of :func:`adhesion_tangent`."""
     pc = np.empty((6, 3), dtype=np.complex128)
     gc = np.empty((6, 3), dtype=np.complex128)
     for k in range(len(tri_i)):

@@ -524,6 +524,8 @@ class NodeSurfaceContact(Term):
     """
 
     name = "contact"
+    #: freezes of any instance so far (:class:`ContactBatch` rebuilds its arrays when it changes)
+    freezes = 0
 
     def __init__(self, nodes, areas, tris, cand_ptr, cand_tri, penalty: float, topology=None, weights=None):
         if penalty <= 0:
@@ -599,6 +601,7 @@ class NodeSurfaceContact(Term):
         self.frozen = True
         self.unilateral = margin is not None
         self._frozen_kmap = None  # built at the first tangent of this set
+        NodeSurfaceContact.freezes += 1
 
     @property
     def _clip(self) -> bool:
@@ -661,3 +664,95 @@ class NodeSurfaceContact(Term):
             p = np.vstack([xs, x[self.tris[at[m]]]])
             out[an[m]] = -_signed_distance_grad(p, af[m], nr[m], tp[m], g)
         return np.maximum(out, 0.0)
+
+
+class ContactBatch(Term):
+    """Many :class:`NodeSurfaceContact` terms (a cluster's directed cell pairs, one term
+    each) evaluated as one: while every term is frozen with the same penalty, their active
+    sets are concatenated once per freeze and energy, gradient and tangent are one compiled
+    loop over all entries, instead of one Python call per term (46,000 terms per
+    evaluation at 4,096 cells). The gradient and the tangent add the same values in the
+    same order as the terms one after another (bit for bit); the energy is one sum instead
+    of a sum of the terms' sums (round-off). Unfrozen terms are evaluated one by one.
+    The terms stay the run's handles for freezing and set checks."""
+
+    name = "contact"
+
+    def __init__(self, terms):
+        self.terms = list(terms)
+        self._epoch = None  # NodeSurfaceContact.freezes when the arrays were built
+        self._arrays = None  # the concatenated set, or None (evaluate term by term)
+        self._kmap = None
+
+    def node_pairs(self):
+        pairs = [t.node_pairs() for t in self.terms]
+        return np.concatenate(pairs) if pairs else np.empty((0, 2), np.int64)
+
+    def bind(self, pattern):
+        self.pattern = pattern
+        for t in self.terms:
+            t.bind(pattern)
+        self._kmap = None
+
+    def _batch(self):
+        """The concatenated frozen sets (pts, wts, areas, tris, an, at, af, nr, tp, kappa,
+        clip), or None when a term is not frozen or the penalties differ."""
+        if self._epoch == NodeSurfaceContact.freezes and self._arrays is not None:
+            return self._arrays
+        self._epoch = NodeSurfaceContact.freezes
+        self._arrays, self._kmap = None, None
+        ts = self.terms
+        if not ts or not all(t.frozen for t in ts) or len({(t.kappa, t._clip) for t in ts}) != 1:
+            return None
+        live = [t for t in ts if len(t._active[0])]
+        if not live:
+            self._arrays = ()
+            return self._arrays
+        n_pts = np.cumsum([0] + [len(t.pts) for t in live])
+        n_tris = np.cumsum([0] + [len(t.tris) for t in live])
+        pts = np.concatenate([t.pts for t in live])
+        wts = np.concatenate([t.wts for t in live])
+        areas = np.concatenate([t.areas for t in live])
+        tris = np.concatenate([t.tris for t in live])
+        an = np.concatenate([t._active[0] + n_pts[k] for k, t in enumerate(live)])
+        at = np.concatenate([t._active[1] + n_tris[k] for k, t in enumerate(live)])
+        af, nr, tp = (np.concatenate([t._active[q] for t in live]) for q in (2, 3, 4))
+        self._arrays = (pts, wts, areas, tris, an, at, af, nr, tp, ts[0].kappa, ts[0]._clip)
+        return self._arrays
+
+    def energy(self, x):
+        b = self._batch()
+        if b is None:
+            return sum(t.energy(x) for t in self.terms)
+        if not b:
+            return 0.0
+        pts, wts, areas, tris, an, at, af, nr, tp, kappa, clip = b
+        return contact_energy_grad(x, pts, wts, areas, tris, an, at, af, nr, tp, kappa, np.empty((0, 3)), False, clip)
+
+    def add_residual(self, x, r):
+        b = self._batch()
+        if b is None:
+            return all([t.add_residual(x, r) for t in self.terms])
+        if b:
+            pts, wts, areas, tris, an, at, af, nr, tp, kappa, clip = b
+            contact_energy_grad(x, pts, wts, areas, tris, an, at, af, nr, tp, kappa, r, True, clip)
+        return True
+
+    def add_tangent(self, x, vals):
+        self._add_tangent(x, vals, False)
+
+    def add_tangent_psd(self, x, vals):
+        self._add_tangent(x, vals, True)
+
+    def _add_tangent(self, x, vals, gauss_newton: bool):
+        b = self._batch()
+        if b is None:
+            for t in self.terms:
+                t._add_tangent(x, vals, gauss_newton)
+            return
+        if not b:
+            return
+        pts, wts, areas, tris, an, at, af, nr, tp, kappa, clip = b
+        if self._kmap is None:
+            self._kmap = self.pattern.element_map(np.column_stack([pts[an], tris[at]]))
+        contact_tangent(x, pts, wts, areas, tris, an, at, af, nr, tp, kappa, vals, self._kmap, clip, gauss_newton)
