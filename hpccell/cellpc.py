@@ -268,6 +268,10 @@ def rigid_modes(x: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
     return out
 
 
+class _NoOperations:
+    """Context of the coarse KSP's Amat: a Python matrix without operations."""
+
+
 class Prolongation:
     """The fine × coarse AIJ matrix of the cells' rigid modes (6 columns per own cell),
     created once per cell layout and refilled (same pattern) at each Jacobian."""
@@ -287,6 +291,11 @@ class Prolongation:
                                        csr=(self.indptr, self.indices, np.zeros(len(self.indices))), comm=comm)
         self.P.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         self.P.assemble()
+        #: the coarse KSP's Amat under PC_MG_GALERKIN_PMAT (:func:`configure_two_level`):
+        #: one per prolongation, shared by the KSPs of its pattern rebuilds and destroyed
+        #: with it (one per KSP, dropped uncollectively, hung PETSc's garbage clean-up at exit)
+        self.coarse_amat = PETSc.Mat().createPython((self.P.getSizes()[1],) * 2, context=_NoOperations(), comm=comm)
+        self.coarse_amat.setUp()
 
     def update(self, x: np.ndarray) -> None:
         """Collective. The rigid modes at the own positions x (n_own, 3)."""
@@ -296,9 +305,7 @@ class Prolongation:
 
     def destroy(self) -> None:
         self.P.destroy()
-        if getattr(self, "coarse_amat", None) is not None:
-            self.coarse_amat.destroy()
-            self.coarse_amat = None
+        self.coarse_amat.destroy()
 
 
 # -- the Krylov method ---------------------------------------------------------------------
@@ -434,10 +441,6 @@ def set_mg_galerkin(pc, which: int = _PC_MG_GALERKIN_BOTH) -> None:
         raise RuntimeError(f"PCMGSetGalerkin returned {err}")
 
 
-class _NoOperations:
-    """Context of the coarse KSP's Amat: a Python matrix without operations."""
-
-
 def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, krylov: TruncatedCG) -> CellBlocks:
     """Collective. The default cluster solver on ``ksp`` (before its setFromOptions):
     TruncatedCG, PCMG with two levels, the rigid-mode prolongation, Galerkin coarse
@@ -472,18 +475,43 @@ def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, kryl
     spc.setType(PETSc.PC.Type.PYTHON)
     spc.setPythonContext(blocks)
     coarse = pc.getMGCoarseSolve()
-    Pc = prolongation.P.getSizes()[1]
-    unused = PETSc.Mat().createPython((Pc, Pc), context=_NoOperations(), comm=prolongation.P.getComm())
-    unused.setUp()
-    coarse.setOperators(unused, unused)
-    prolongation.coarse_amat = unused
+    coarse.setOperators(prolongation.coarse_amat, prolongation.coarse_amat)
     coarse.setType(PETSc.KSP.Type.PREONLY)
     coarse.getPC().setType(PETSc.PC.Type.REDUNDANT)
     prefix = ksp.getOptionsPrefix() or ""
-    opts = PETSc.Options(prefix + "mg_coarse_redundant_")
-    if not opts.hasName("pc_type"):
-        opts["pc_type"] = "cholesky"
-    if not opts.hasName("pc_factor_mat_solver_type"):
-        if has_package("mumps"):
-            opts["pc_factor_mat_solver_type"] = "mumps"
+    # the coarse factorisation: PETSc's own Cholesky (nested dissection) while the coarse
+    # problem is small, where MUMPS' fixed cost per solve dominates (64 cells: 0.04
+    # against 0.27 ms per solve; the main job 52 against 60 s), MUMPS beyond (512 cells:
+    # 0.29 against 0.49 s of factorisations and solves per step); by the global size, so
+    # every rank and rank count takes the same one. Options the user gave win.
+    native = prolongation.Nc <= COARSE_NATIVE_MAX or not has_package("mumps")
+    _default_options(prefix + "mg_coarse_redundant_", {
+        "pc_type": "cholesky",
+        "pc_factor_mat_solver_type": "petsc" if native else "mumps",
+        "pc_factor_mat_ordering_type": "nd" if native else None})
     return blocks
+
+
+#: the largest coarse problem (unknowns: 6 per cell) factorised by PETSc's own Cholesky;
+#: larger ones by MUMPS where PETSc has it
+COARSE_NATIVE_MAX = 6 * 256
+#: option names (with prefix) that hold this module's defaults, not the user's
+_OURS: set[str] = set()
+
+
+def _default_options(prefix: str, values: dict) -> None:
+    """Set each option under ``prefix`` to its default unless the user gave it: a name
+    already in the database that this module did not put there is the user's. A value
+    None removes this module's earlier default."""
+    opts = PETSc.Options(prefix)
+    for name, value in values.items():
+        full = prefix + name
+        if opts.hasName(name) and full not in _OURS:
+            continue
+        if value is None:
+            if full in _OURS:
+                opts.delValue(name)
+                _OURS.discard(full)
+            continue
+        opts[name] = value
+        _OURS.add(full)

@@ -15,6 +15,8 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc  # the CLI calls petsc4py.init(argv) before this import
 
+from hpccell.sparsity import scatter_add
+
 MPI_DOUBLE = MPI.DOUBLE
 
 IntType = PETSc.IntType
@@ -155,7 +157,7 @@ class GhostRowPlan:
         mpi.Alltoallv([send, (self.send_counts, None), MPI_DOUBLE],
                       [self._recv, (self.recv_counts, None), MPI_DOUBLE])
         out = np.array(own_vals, dtype=float)
-        np.add.at(out, self.positions, self._recv)
+        scatter_add(out, self.positions, self._recv)  # np.add.at's order, compiled
         return out
 
 

@@ -270,21 +270,46 @@ def pseudo_normals(x: np.ndarray, tris: np.ndarray, topology=None):
     the vertex). Returns (face (k,3), edge (n_edges,3), vertex (n,3), edge id of each
     triangle's edges (k,3) ordered 01, 12, 20); ``topology`` = edge_topology(tris).
     Vertex normals are indexed by the surface's local vertex ids (topology[3])."""
-    p = x[tris]
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    fn = n / np.linalg.norm(n, axis=1, keepdims=True)
     n_edges, edge_of, verts, local = topology if topology is not None else edge_topology(tris)
-    inv = edge_of.ravel()
-    en = np.zeros((n_edges, 3))
-    np.add.at(en, inv, np.repeat(fn, 3, axis=0))
-    vn = np.zeros((len(verts), 3))
-    for k in range(3):
-        u = p[:, (k + 1) % 3] - p[:, k]
-        v = p[:, (k + 2) % 3] - p[:, k]
-        ang = np.arccos(np.clip(np.einsum("ij,ij->i", u, v) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1)),
-                                -1.0, 1.0))
-        np.add.at(vn, local[:, k], ang[:, None] * fn)
+    fn, en, vn = _pseudo_normals(x, tris, edge_of, local, n_edges, len(verts))
     return fn, en, vn, edge_of
+
+
+@njit(cache=True)
+def _pseudo_normals(x, tris, edge_of, local, n_edges, n_verts):
+    """The kernel of :func:`pseudo_normals`: unit face normals; edge normals as the sum of
+    their faces' (triangle order); vertex normals as the angle-weighted sum (corner 0 of
+    every triangle, then corner 1, then 2)."""
+    k = len(tris)
+    fn = np.empty((k, 3))
+    for t in range(k):
+        a, b, c = x[tris[t, 0]], x[tris[t, 1]], x[tris[t, 2]]
+        u0, u1, u2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+        v0, v1, v2 = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+        n0 = u1 * v2 - u2 * v1
+        n1 = u2 * v0 - u0 * v2
+        n2 = u0 * v1 - u1 * v0
+        L = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        fn[t, 0], fn[t, 1], fn[t, 2] = n0 / L, n1 / L, n2 / L
+    en = np.zeros((n_edges, 3))
+    for t in range(k):
+        for q in range(3):
+            e = edge_of[t, q]
+            for c in range(3):
+                en[e, c] += fn[t, c]
+    vn = np.zeros((n_verts, 3))
+    for q in range(3):
+        for t in range(k):
+            p = x[tris[t, q]]
+            u = x[tris[t, (q + 1) % 3]] - p
+            v = x[tris[t, (q + 2) % 3]] - p
+            cosang = (u[0] * v[0] + u[1] * v[1] + u[2] * v[2]) / (
+                np.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) * np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
+            ang = np.arccos(min(max(cosang, -1.0), 1.0))
+            i = local[t, q]
+            for c in range(3):
+                vn[i, c] += ang * fn[t, c]
+    return fn, en, vn
 
 
 @njit(cache=True)
@@ -685,8 +710,27 @@ class ContactBatch(Term):
         self._kmap = None
 
     def node_pairs(self):
-        pairs = [t.node_pairs() for t in self.terms]
-        return np.concatenate(pairs) if pairs else np.empty((0, 2), np.int64)
+        """The terms' couplings (:meth:`NodeSurfaceContact.node_pairs`) for all of them in
+        one vectorised pass (the pattern does not depend on their order)."""
+        ts = [t for t in self.terms if len(t.cand_tri)]
+        if not ts:
+            return np.empty((0, 2), np.int64)
+        pts = np.concatenate([t.pts for t in ts])
+        n_tris = np.array([len(t.tris) for t in ts])
+        n_cand = np.array([len(t.cand_tri) for t in ts])
+        tris = np.concatenate([t.tris for t in ts])
+        per_point = np.concatenate([np.diff(t.cand_ptr) for t in ts])
+        k = np.repeat(np.arange(len(pts)), per_point)  # the slave point of every candidate
+        tri_off = np.repeat(np.cumsum(n_tris) - n_tris, n_cand)
+        cand = np.concatenate([t.cand_tri for t in ts]) + tri_off
+        edge = pts[k, 0] != pts[k, 1]
+        elems = np.column_stack([pts[k, 0], tris[cand]])  # (q, 4)
+        i, j = np.triu_indices(4, 1)
+        pairs = [np.column_stack([elems[:, i].ravel(), elems[:, j].ravel()])]
+        if edge.any():  # an edge point's second node couples to the first and the triangle
+            e = np.column_stack([pts[k[edge], 1], elems[edge]])  # (q', 5)
+            pairs.append(np.column_stack([np.repeat(e[:, 0], 4), e[:, 1:].ravel()]))
+        return np.concatenate(pairs)
 
     def bind(self, pattern):
         self.pattern = pattern
