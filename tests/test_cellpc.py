@@ -273,3 +273,28 @@ def test_cell_blocks_set_up_once_per_jacobian_and_read_the_matrix_in_place(monke
         assert not vals.flags.writeable
     finally:
         run.destroy()
+
+
+def test_coarse_solver_defaults_follow_the_size_and_yield_to_the_user():
+    """The coarse factorisation's defaults (PETSc's Cholesky for small coarse problems,
+    MUMPS beyond) are set per KSP, a later one replaces an earlier default (a cluster
+    that grew past COARSE_NATIVE_MAX gets MUMPS), and an option the user gave is never
+    touched."""
+    from hpccell.cellpc import _default_options
+    from hpccell.petsc import PETSc
+    pre = "hpccell_test_coarse_"
+    opts = PETSc.Options(pre)
+    try:
+        _default_options(pre, {"pc_factor_mat_solver_type": "petsc", "pc_factor_mat_ordering_type": "nd"})
+        assert opts.getString("pc_factor_mat_solver_type") == "petsc"
+        assert opts.getString("pc_factor_mat_ordering_type") == "nd"
+        _default_options(pre, {"pc_factor_mat_solver_type": "mumps", "pc_factor_mat_ordering_type": None})
+        assert opts.getString("pc_factor_mat_solver_type") == "mumps"
+        assert not opts.hasName("pc_factor_mat_ordering_type")
+        opts["pc_type"] = "lu"  # the user's
+        _default_options(pre, {"pc_type": "cholesky"})
+        assert opts.getString("pc_type") == "lu"
+    finally:
+        for name in ("pc_factor_mat_solver_type", "pc_factor_mat_ordering_type", "pc_type"):
+            if opts.hasName(name):
+                opts.delValue(name)

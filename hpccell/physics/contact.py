@@ -12,8 +12,8 @@ Aanæs 2005), which is exact for closed triangulations even where a pressed cell
 longer convex. With the closest feature fixed, Δ is a smooth function of the node and the
 triangle's three nodes: face Δ = n̂·(x − x₁) (the triangle's own normal), edge or vertex
 Δ = ν·(x − p*) (frozen pseudo-normal ν and edge parameter). Gradient and tangent are
-taken of that function (tangent by complex-step differentiation of the analytic
-gradient: exact to round-off). The active set (penetrating nodes, closest features) is
+taken of that function (tangent κ A (∇Δ∇Δᵀ + Δ∇²Δ): the face distance's Hessian
+analytic, :func:`face_distance_hessian`, zero for an edge or vertex). The active set (penetrating nodes, closest features) is
 either recomputed at every evaluation (default) or frozen for a whole Newton solve
 (:meth:`NodeSurfaceContact.freeze`), which makes the energy smooth within the solve and
 avoids the 2-cycles Newton falls into when a node's closest feature flips between
@@ -26,7 +26,6 @@ from numba import njit
 
 from hpccell.physics.base import Term
 
-_H = 1e-30
 FACE, EDGE01, EDGE12, EDGE20, VERT0, VERT1, VERT2 = range(7)
 
 
@@ -479,8 +478,6 @@ def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
     (a0, a1, t0, t1, t2) with the slave point's weights (kmap: (m, 15 * 15)).
     ``gauss_newton``: κ A ∇Δ ∇Δᵀ only (positive semi-definite: the curvature term
     κ A Δ ∇²Δ of a face whose normal turns is left out)."""
-    pc = np.empty((4, 3), dtype=np.complex128)
-    gc = np.empty((4, 3), dtype=np.complex128)
     pr = np.empty((4, 3))
     gr = np.empty((4, 3))
     h = np.empty((12, 12))
@@ -495,17 +492,14 @@ def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
         we[2] = we[3] = we[4] = 1.0
         t = act_tri[m]
         for c in range(3):
-            pc[0, c] = we[0] * x[a0, c] + we[1] * x[a1, c]
+            pr[0, c] = we[0] * x[a0, c] + we[1] * x[a1, c]
             for k in range(3):
-                pc[1 + k, c] = x[tris[t, k], c]
+                pr[1 + k, c] = x[tris[t, k], c]
         A = areas[s]
         # an edge or vertex feature's Δ = ν·(x − p*) is linear in the positions (ν and
-        # the edge parameter frozen): its Hessian is κ A ∇Δ ∇Δᵀ exactly, no complex step
+        # the edge parameter frozen): its Hessian is κ A ∇Δ ∇Δᵀ exactly
         linear = gauss_newton or act_feat[m] != FACE
         if linear:
-            for q in range(4):
-                for c in range(3):
-                    pr[q, c] = pc[q, c].real
             dist = _signed_distance_grad(pr, act_feat[m], act_nrm[m], act_t[m], gr)
             if clip and dist >= 0.0:
                 continue
@@ -513,9 +507,6 @@ def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
                 for col in range(12):
                     h[row, col] = kappa * A * gr[row // 3, row % 3] * gr[col // 3, col % 3]
         else:  # a face: κ A (∇Δ ∇Δᵀ + Δ ∇²Δ), analytic
-            for q in range(4):
-                for c in range(3):
-                    pr[q, c] = pc[q, c].real
             dist = _signed_distance_grad(pr, FACE, act_nrm[m], act_t[m], gr)
             if clip and dist >= 0.0:
                 continue
