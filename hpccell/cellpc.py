@@ -58,31 +58,31 @@ LINEAR_MAX_IT = 2000
 # -- cell blocks -------------------------------------------------------------------------
 @njit(cache=True)
 def _gather_blocks(indptr, indices, data, starts, size, out):
-    """Dense diagonal blocks out[c] (size × size) of the rows starts[c] ... starts[c] + size
-    of a CSR matrix with local column numbers (the blocks of one size group), symmetrised
-    in place ((B + Bᵀ)/2); returns whether every entry is finite."""
+    """The upper triangles of the dense diagonal blocks out[c] (size × size) of the rows
+    starts[c] ... starts[c] + size of a CSR matrix with local column numbers (the blocks
+    of one size group), symmetrised: out[c][i, j] = (B_ij + B_ji)/2 for j ≥ i, each half
+    added as it comes (0.5 a + 0.5 b is 0.5 (a + b) exactly); the strict lower triangle
+    is not touched. Returns whether every entry gathered is finite."""
     finite = True
     for c in range(len(starts)):
         s = starts[c]
-        B = out[c]
+        U = out[c]
         for i in range(size):
-            for j in range(size):
-                B[i, j] = 0.0
+            for j in range(i, size):
+                U[i, j] = 0.0
+        for i in range(size):
             for q in range(indptr[s + i], indptr[s + i + 1]):
                 col = indices[q] - s
                 if 0 <= col < size:
-                    B[i, col] = data[q]
-        for i in range(size):
-            for j in range(i):
-                v = 0.5 * (B[i, j] + B[j, i])
-                B[i, j] = v
-                B[j, i] = v
-            if not np.isfinite(B[i, i]):
-                finite = False
-        for i in range(size):
-            for j in range(i):
-                if not np.isfinite(B[i, j]):
-                    finite = False
+                    v = data[q]
+                    if not np.isfinite(v):
+                        finite = False
+                    if col == i:
+                        U[i, i] += v
+                    elif col > i:
+                        U[i, col] += 0.5 * v
+                    else:
+                        U[col, i] += 0.5 * v
     return finite
 
 
@@ -101,9 +101,10 @@ class CellLayout:
 
 @njit(cache=True, fastmath={"reassoc", "contract"})
 def _cholesky_f32(B, out, ok):
-    """Lower Cholesky factor of every block B[c] (lower triangle read, B kept) into out[c]
-    (single precision, lower triangle; left-looking in double precision in a scratch
-    block); ok[c] False where B[c] is not positive definite (out[c] then undefined)."""
+    """Lower Cholesky factor of every block B[c] (its upper triangle read, by rows; B
+    kept) into out[c] (single precision, lower triangle; left-looking in double precision
+    in a scratch block); ok[c] False where B[c] is not positive definite (out[c] then
+    undefined)."""
     k, m, _ = B.shape
     L = np.empty((m, m))
     for c in range(k):
@@ -120,7 +121,7 @@ def _cholesky_f32(B, out, ok):
             L[j, j] = d
             inv = 1.0 / d
             for i in range(j + 1, m):
-                s2 = Bc[i, j]
+                s2 = Bc[j, i]
                 for q in range(j):
                     s2 -= L[i, q] * L[j, q]
                 L[i, j] = s2 * inv
@@ -220,7 +221,7 @@ class CellBlocks:
         ok = np.empty(k, dtype=np.bool_)
         _cholesky_f32(blocks, out, ok)
         for c in np.flatnonzero(~ok):
-            w, v = np.linalg.eigh(blocks[c])
+            w, v = np.linalg.eigh(blocks[c], UPLO="U")
             w = np.maximum(np.abs(w), 1e-8 * np.abs(w).max())
             out[c] = np.linalg.cholesky((v * w) @ v.T)
             self.clamped += 1
@@ -337,7 +338,7 @@ class TruncatedCG:
     def _vecs(self, b):
         if self._work is None or self._work[0].getSize() != b.getSize() \
                 or self._work[0].getLocalSize() != b.getLocalSize():
-            self._work = [b.duplicate() for _ in range(4)]
+            self._work = [b.duplicate() for _ in range(5)]
         return self._work
 
     def reset(self, ksp):
@@ -346,23 +347,29 @@ class TruncatedCG:
     def solve(self, ksp, b, x):
         A, P = ksp.getOperators()
         if self.fallback and P.handle != A.handle:
-            if self._cg(ksp, A, b, x, self.exact_max_it) not in ("negative_curvature", "max_it"):
+            if self._cg(ksp, A, b, x, self.exact_max_it, keep_z0=True) not in ("negative_curvature", "max_it"):
                 return
-            # the exact tangent is not convex along the search: the projected Newton step
-            self._cg(ksp, P, b, x)
+            # the exact tangent is not convex along the search: the projected Newton step,
+            # from the same preconditioned residual (no second PC apply on b)
+            self._cg(ksp, P, b, x, reuse_z0=True)
             self.exits["projected"] += 1
             return
         self._cg(ksp, A, b, x)
 
-    def _cg(self, ksp, A, b, x, max_it: int | None = None) -> str:
+    def _cg(self, ksp, A, b, x, max_it: int | None = None, keep_z0: bool = False, reuse_z0: bool = False) -> str:
         pc = ksp.getPC()
         rtol, atol, _, ksp_max_it = ksp.getTolerances()
         max_it = ksp_max_it if max_it is None else min(max_it, ksp_max_it)
-        r, z, p, q = self._vecs(b)
+        r, z, p, q, z0 = self._vecs(b)
         mpi = b.getComm().tompi4py()
         x.set(0.0)
         b.copy(r)
-        pc.apply(r, z)
+        if reuse_z0:  # M⁻¹b, kept by the attempt before
+            z0.copy(z)
+        else:
+            pc.apply(r, z)
+            if keep_z0:
+                z.copy(z0)
         z.copy(p)
         rz = r.dot(z)
         rnorm = r.norm()

@@ -84,14 +84,16 @@ class Layout:
         The ghost rows travel by :class:`GhostRowPlan` and are added in a fixed order
         (the owner's own values, then each sender's in rank order), not through PETSc's
         assembly stash, which adds messages in their order of arrival: with three or more
-        ranks that made two runs differ in the last bits."""
+        ranks that made two runs differ in the last bits. With ghost rows, ``vals``' own
+        part is left holding the summed values (no copy)."""
         ensure_petsc_arrays(pattern, self.n_local)
         own = len(pattern.indices_petsc)
         if self.mpi.size > 1:
             plan = getattr(pattern, "ghost_plan", None)
             if plan is None or plan.layout is not self:
                 plan = pattern.ghost_plan = GhostRowPlan(self, pattern)
-            local = plan.add_into(vals[:own], vals[own:])
+            # in place: the values are refilled from zero at every assembly
+            local = plan.add_into(vals[:own], vals[own:], inplace=True)
         else:
             local = vals[:own]
         writer = _direct_writer(A, pattern)
@@ -150,13 +152,14 @@ class GhostRowPlan:
         self.positions = pos
         self._recv = np.empty(len(pairs))
 
-    def add_into(self, own_vals: np.ndarray, ghost_vals: np.ndarray) -> np.ndarray:
-        """The own rows' values plus the ghost values other ranks computed for them."""
+    def add_into(self, own_vals: np.ndarray, ghost_vals: np.ndarray, inplace: bool = False) -> np.ndarray:
+        """The own rows' values plus the ghost values other ranks computed for them (into
+        ``own_vals`` itself with ``inplace``: no copy of the matrix's values)."""
         mpi = self.layout.mpi
         send = np.ascontiguousarray(ghost_vals[self.order])
         mpi.Alltoallv([send, (self.send_counts, None), MPI_DOUBLE],
                       [self._recv, (self.recv_counts, None), MPI_DOUBLE])
-        out = np.array(own_vals, dtype=float)
+        out = own_vals if inplace else np.array(own_vals, dtype=float)
         scatter_add(out, self.positions, self._recv)  # np.add.at's order, compiled
         return out
 
@@ -326,6 +329,35 @@ def set_function_domain_error(snes: PETSc.SNES) -> None:
     err = fn(ctypes.c_void_p(snes.handle))
     if err:
         raise RuntimeError(f"SNESSetFunctionDomainError returned {err}")
+
+
+def set_lag_preconditioner(snes: PETSc.SNES, lag: int) -> None:
+    """SNESSetLagPreconditioner (feature-detected: petsc4py 3.18 has no wrapper)."""
+    if hasattr(snes, "setLagPreconditioner"):
+        snes.setLagPreconditioner(int(lag))
+        return
+    fn = _libpetsc().SNESSetLagPreconditioner
+    fn.argtypes = [ctypes.c_void_p, _petsc_int()]
+    fn.restype = ctypes.c_int
+    if fn(ctypes.c_void_p(snes.handle), int(lag)):
+        raise RuntimeError("SNESSetLagPreconditioner failed")
+
+
+def get_lag_preconditioner(snes: PETSc.SNES) -> int:
+    """SNESGetLagPreconditioner (feature-detected)."""
+    if hasattr(snes, "getLagPreconditioner"):
+        return int(snes.getLagPreconditioner())
+    fn = _libpetsc().SNESGetLagPreconditioner
+    out = _petsc_int()()
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+    fn.restype = ctypes.c_int
+    if fn(ctypes.c_void_p(snes.handle), ctypes.byref(out)):
+        raise RuntimeError("SNESGetLagPreconditioner failed")
+    return int(out.value)
+
+
+def _petsc_int():
+    return ctypes.c_int64 if np.dtype(IntType).itemsize == 8 else ctypes.c_int32
 
 
 def has_package(name: str) -> bool:

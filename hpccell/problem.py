@@ -146,6 +146,18 @@ class Problem:
         vals[self._zero_pos] = 0.0
         vals[self._diag_pos] = 1.0
 
+    def tangents(self, x: np.ndarray, vals: np.ndarray, pvals: np.ndarray) -> None:
+        """The exact tangent into ``vals`` and the positive semi-definite one into
+        ``pvals`` (Term.add_tangents: one pass where a term can), as ``tangent`` twice."""
+        vals[:] = 0.0
+        pvals[:] = 0.0
+        for t in self.terms:
+            self.counts[t.name]["tangent"] += 2
+            t.add_tangents(x, vals, pvals)
+        for v in (vals, pvals):
+            v[self._zero_pos] = 0.0
+            v[self._diag_pos] = 1.0
+
     def term(self, name: str) -> Term | None:
         for t in self.terms:
             if t.name == name:

@@ -21,7 +21,8 @@ from mpi4py import MPI
 
 _MPI_MAX = MPI.MAX
 
-from hpccell.petsc import PETSc, Layout, ensure_petsc_arrays, event, has_package, set_function_domain_error
+from hpccell.petsc import (PETSc, Layout, ensure_petsc_arrays, event, get_lag_preconditioner, has_package,
+                           set_function_domain_error, set_lag_preconditioner)
 from hpccell.problem import Problem
 
 
@@ -52,6 +53,10 @@ EW_FINISH = 1e3
 FLOOR_FACTOR = 1e3
 
 _REASONS = {v: k for k, v in vars(PETSc.SNES.ConvergedReason).items() if isinstance(v, int)}
+
+#: the two-level preconditioner's set-up every PC_LAG-th Newton iteration
+#: (-snes_lag_preconditioner overrides)
+PC_LAG = 1
 
 #: solvers not yet destroyed: their PETSc objects hold Python contexts (the two-level
 #: solver's KSP and PC), which PETSc's own finalisation, after the interpreter is gone,
@@ -145,6 +150,12 @@ class NonlinearSolver:
         self._ew_last = (np.nan, np.nan)
         self.ew_max = opts.getReal("newton_ksp_ew_rtol_max", EW_RTOL_MAX)
         self.ew_finish = opts.getReal("newton_ksp_ew_finish", EW_FINISH)
+        # the preconditioner rebuilt at every PC_LAG-th Newton iteration of a solve
+        # (PETSc's -snes_lag_preconditioner, which overrides it; _jacobian then keeps the
+        # two-level solver's coarse space with the set-up it belongs to)
+        if self.cells is not None:
+            set_lag_preconditioner(self.snes, PC_LAG)
+        self.pc_setups = 0
         self._near_null = near_null_space
         self.snes.setLineSearchPreCheck(self._precheck)
         self.snes.setFromOptions()
@@ -268,15 +279,25 @@ class NonlinearSolver:
     def _jacobian(self, snes, X, J, P) -> None:
         with _Event("Assembly"):
             x = self._local(X)
-            self.problem.tangent(x, self.vals, psd=self.tangent_mode == "projected")
+            if P != J and self.tangent_mode == "exact" and self.pc_tangent == "projected":
+                self.problem.tangents(x, self.vals, self.pvals)  # both in one pass
+            else:
+                self.problem.tangent(x, self.vals, psd=self.tangent_mode == "projected")
+                if P != J:
+                    self.problem.tangent(x, self.pvals, psd=self.pc_tangent == "projected")
             self.layout.set_matrix_values(J, self.problem.pattern, self.vals)
             if P != J:
-                self.problem.tangent(x, self.pvals, psd=self.pc_tangent == "projected")
                 self.layout.set_matrix_values(P, self.problem.pattern, self.pvals)
-        if self.cells is not None:  # the coarse space: each cell's rigid modes at X
-            x_own = X.getArray(readonly=True).reshape(-1, 3)
-            self.cells.x = x_own
-            self.prolongation.update(x_own)
+        if self.cells is not None:
+            # a lagged iteration keeps the last set-up (blocks, coarse space and its
+            # factorisation: additive, B⁻¹ + P A_c⁻¹ Pᵀ stays SPD whatever the lag)
+            lag = get_lag_preconditioner(snes)
+            lagged = self.pc_setups > 0 and (lag == -1 or (lag > 1 and snes.getIterationNumber() % lag != 0))
+            if not lagged:  # the coarse space: each cell's rigid modes at X
+                x_own = X.getArray(readonly=True).reshape(-1, 3)
+                self.cells.x = x_own
+                self.prolongation.update(x_own)
+                self.pc_setups += 1
         if self.ew:
             self._set_ew_tolerance(snes)
 

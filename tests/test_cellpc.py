@@ -166,6 +166,40 @@ def test_cell_blocks_invert_each_cells_diagonal_block():
     assert blocks.clamped == 0
 
 
+def test_cell_blocks_symmetrise_and_clamp_indefinite_blocks():
+    """A block is used as (B + Bᵀ)/2 (gathered into its upper triangle), and one that is
+    not positive definite is replaced by V|Λ|Vᵀ and counted."""
+    rng = np.random.default_rng(4)
+    sizes = [9, 6]
+    n = sum(sizes)
+    K = np.zeros((n, n))
+    S = rng.standard_normal((9, 9))
+    S = S @ S.T + 9 * np.eye(9)
+    N = rng.standard_normal((9, 9))
+    K[:9, :9] = S + (N - N.T)  # SPD part plus an antisymmetric one
+    M = rng.standard_normal((6, 6))
+    M = M + M.T  # symmetric indefinite
+    w, V = np.linalg.eigh(M)
+    assert (w < 0).any() and (w > 0).any()
+    K[9:, 9:] = M
+    A = _petsc_matrix(K)
+    pc = PETSc.PC().create(comm=PETSc.COMM_SELF)
+    pc.setOperators(A)
+    blocks = CellBlocks(CellLayout(np.array([0, 3, 5])))
+    pc.setType(PETSc.PC.Type.PYTHON)
+    pc.setPythonContext(blocks)
+    pc.setUp()
+    b = A.createVecLeft()
+    b.setArray(rng.standard_normal(n))
+    y = b.duplicate()
+    pc.apply(b, y)
+    ya, ba = y.getArray(), b.getArray()
+    np.testing.assert_allclose(ya[:9], np.linalg.solve(S, ba[:9]), rtol=1e-5)
+    clamp = (V * np.maximum(np.abs(w), 1e-8 * np.abs(w).max())) @ V.T
+    np.testing.assert_allclose(ya[9:], np.linalg.solve(clamp, ba[9:]), rtol=1e-5)
+    assert blocks.clamped == 1
+
+
 def test_truncated_cg_solves_spd_systems_and_bounds_indefinite_ones():
     rng = np.random.default_rng(1)
     n = 30

@@ -62,3 +62,9 @@ class Term(ABC):
         """Add a positive semi-definite version of the Hessian (for the preconditioner or
         a projected Newton step); default: the Hessian itself (a term that is convex)."""
         self.add_tangent(x, vals)
+
+    def add_tangents(self, x: np.ndarray, vals: np.ndarray, pvals: np.ndarray) -> None:
+        """Add the Hessian into ``vals`` and its positive semi-definite version into
+        ``pvals``; a term that computes both from the same pass overrides this."""
+        self.add_tangent(x, vals)
+        self.add_tangent_psd(x, pvals)

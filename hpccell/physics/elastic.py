@@ -191,7 +191,7 @@ def _sym_eig3(A, w, V):
 
 
 @njit(cache=True)
-def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, kmap):
+def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, kmap, vals_exact):
     """The tangent with each element's stress derivative 𝔸 = ∂P/∂F_d projected onto
     positive semi-definite (negative eigenvalues clamped to zero): K⁺ = V_g Dᵀ 𝔸⁺ D, the
     projected Hessian of projected-Newton methods (Teran et al. 2005). The eigensystem of
@@ -199,8 +199,9 @@ def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, kmap):
     (F_d = U Σ Vᵀ): the twist/flip pairs μ ∓ (μ − λ ln J)/(σ_i σ_k) with eigenmatrices
     U (e_i e_kᵀ ∓ e_k e_iᵀ) Vᵀ/√2, and the 3 × 3 block μ I + (μ − λ ln J) Σ⁻² + λ s sᵀ
     (s = 1/σ) on U diag(·) Vᵀ (Smith, de Goes, Kim 2019). Only the negative modes are
-    subtracted from the exact element matrix. Returns the elements changed, or −1 on a
-    domain error."""
+    subtracted from the exact element matrix, which also goes into ``vals_exact`` when
+    that is not empty (both tangents in one pass). Returns the elements changed, or −1
+    on a domain error."""
     F = np.empty((3, 3))
     Finv = np.empty((3, 3))
     Gd = np.empty((4, 3))
@@ -217,6 +218,7 @@ def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, kmap):
     Q = np.empty((3, 3))
     gv = np.empty(12)
     clamped = 0
+    exact = len(vals_exact) > 0
     r2 = 1.0 / math.sqrt(2.0)
     for e in range(tet.shape[0]):
         ge = g[e]
@@ -238,6 +240,10 @@ def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, kmap):
                     b += Finv[k, i] * Gd[a, k]
                 B[a, i] = b
         _element_stiffness(Gd, B, Vg * m, Vg * (m - l * lnJ), Vg * l, K)
+        if exact:
+            for r in range(12):
+                for c in range(12):
+                    vals_exact[kmap[e, r * 12 + c]] += K[r, c]
         # singular values and vectors of F_d from C = FᵀF
         for i in range(3):
             for j in range(3):
@@ -363,7 +369,16 @@ class NeoHookeanGrowth(Term):
     def add_tangent_psd(self, x, vals):
         """The tangent projected onto positive semi-definite element by element (for the
         preconditioner, or projected Newton); ``self.clamped`` counts the elements."""
-        n = tangent_psd_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu, vals, self.kmap)
+        n = tangent_psd_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu, vals, self.kmap,
+                               np.empty(0))
+        if n < 0:
+            raise FloatingPointError("tangent requested outside the domain (J <= 0)")
+        self.clamped = n
+
+    def add_tangents(self, x, vals, pvals):
+        """The exact tangent into ``vals`` and the projected one into ``pvals`` in one
+        pass over the tets (the projection starts from the exact element matrix)."""
+        n = tangent_psd_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu, pvals, self.kmap, vals)
         if n < 0:
             raise FloatingPointError("tangent requested outside the domain (J <= 0)")
         self.clamped = n
