@@ -15,7 +15,7 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc  # the CLI calls petsc4py.init(argv) before this import
 
-from hpccell.sparsity import scatter_add
+from hpccell.sparsity import scatter_add, split_rows
 
 MPI_DOUBLE = MPI.DOUBLE
 
@@ -177,6 +177,7 @@ class DirectValues:
         lib = _libpetsc()
         self.lib = lib
         self.A = A
+        self._segments = None  # MPIAIJ: per own row, the own columns' segment
         cols = np.asarray(pattern.indices_petsc, dtype=np.int64)
         if A.getType() == PETSc.Mat.Type.SEQAIJ:
             self.parts = [A.handle]
@@ -195,6 +196,15 @@ class DirectValues:
             self.parts = [ad.value, ao.value]
             self.masks = [own, ~own]
             counts = [int(own.sum()), int((~own).sum())]
+            # the own columns of a sorted row are one segment [lo, hi) of it: one pass
+            # over the values fills both parts (split_rows) instead of two compresses
+            ip = np.asarray(pattern.indptr_petsc, dtype=np.int64)
+            row = np.repeat(np.arange(len(ip) - 1), np.diff(ip))
+            lo = np.bincount(row[cols < c0], minlength=len(ip) - 1).astype(np.int64)
+            hi = lo + np.bincount(row[own], minlength=len(ip) - 1).astype(np.int64)
+            seg = np.arange(len(cols)) - ip[row]
+            if np.array_equal((seg >= lo[row]) & (seg < hi[row]), own):
+                self._segments = (ip, lo, hi)
         total = int(A.getInfo(PETSc.Mat.InfoType.LOCAL)["nz_used"])
         if total != len(cols):
             raise ValueError("the matrix's nonzeros are not the pattern's")
@@ -245,6 +255,9 @@ class DirectValues:
         return arr
 
     def write(self, local: np.ndarray) -> None:
+        if self._segments is not None and all(self.counts):
+            self._write_split(local)
+            return
         for handle, mask, n in zip(self.parts, self.masks, self.counts):
             if handle is None or n == 0:
                 continue
@@ -258,6 +271,22 @@ class DirectValues:
                 else:
                     np.compress(mask, local, out=arr)
             finally:
+                self.lib.MatSeqAIJRestoreArray(ctypes.c_void_p(handle), ctypes.byref(ptr))
+
+
+    def _write_split(self, local: np.ndarray) -> None:
+        ptrs = [ctypes.POINTER(ctypes.c_double)() for _ in self.parts]
+        got = []
+        try:
+            for handle, ptr in zip(self.parts, ptrs):
+                if self.lib.MatSeqAIJGetArray(ctypes.c_void_p(handle), ctypes.byref(ptr)):
+                    raise RuntimeError("MatSeqAIJGetArray failed")
+                got.append((handle, ptr))
+            a, b = (np.ctypeslib.as_array(ptr, shape=(n,)) for ptr, n in zip(ptrs, self.counts))
+            ip, lo, hi = self._segments
+            split_rows(local, ip, lo, hi, a, b)
+        finally:
+            for handle, ptr in got:
                 self.lib.MatSeqAIJRestoreArray(ctypes.c_void_p(handle), ctypes.byref(ptr))
 
 

@@ -145,3 +145,25 @@ def scatter_add(vals, positions, values):
     v = values.ravel()
     for k in range(len(p)):
         vals[p[k]] += v[k]
+
+
+@njit(cache=True)
+def split_rows(vals, indptr, lo, hi, a, b):
+    """Row by row (vals[indptr[r]:indptr[r+1]]), the entries at offsets lo[r] ≤ k < hi[r]
+    of the row into ``a`` and the others into ``b``, in order: the diagonal and the
+    off-diagonal part of an MPIAIJ matrix's own rows (whose own columns are one
+    contiguous segment of each sorted row)."""
+    ia = 0
+    ib = 0
+    for r in range(len(indptr) - 1):
+        s = indptr[r]
+        e = indptr[r + 1]
+        for k in range(s, s + lo[r]):
+            b[ib] = vals[k]
+            ib += 1
+        for k in range(s + lo[r], s + hi[r]):
+            a[ia] = vals[k]
+            ia += 1
+        for k in range(s + hi[r], e):
+            b[ib] = vals[k]
+            ib += 1
