@@ -219,9 +219,9 @@ class DirectValues:
             f.restype = ctypes.c_int
 
     def diagonal_csr(self, pattern):
-        """(indptr, local columns, values) of the own rows' own-column part, as the
-        matrix holds it now (zero copy: read within a ``with self.reading()``), cached
-        structure; what :class:`hpccell.cellpc.CellBlocks` gathers its blocks from."""
+        """(indptr, local columns) of the own rows' own-column part (the diagonal part),
+        computed once; with :meth:`values_of_diagonal`, what
+        :class:`hpccell.cellpc.CellBlocks` gathers its blocks from."""
         if getattr(self, "_diag_structure", None) is None:
             ip = np.asarray(pattern.indptr_petsc, dtype=np.int64)
             cols = np.asarray(pattern.indices_petsc, dtype=np.int64)
