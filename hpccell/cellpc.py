@@ -338,19 +338,11 @@ class TruncatedCG:
     def _vecs(self, b):
         if self._work is None or self._work[0].getSize() != b.getSize() \
                 or self._work[0].getLocalSize() != b.getLocalSize():
-            self._free()
             self._work = [b.duplicate() for _ in range(5)]
         return self._work
 
-    def _free(self):
-        """Destroy the work vectors (dropped handles of parallel objects wait for a
-        collective clean-up: :func:`hpccell.solver.collect_garbage`)."""
-        for v in self._work or ():
-            v.destroy()
-        self._work = None
-
     def reset(self, ksp):
-        self._free()
+        self._work = None  # the Vecs go with their Python handles (also at PETSc's finalize)
 
     def solve(self, ksp, b, x):
         A, P = ksp.getOperators()

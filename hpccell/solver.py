@@ -64,14 +64,6 @@ PC_LAG = 1
 _LIVE: "weakref.WeakSet[NonlinearSolver]" = weakref.WeakSet()
 
 
-def collect_garbage(comm) -> None:
-    """Collective. PETSc's clean-up of the objects petsc4py left to it on ``comm``
-    (feature-detected: older petsc4py destroys them at once)."""
-    fn = getattr(PETSc, "garbage_cleanup", None)
-    if fn is not None:  # (objects dropped on some ranks only wait for a later call)
-        fn(comm)
-
-
 @atexit.register
 def _destroy_live() -> None:
     """Collective (every rank runs it at a normal exit): the live solvers, then the PETSc
@@ -428,10 +420,6 @@ class NonlinearSolver:
         if self._shifted is not None:
             self._shifted.destroy()
             self._shifted = None
-        # objects on this communicator whose Python handles were dropped (petsc4py defers
-        # their destruction to a collective clean-up: without one they piled up, about
-        # five per rebuild, 2.8 GB per rank by 300 cells of the growing cluster)
-        collect_garbage(self.layout.petsc_comm)
 
     # -- solve --------------------------------------------------------------------------
     def set_near_null_space(self, x_local: np.ndarray) -> None:
