@@ -213,7 +213,8 @@ class DirectValues:
             if d != counts[0]:
                 raise ValueError("the diagonal part's nonzeros are not the pattern's own columns")
         self.counts = counts
-        for name in ("MatSeqAIJGetArray", "MatSeqAIJRestoreArray"):
+        for name in ("MatSeqAIJGetArray", "MatSeqAIJRestoreArray", "MatSeqAIJGetArrayRead",
+                     "MatSeqAIJRestoreArrayRead"):
             f = getattr(lib, name)
             f.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
             f.restype = ctypes.c_int
@@ -244,9 +245,6 @@ class DirectValues:
         # the Read variants: GetArray/RestoreArray would raise the matrix's state, and
         # every PC on it would set itself up again at its next apply
         get, restore = self.lib.MatSeqAIJGetArrayRead, self.lib.MatSeqAIJRestoreArrayRead
-        for f in (get, restore):
-            f.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
-            f.restype = ctypes.c_int
         if get(ctypes.c_void_p(handle), ctypes.byref(ptr)):
             raise RuntimeError("MatSeqAIJGetArrayRead failed")
         arr = np.ctypeslib.as_array(ptr, shape=(n,))

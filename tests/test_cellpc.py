@@ -138,6 +138,23 @@ def _ksp(A, pc_type="jacobi", krylov=None):
     return ksp, krylov
 
 
+def _apply_cell_blocks(K, node_ptr, rng):
+    """CellBlocks set up on the matrix K (cells by node_ptr) and applied to a random b:
+    (blocks, b, y)."""
+    A = _petsc_matrix(K)
+    pc = PETSc.PC().create(comm=PETSc.COMM_SELF)
+    pc.setOperators(A)
+    blocks = CellBlocks(CellLayout(node_ptr))
+    pc.setType(PETSc.PC.Type.PYTHON)
+    pc.setPythonContext(blocks)
+    pc.setUp()
+    b = A.createVecLeft()
+    b.setArray(rng.standard_normal(len(K)))
+    y = b.duplicate()
+    pc.apply(b, y)
+    return blocks, b, y
+
+
 def test_cell_blocks_invert_each_cells_diagonal_block():
     rng = np.random.default_rng(0)
     sizes = [6, 9, 6]
@@ -149,17 +166,7 @@ def test_cell_blocks_invert_each_cells_diagonal_block():
         s, e = 3 * ptr[c], 3 * ptr[c + 1]
         B = rng.standard_normal((e - s, e - s))
         K[s:e, s:e] = B @ B.T + (e - s) * np.eye(e - s)
-    A = _petsc_matrix(K)
-    pc = PETSc.PC().create(comm=PETSc.COMM_SELF)
-    pc.setOperators(A)
-    blocks = CellBlocks(CellLayout(ptr))
-    pc.setType(PETSc.PC.Type.PYTHON)
-    pc.setPythonContext(blocks)
-    pc.setUp()
-    b = A.createVecLeft()
-    b.setArray(rng.standard_normal(n))
-    y = b.duplicate()
-    pc.apply(b, y)
+    blocks, b, y = _apply_cell_blocks(K, ptr, rng)
     for c in range(3):
         s, e = 3 * ptr[c], 3 * ptr[c + 1]
         assert np.allclose(y.getArray()[s:e], np.linalg.solve(K[s:e, s:e], b.getArray()[s:e]))
@@ -182,17 +189,7 @@ def test_cell_blocks_symmetrise_and_clamp_indefinite_blocks():
     w, V = np.linalg.eigh(M)
     assert (w < 0).any() and (w > 0).any()
     K[9:, 9:] = M
-    A = _petsc_matrix(K)
-    pc = PETSc.PC().create(comm=PETSc.COMM_SELF)
-    pc.setOperators(A)
-    blocks = CellBlocks(CellLayout(np.array([0, 3, 5])))
-    pc.setType(PETSc.PC.Type.PYTHON)
-    pc.setPythonContext(blocks)
-    pc.setUp()
-    b = A.createVecLeft()
-    b.setArray(rng.standard_normal(n))
-    y = b.duplicate()
-    pc.apply(b, y)
+    blocks, b, y = _apply_cell_blocks(K, np.array([0, 3, 5]), rng)
     ya, ba = y.getArray(), b.getArray()
     np.testing.assert_allclose(ya[:9], np.linalg.solve(S, ba[:9]), rtol=1e-5)
     clamp = (V * np.maximum(np.abs(w), 1e-8 * np.abs(w).max())) @ V.T

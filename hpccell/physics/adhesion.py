@@ -34,6 +34,7 @@ import numpy as np
 from numba import njit
 
 from hpccell.physics.base import Term
+from hpccell.physics.contact import _cross_matrix
 
 _H = 1e-30  # complex step
 
@@ -145,14 +146,6 @@ def _phi_derivs(r, d0, w):
 
 
 @njit(cache=True, inline="always")
-def _cross_mat(v, M):
-    """M = [v]×, the matrix of u ↦ v × u."""
-    M[0, 0], M[0, 1], M[0, 2] = 0.0, -v[2], v[1]
-    M[1, 0], M[1, 1], M[1, 2] = v[2], 0.0, -v[0]
-    M[2, 0], M[2, 1], M[2, 2] = -v[1], v[0], 0.0
-
-
-@njit(cache=True, inline="always")
 def _area_parts(p, o, gA, HA, X, T):
     """Area A of the triangle p[o], p[o+1], p[o+2], its gradient gA (3, 3) and Hessian HA
     (9, 9). With n = (x1 − x0) × (x2 − x0), n̂ = n/|n|, P = I − n̂n̂ᵀ and c_k =
@@ -167,8 +160,8 @@ def _area_parts(p, o, gA, HA, X, T):
     for k in range(3):
         ck = p[o + (k + 1) % 3] - p[o + (k + 2) % 3]
         gA[k] = 0.5 * np.cross(ck, nh)
-        _cross_mat(ck, X[k])
-    _cross_mat(nh, X[3])
+        _cross_matrix(ck, X[k])
+    _cross_matrix(nh, X[3])
     for k in range(3):  # T_k = [c_k]× P = [c_k]× − ([c_k]× n̂) n̂ᵀ
         for i in range(3):
             cn = X[k, i, 0] * nh[0] + X[k, i, 1] * nh[1] + X[k, i, 2] * nh[2]

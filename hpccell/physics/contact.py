@@ -526,7 +526,66 @@ def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
                         vals[kmap[m, (3 * p + i) * 15 + 3 * q + j]] += wpq * h[3 * blk[p] + i, 3 * blk[q] + j]
 
 
-class NodeSurfaceContact(Term):
+class _ActiveSetTerm(Term):
+    """Energy, gradient and tangent of a contact set (slave points against triangles):
+    ``_evaluation_set(x)`` gives (pts, wts, areas, tris, active node, triangle, feature,
+    normal, edge parameter, κ, clip), or None to evaluate ``self.terms`` one by one;
+    ``_kmap(set)`` the set's positions in the tangent's values."""
+
+    terms: list = []
+
+    def _evaluation_set(self, x):
+        raise NotImplementedError
+
+    def _kmap(self, st):
+        raise NotImplementedError
+
+    def energy(self, x):
+        st = self._evaluation_set(x)
+        if st is None:
+            return sum(t.energy(x) for t in self.terms)
+        return contact_energy_grad(x, *st[:10], np.empty((0, 3)), False, st[10])
+
+    def add_residual(self, x, r):
+        st = self._evaluation_set(x)
+        if st is None:
+            return all([t.add_residual(x, r) for t in self.terms])
+        contact_energy_grad(x, *st[:10], r, True, st[10])
+        return True
+
+    def add_tangent(self, x, vals):
+        self._add_tangent(x, vals, False)
+
+    def add_tangent_psd(self, x, vals):
+        """The Gauss-Newton part κ A ∇Δ ∇Δᵀ of the tangent (positive semi-definite)."""
+        self._add_tangent(x, vals, True)
+
+    def _add_tangent(self, x, vals, gauss_newton: bool):
+        st = self._evaluation_set(x)
+        if st is None:
+            for t in self.terms:
+                t._add_tangent(x, vals, gauss_newton)
+            return
+        if len(st[4]) == 0:
+            return
+        contact_tangent(x, *st[:10], vals, self._kmap(st), st[10], gauss_newton)
+
+
+def _candidate_couplings(pts: np.ndarray, k: np.ndarray, cand_tris: np.ndarray) -> np.ndarray:
+    """Node pairs of every (slave point pts[k[q]], triangle cand_tris[q]) candidate: the
+    point's first node and the triangle's three among themselves, and an edge point's
+    second node with the other four."""
+    edge = pts[k, 0] != pts[k, 1]
+    elems = np.column_stack([pts[k, 0], cand_tris])  # (q, 4)
+    i, j = np.triu_indices(4, 1)
+    pairs = [np.column_stack([elems[:, i].ravel(), elems[:, j].ravel()])]
+    if edge.any():
+        e = np.column_stack([pts[k[edge], 1], elems[edge]])  # (q', 5)
+        pairs.append(np.column_stack([np.repeat(e[:, 0], 4), e[:, 1:].ravel()]))
+    return np.concatenate(pairs)
+
+
+class NodeSurfaceContact(_ActiveSetTerm):
     """Penalty contact of slave points (with tributary ``areas``) against surface ``tris``.
 
     A slave point is a node (``nodes`` (n,)) or a point on an edge of the slave surface,
@@ -573,14 +632,7 @@ class NodeSurfaceContact(Term):
 
     def node_pairs(self):
         k = np.repeat(np.arange(len(self.pts)), np.diff(self.cand_ptr))
-        edge = self.pts[k, 0] != self.pts[k, 1]
-        elems = np.column_stack([self.pts[k, 0], self.tris[self.cand_tri]])  # (q, 4)
-        i, j = np.triu_indices(4, 1)
-        pairs = [np.column_stack([elems[:, i].ravel(), elems[:, j].ravel()])]
-        if edge.any():  # an edge point's second node couples to the first and the triangle
-            e = np.column_stack([self.pts[k[edge], 1], elems[edge]])  # (q', 5)
-            pairs.append(np.column_stack([np.repeat(e[:, 0], 4), e[:, 1:].ravel()]))
-        return np.concatenate(pairs)
+        return _candidate_couplings(self.pts, k, self.tris[self.cand_tri])
 
     def bind(self, pattern):
         self.pattern = pattern
@@ -638,36 +690,17 @@ class NodeSurfaceContact(Term):
             return self._active
         return self._find(x)
 
-    def energy(self, x):
+    def _evaluation_set(self, x):
         an, at, af, nr, tp = self.active(x)
-        return contact_energy_grad(x, self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa,
-                                   np.empty((0, 3)), False, self._clip)
+        return self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa, self._clip
 
-    def add_residual(self, x, r):
-        an, at, af, nr, tp = self.active(x)
-        contact_energy_grad(x, self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa, r, True,
-                            self._clip)
-        return True
-
-    def add_tangent(self, x, vals):
-        self._add_tangent(x, vals, False)
-
-    def add_tangent_psd(self, x, vals):
-        """The Gauss-Newton part κ A ∇Δ ∇Δᵀ of the tangent (positive semi-definite)."""
-        self._add_tangent(x, vals, True)
-
-    def _add_tangent(self, x, vals, gauss_newton: bool):
-        an, at, af, nr, tp = self.active(x)
-        if len(an) == 0:
-            return
+    def _kmap(self, st):
         if self.frozen and self._frozen_kmap is not None:
-            kmap = self._frozen_kmap
-        else:
-            kmap = self.pattern.element_map(np.column_stack([self.pts[an], self.tris[at]]))
-            if self.frozen:
-                self._frozen_kmap = kmap
-        contact_tangent(x, self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa, vals, kmap,
-                        self._clip, gauss_newton)
+            return self._frozen_kmap
+        kmap = self.pattern.element_map(np.column_stack([st[0][st[4]], st[3][st[5]]]))
+        if self.frozen:
+            self._frozen_kmap = kmap
+        return kmap
 
     def penetration(self, x) -> np.ndarray:
         """Penetration π of every slave point (µm; 0 where not in contact), measured afresh."""
@@ -682,7 +715,7 @@ class NodeSurfaceContact(Term):
         return np.maximum(out, 0.0)
 
 
-class ContactBatch(Term):
+class ContactBatch(_ActiveSetTerm):
     """Many :class:`NodeSurfaceContact` terms (a cluster's directed cell pairs, one term
     each) evaluated as one: while every term is frozen with the same penalty, their active
     sets are concatenated once per freeze and energy, gradient and tangent are one compiled
@@ -698,7 +731,7 @@ class ContactBatch(Term):
         self.terms = list(terms)
         self._epoch = None  # NodeSurfaceContact.freezes when the arrays were built
         self._arrays = None  # the concatenated set, or None (evaluate term by term)
-        self._kmap = None
+        self._kmap_cache = None
 
     def node_pairs(self):
         """The terms' couplings (:meth:`NodeSurfaceContact.node_pairs`) for all of them in
@@ -714,20 +747,13 @@ class ContactBatch(Term):
         k = np.repeat(np.arange(len(pts)), per_point)  # the slave point of every candidate
         tri_off = np.repeat(np.cumsum(n_tris) - n_tris, n_cand)
         cand = np.concatenate([t.cand_tri for t in ts]) + tri_off
-        edge = pts[k, 0] != pts[k, 1]
-        elems = np.column_stack([pts[k, 0], tris[cand]])  # (q, 4)
-        i, j = np.triu_indices(4, 1)
-        pairs = [np.column_stack([elems[:, i].ravel(), elems[:, j].ravel()])]
-        if edge.any():  # an edge point's second node couples to the first and the triangle
-            e = np.column_stack([pts[k[edge], 1], elems[edge]])  # (q', 5)
-            pairs.append(np.column_stack([np.repeat(e[:, 0], 4), e[:, 1:].ravel()]))
-        return np.concatenate(pairs)
+        return _candidate_couplings(pts, k, tris[cand])
 
     def bind(self, pattern):
         self.pattern = pattern
         for t in self.terms:
             t.bind(pattern)
-        self._kmap = None
+        self._kmap_cache = None
 
     def _batch(self):
         """The concatenated frozen sets (pts, wts, areas, tris, an, at, af, nr, tp, kappa,
@@ -735,14 +761,13 @@ class ContactBatch(Term):
         if self._epoch == NodeSurfaceContact.freezes and self._arrays is not None:
             return self._arrays
         self._epoch = NodeSurfaceContact.freezes
-        self._arrays, self._kmap = None, None
+        self._arrays, self._kmap_cache = None, None
         ts = self.terms
         if not ts or not all(t.frozen for t in ts) or len({(t.kappa, t._clip) for t in ts}) != 1:
             return None
         live = [t for t in ts if len(t._active[0])]
-        if not live:
-            self._arrays = ()
-            return self._arrays
+        if not live:  # an empty set
+            live = ts[:1]
         n_pts = np.cumsum([0] + [len(t.pts) for t in live])
         n_tris = np.cumsum([0] + [len(t.tris) for t in live])
         pts = np.concatenate([t.pts for t in live])
@@ -755,39 +780,10 @@ class ContactBatch(Term):
         self._arrays = (pts, wts, areas, tris, an, at, af, nr, tp, ts[0].kappa, ts[0]._clip)
         return self._arrays
 
-    def energy(self, x):
-        b = self._batch()
-        if b is None:
-            return sum(t.energy(x) for t in self.terms)
-        if not b:
-            return 0.0
-        pts, wts, areas, tris, an, at, af, nr, tp, kappa, clip = b
-        return contact_energy_grad(x, pts, wts, areas, tris, an, at, af, nr, tp, kappa, np.empty((0, 3)), False, clip)
+    def _evaluation_set(self, x):
+        return self._batch()
 
-    def add_residual(self, x, r):
-        b = self._batch()
-        if b is None:
-            return all([t.add_residual(x, r) for t in self.terms])
-        if b:
-            pts, wts, areas, tris, an, at, af, nr, tp, kappa, clip = b
-            contact_energy_grad(x, pts, wts, areas, tris, an, at, af, nr, tp, kappa, r, True, clip)
-        return True
-
-    def add_tangent(self, x, vals):
-        self._add_tangent(x, vals, False)
-
-    def add_tangent_psd(self, x, vals):
-        self._add_tangent(x, vals, True)
-
-    def _add_tangent(self, x, vals, gauss_newton: bool):
-        b = self._batch()
-        if b is None:
-            for t in self.terms:
-                t._add_tangent(x, vals, gauss_newton)
-            return
-        if not b:
-            return
-        pts, wts, areas, tris, an, at, af, nr, tp, kappa, clip = b
-        if self._kmap is None:
-            self._kmap = self.pattern.element_map(np.column_stack([pts[an], tris[at]]))
-        contact_tangent(x, pts, wts, areas, tris, an, at, af, nr, tp, kappa, vals, self._kmap, clip, gauss_newton)
+    def _kmap(self, st):
+        if self._kmap_cache is None:
+            self._kmap_cache = self.pattern.element_map(np.column_stack([st[0][st[4]], st[3][st[5]]]))
+        return self._kmap_cache
