@@ -342,7 +342,12 @@ class TruncatedCG:
         return self._work
 
     def reset(self, ksp):
-        self._work = None  # the Vecs go with their Python handles (also at PETSc's finalize)
+        """Called by KSPReset and KSPDestroy (collective on the KSP): the work vectors are
+        destroyed here, explicitly; dropping their handles would leave them in petsc4py's
+        deferred-destruction list, five per pattern rebuild, until a collective clean-up."""
+        for v in self._work or ():
+            v.destroy()
+        self._work = None
 
     def solve(self, ksp, b, x):
         A, P = ksp.getOperators()

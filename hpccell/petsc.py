@@ -35,6 +35,27 @@ def options() -> PETSc.Options:
     return PETSc.Options()
 
 
+#: per MPI communicator (Fortran handle): a vector that keeps PETSc's inner communicator
+#: alive for the whole run (see :func:`hold_communicator`)
+_HELD: dict = {}
+
+
+def hold_communicator(mpi) -> None:
+    """Collective on ``mpi`` (the first time per communicator). PETSc frees its inner
+    duplicate of a communicator with the last object on it and duplicates it afresh
+    (MPI_Comm_dup, collective) with the next one; where one rank has destroyed all its
+    objects on it and another has not, the next creation duplicates on one rank only, and
+    both wait forever. One small vector per communicator, never destroyed, keeps the inner
+    communicator alike on every rank; at the interpreter's exit its handle is the last
+    reference on every rank, so every rank also has deferred garbage for the collective
+    clean-up at PETSc's finalisation (which waits forever where one rank has none)."""
+    if mpi.size == 1:
+        return
+    key = mpi.py2f()
+    if key not in _HELD:
+        _HELD[key] = PETSc.Vec().createMPI(1, comm=PETSc.Comm(mpi))
+
+
 class Layout:
     """Ownership of nodes by rank: rank p owns global nodes [start, start + n_local).
 
@@ -46,6 +67,7 @@ class Layout:
         self.n_local = int(n_local_nodes)
         mpi = comm.tompi4py() if hasattr(comm, "tompi4py") else comm
         self.mpi = mpi
+        hold_communicator(mpi)
         counts = mpi.allgather(self.n_local)
         self.counts = np.array(counts, dtype=np.int64)
         self.start = int(self.counts[: mpi.rank].sum())
@@ -315,6 +337,18 @@ def _direct_writer(A: PETSc.Mat, pattern) -> DirectValues | None:
         ok = mpi.allreduce(same, op=MPI.LAND)
     cache[key] = writer if ok else None
     return cache[key]
+
+
+def release_writers(pattern) -> None:
+    """Collective (where the pattern's matrices are destroyed, on every rank alike). The
+    handles the pattern's :class:`DirectValues` hold (those the Jacobian callback passed)
+    are destroyed here, explicitly: dropped with the pattern, each would be its matrix's
+    last reference, which petsc4py defers to a collective clean-up (two matrices per
+    pattern rebuild piled up)."""
+    cache = pattern.__dict__.pop("_direct_writers", {}) if pattern is not None else {}
+    for w in cache.values():
+        if w is not None:
+            w.A.destroy()
 
 
 def ensure_petsc_arrays(pattern, n_own: int | None = None) -> None:

@@ -22,7 +22,7 @@ from mpi4py import MPI
 _MPI_MAX = MPI.MAX
 
 from hpccell.petsc import (PETSc, Layout, ensure_petsc_arrays, event, get_lag_preconditioner, has_package,
-                           set_function_domain_error, set_lag_preconditioner)
+                           release_writers, set_function_domain_error, set_lag_preconditioner)
 from hpccell.problem import Problem
 
 
@@ -71,6 +71,13 @@ def _destroy_live() -> None:
     for s in list(_LIVE):
         s.destroy()
     if hasattr(PETSc, "garbage_cleanup"):
+        # every rank enters the clean-up's collectives with a list of its own: PETSc skips
+        # them on a rank without deferred garbage on the communicator, and the others wait
+        # for it forever. A small vector dropped on every rank gives each one (its inner
+        # communicator is held on every rank, petsc.hold_communicator: no duplication)
+        if PETSc.COMM_WORLD.getSize() > 1:
+            v = PETSc.Vec().createMPI(1, comm=PETSc.COMM_WORLD)
+            del v
         PETSc.garbage_cleanup()
 
 
@@ -107,6 +114,7 @@ class NonlinearSolver:
         pat = problem.pattern
         ensure_petsc_arrays(pat, layout.n_local)
         self.vals = np.zeros(pat.nnz)
+        self._pattern = pat  # its matrices are written in place (release_writers on reset)
         self.A = layout.create_matrix(pat)
         opts = PETSc.Options(prefix)
         # the Newton matrix: the exact tangent, or its element-wise positive semi-definite
@@ -124,6 +132,7 @@ class NonlinearSolver:
         self._x_loc = np.empty((problem.n_nodes, 3))
         self._r_loc = np.empty((problem.n_nodes, 3))
         self._domain_error = False
+        self._energy_cache = None
         self.snes = PETSc.SNES().create(comm=layout.petsc_comm)
         self.snes.setOptionsPrefix(prefix)
         self.snes.setType("newtonls")
@@ -256,8 +265,17 @@ class NonlinearSolver:
         return self._x_loc
 
     def _objective(self, snes, X) -> float:
-        with _Event("Energy"):
-            e = self.problem.energy(self._local(X))
+        """Collective. The energy at X. The line search asks for it at every iteration's
+        start, which is the last iteration's accepted trial point: this rank's part is
+        kept with its positions and reused when they are the same (within a solve)."""
+        x = self._local(X)
+        last = self._energy_cache
+        if last is not None and np.array_equal(last[0], x):
+            e = last[1]
+        else:
+            with _Event("Energy"):
+                e = self.problem.energy(x)
+            self._energy_cache = (x.copy(), e)
         e = float(self.mpi.allreduce(e if np.isfinite(e) else np.inf))
         self._line_energies.append(e)
         return e
@@ -396,6 +414,8 @@ class NonlinearSolver:
         pat = self.problem.pattern
         ensure_petsc_arrays(pat, self.layout.n_local)
         self.vals = np.zeros(pat.nnz)
+        release_writers(self._pattern)  # the old matrices' in-place writers (petsc.DirectValues)
+        self._pattern = pat
         old = self.A
         self.A = self.layout.create_matrix(pat)
         old_p = self.Pm
@@ -433,6 +453,7 @@ class NonlinearSolver:
         self.problem.apply_constraints(x_local)
         self.x.getArray()[:] = x_local.ravel()
         self._domain_error = False
+        self._energy_cache = None  # the state (time, growth, sets) may have changed since
         self.set_near_null_space(x_local)
         with _Event("SNESSolve"):
             try:
@@ -474,6 +495,7 @@ class NonlinearSolver:
             return
         self._destroyed = True
         _LIVE.discard(self)
+        release_writers(getattr(self, "_pattern", None))
         if getattr(self, "prolongation", None) is not None:
             self.prolongation.destroy()
         # (getattr: also a solver whose construction failed half-way)

@@ -329,3 +329,40 @@ def test_coarse_solver_defaults_follow_the_size_and_yield_to_the_user():
         for name in ("pc_factor_mat_solver_type", "pc_factor_mat_ordering_type", "pc_type"):
             if opts.hasName(name):
                 opts.delValue(name)
+
+
+def test_no_parallel_object_is_left_to_petscs_deferred_destruction():
+    """Objects a run drops must be destroyed, not left to petsc4py's deferred list
+    (which only a collective clean-up empties; it grew by five Vecs and two Mats per
+    pattern rebuild, 2.8 GB per rank at 300 cells): the in-place writer's handle of the
+    matrix it fills (the one the Jacobian callback passed) is destroyed with the pattern's
+    writers (release_writers, where the solver destroys its matrices), and the truncated
+    CG destroys its work vectors when its KSP is reset."""
+    from petsc4py import PETSc
+    from hpccell.cellpc import TruncatedCG
+    from hpccell.petsc import Layout, ensure_petsc_arrays, release_writers
+    from hpccell.sparsity import Pattern
+    from mpi4py import MPI
+    pat = Pattern(4, np.array([[0, 1], [1, 2], [2, 3]]))
+    layout = Layout(MPI.COMM_SELF, 4)
+    ensure_petsc_arrays(pat, layout.n_local)
+    A = layout.create_matrix(pat)
+    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+    ksp.setOperators(A)
+    base = A.getRefCount()
+    J, P2 = ksp.getOperators()  # other handles, as the Jacobian callback gets
+    del P2
+    layout.set_matrix_values(J, pat, np.arange(1.0, pat.nnz + 1))
+    assert layout.diagonal_csr(A, pat) is not None
+    del J
+    assert A.getRefCount() == base + 1  # the writer's handle
+    release_writers(pat)
+    assert A.getRefCount() == base and not pat.__dict__.get("_direct_writers")
+    cg = TruncatedCG()
+    b = A.createVecs()[0]
+    work = cg._vecs(b)
+    assert all(v.handle for v in work)
+    cg.reset(ksp)
+    assert not any(v.handle for v in work)
+    ksp.destroy()
+    A.destroy()
