@@ -32,7 +32,7 @@ from hpccell.parallel import Log
 from hpccell.petsc import Layout, event
 from hpccell.physics.adhesion import Adhesion
 from hpccell.physics.base import TermContext
-from hpccell.physics.contact import ContactBatch, NodeSurfaceContact, edge_topology
+from hpccell.physics.contact import ContactBatch, NodeSurfaceContact, SmoothContact, edge_topology
 from hpccell.physics.dirichlet import Dirichlet
 from hpccell.physics.drag import Drag
 from hpccell.physics.elastic import NeoHookeanGrowth
@@ -78,6 +78,10 @@ class ClusterRun(QuasiStaticRun):
         self.with_adhesion = sc.adhesion.kappa > 0
         self.reach = (sc.adhesion.delta0 if self.with_adhesion else 0.0) + sc.contact.skin
         self.freeze_margin = sc.contact.freeze_margin if sc.contact.freeze_margin >= 0 else None
+        # contact.formulation: "smooth" evaluates the closest points afresh (one C¹ energy
+        # per solve, no frozen sets); "frozen" freezes them per solve and re-solves
+        self.smooth = sc.contact.formulation == "smooth"
+        self.skin_resolves = 0  # solves repeated because a node left the neighbour-list skin
         self.search_time = 0.0
         # re-solves per step: the contact's, plus a subclass's (the servo shell's)
         self.max_resolves = sc.contact.max_resolves + getattr(self, "extra_resolves", 0)
@@ -113,6 +117,7 @@ class ClusterRun(QuasiStaticRun):
             self.base_terms.append(Drag(st.reference_nodal_volumes(), sc.drag.eta))
         self.base_terms += self._extra_terms(st)
         self.contacts: list[NodeSurfaceContact] = []
+        self.contact_term = None
         self.adhesions: list[Adhesion] = []
         self._areas = st.reference_nodal_areas()
         self._topology = {}
@@ -215,8 +220,11 @@ class ClusterRun(QuasiStaticRun):
             self.halo_bytes = self.exchange.bytes_forward
         xe = self.ext_positions(x)
         self._build_terms(xe, mine)
-        # the contact terms evaluated as one (ContactBatch); the list stays the handles
-        batch = [ContactBatch(self.contacts)] if self.contacts else []
+        # the contact terms evaluated as one (SmoothContact or ContactBatch); the list
+        # stays the handles
+        if not self.smooth:
+            self.contact_term = ContactBatch(self.contacts) if self.contacts else None
+        batch = [self.contact_term] if self.contact_term is not None else []
         self.problem.terms = self.base_terms + batch + self.adhesions
         for t in self.problem.terms:
             self.problem.counts.setdefault(t.name, {"energy": 0, "residual": 0, "tangent": 0})
@@ -225,6 +233,7 @@ class ClusterRun(QuasiStaticRun):
         sc = self.scene
         skin = sc.contact.skin
         self.contacts, self.adhesions = [], []
+        self.contact_term = None
         if len(mine) == 0:
             return
         n_cells = len(self.ext_ids)
@@ -249,7 +258,11 @@ class ClusterRun(QuasiStaticRun):
         order = np.lexsort((cand_tris, cand_pts, key))
         key, cand_pts, cand_tris, cell_n, cell_t = key[order], cand_pts[order], cand_tris[order], cell_n[order], \
             cell_t[order]
-        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.empty(0, np.int64)
+        if self.smooth:
+            self._build_smooth(sp, key, cand_pts, cand_tris, cell_n)
+            starts = np.empty(0, np.int64)  # no per-pair terms
+        else:
+            starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.empty(0, np.int64)
         for s0, s1 in zip(starts, np.r_[starts[1:], len(key)].astype(np.int64)):
             b = int(cell_t[s0])
             pts, ni = np.unique(cand_pts[s0:s1], return_inverse=True)
@@ -284,6 +297,34 @@ class ClusterRun(QuasiStaticRun):
             if ti:
                 self.adhesions.append(Adhesion(np.concatenate(ti), np.concatenate(tj), sc.adhesion.kappa,
                                                sc.adhesion.delta0, sc.adhesion.smoothing))
+
+    def _build_smooth(self, sp: dict, key, cand_pts, cand_tris, cell_n) -> None:
+        """The smooth contact term of every candidate at once (ordered by directed pair in
+        global ids, then slave point, then triangle: the order of the frozen formulation's
+        terms): the slave points, their candidates as triangles of ``ext_tris`` (every own
+        and ghost surface, with its cached connectivity)."""
+        self.contact_term = None
+        if not len(key):
+            return
+        new = np.r_[True, (key[1:] != key[:-1]) | (cand_pts[1:] != cand_pts[:-1])]
+        first = np.flatnonzero(new)
+        P = cand_pts[first]
+        cand_ptr = np.r_[first, len(key)].astype(np.int64)
+        edge_of, local = [], []
+        n_edges = n_verts = 0
+        for c in range(len(self.ext_ids)):
+            cid = int(self.ext_ids[c])
+            if cid not in self._topology:  # a cell's surface connectivity never changes
+                self._topology[cid] = edge_topology(self.ext_tris[self.ext_tri_ptr[c]:self.ext_tri_ptr[c + 1]])
+            ne, eo, verts, lo = self._topology[cid]
+            edge_of.append(eo + n_edges)
+            local.append(lo + n_verts)
+            n_edges += ne
+            n_verts += len(verts)
+        topology = (n_edges, np.concatenate(edge_of), np.arange(n_verts), np.concatenate(local))
+        self.contact_term = SmoothContact(np.column_stack([sp["i0"][P], sp["i1"][P]]),
+                                          np.column_stack([sp["w0"][P], sp["w1"][P]]), sp["area"][P], cand_ptr,
+                                          cand_tris, self.ext_tris, topology, self.kappa_p, slave_cell=cell_n[first])
 
     def _slave_points(self) -> dict:
         """The contact slave points of every own and halo cell, in extended numbering:
@@ -345,9 +386,17 @@ class ClusterRun(QuasiStaticRun):
             pb.set_ghost_fixed(ghost_dofs)
         self.solver.reset_pattern(self.exchange)
 
-    def _before_solve(self, x: np.ndarray) -> None:
+    def _before_solve(self, x: np.ndarray, guess: np.ndarray) -> None:
+        """Collective. The neighbour lists and the contact set for a solve from ``guess``
+        (the step's predicted positions) of the step that starts at x. Smooth contact
+        searches around the guess, which the solution is nearer to than x (the growing
+        cluster's nodes move farther than skin/2 in a step); the frozen formulation
+        freezes the set at x."""
         self._sets_seen = set()
         self._contact_checks = 0  # solutions checked this step
+        if self.smooth:
+            self._refresh(guess)
+            return
         self._refresh(x)
         xe = self.ext_positions(x)
         for t in self.contacts:
@@ -381,6 +430,12 @@ class ClusterRun(QuasiStaticRun):
         does not settle at this resolution, and cutting the step would not change that."""
         mpi = self.layout.mpi
         c = self.scene.contact
+        if self.smooth:  # the closest points are fresh: only a node beyond the skin asks for more
+            moved = mpi.allreduce(int(self._needs_rebuild(x_new)) if self.n_cells_total > 1 else 0, op=MPI.MAX)
+            if moved:
+                self.skin_resolves += 1
+                self._refresh(x_new, force=True)
+            return not moved
         # the step's contact re-solves are spent: no set settles at this resolution
         last = self._contact_checks >= c.max_resolves
         self._contact_checks += 1
@@ -467,7 +522,7 @@ class ClusterRun(QuasiStaticRun):
         xe = self.ext_positions(self.store.x)
         rows = self.cell_rows(cell_id)
         out = []
-        for terms in (self.contacts, self.adhesions):
+        for terms in ([self.contact_term] if self.contact_term is not None else [], self.adhesions):
             r = np.zeros_like(xe)
             for t in terms:
                 t.add_residual(xe, r)
@@ -545,16 +600,21 @@ class ClusterRun(QuasiStaticRun):
         x_last = self._last[0] if self._last is not None else None
         packs = [[] for _ in range(mpi.size)]
         keep = []
+        fresh = self._fresh
         for c in range(st.n_cells):
             pack = self._pack(c, x_last)
+            if fresh is not None and fresh[c]:
+                pack["x_last"] = None  # a daughter without a history yet (Simulation._fresh)
             (keep if dest[c] == mpi.rank else packs[dest[c]]).append(pack)
         got = mpi.alltoall(packs)
         cells = keep + [p for q in got for p in q]
         cells.sort(key=lambda p: p["id"])
         store = _store_from_packs(cells, self.scene)
-        xl = np.concatenate([p["x_last"] for p in cells]) if cells and self._last is not None else (
-            np.empty((0, 3)) if self._last is not None else None)
+        xl = np.concatenate([p["x"] if p["x_last"] is None else p["x_last"] for p in cells]) \
+            if cells and self._last is not None else (np.empty((0, 3)) if self._last is not None else None)
         self._build(store, xl)
+        mask = np.array([p["x_last"] is None for p in cells], dtype=bool)
+        self._fresh = mask if self._last is not None and mask.any() else None
         self.migrations += 1
         self.cells_moved += moved
         ev.end()

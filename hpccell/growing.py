@@ -97,6 +97,7 @@ class GrowingClusterRun(ClusterRun):
         self.fill = meshmod.mesh_volume(template.nodes, template.tets) / (4.0 / 3.0 * np.pi * np.prod(sc.semi_axes()))
         self.events: list[tuple] = []  # (step, time, kind, cell id, daughters)
         self.series_rows: list[tuple] = []
+        self.step_stats: list[tuple] = []  # per attempted step, this sitting (not checkpointed)
         if packs is None:
             # initial cells start at staggered ages (a deterministic spread over a cycle)
             # so that the first divisions are not synchronous
@@ -114,9 +115,11 @@ class GrowingClusterRun(ClusterRun):
             self.migrations = int(m.get("migrations", 0))
             has_last = m["dt_last"] is not None
             self._last = (None, m["dt_last"]) if has_last else None
-            xl = np.concatenate([p["x_last"] for p in packs]) if has_last and packs else (
-                np.empty((0, 3)) if has_last else None)
+            xl = np.concatenate([p["x"] if p["x_last"] is None else p["x_last"] for p in packs]) \
+                if has_last and packs else (np.empty((0, 3)) if has_last else None)
             self._build(_store_from_packs(packs, sc), xl)
+            fresh = np.array([p["x_last"] is None for p in packs], dtype=bool)
+            self._fresh = fresh if has_last and fresh.any() else None
 
     def _extra_terms(self, store) -> list:
         """The confining shell on every own surface node: rigid (``confinement.shell_radius``
@@ -327,6 +330,7 @@ class GrowingClusterRun(ClusterRun):
             return len(all_die)
         packs = []
         sc = self.scene
+        x_last = self._last[0] if self._last is not None else None
         for c in range(st.n_cells):
             cid = int(st.ids[c])
             if cid in all_gone:
@@ -344,10 +348,20 @@ class GrowingClusterRun(ClusterRun):
                                   "tris": m.tris, "sets": m.node_sets, "age": 0.0, "g": 1.0,
                                   "phase": lc.GROWING, "lam": float(st.lam[c]), "mu": float(st.mu[c])})
                 continue
-            packs.append(self._pack(c, None))
+            packs.append(self._pack(c, x_last))
         packs.sort(key=lambda p: p["id"])
-        self._last = None  # the predictor's history does not survive a change of cells
-        self._build(_store_from_packs(packs, sc))
+        # the predictor's history survives for the cells that stay; a daughter starts at
+        # rest (its positions as the last ones) and its first guess is grown instead
+        # (_grow_guess). Dropping every cell's history at a division left the whole
+        # cluster without a predictor at nearly every step of a large one
+        if self._last is not None:
+            xl = np.concatenate([p["x"] if p["x_last"] is None else p["x_last"] for p in packs]) if packs else \
+                np.empty((0, 3))
+            fresh = np.array([p["x_last"] is None for p in packs], dtype=bool)
+        else:
+            xl, fresh = None, None
+        self._build(_store_from_packs(packs, sc), xl)
+        self._fresh = fresh
         self.n_cells_total = int(self.comm.allreduce(self.store.n_cells))
         return len(all_div) + len(all_die)
 
@@ -417,8 +431,13 @@ class GrowingClusterRun(ClusterRun):
                 # (a cut-short step does not shrink the adaptive Δt that follows)
                 dt = min(dt, T.dt_max)
                 step = min(dt, t_decide - t, T.end - t)
+                n_before = self.n_cells_total
                 res, x_new = self.try_step(t, t + step)
                 its = res.newton_its
+                # per attempt: (cells, Δt, accepted, solves, first solve's and all Newton
+                # its): where the iterations go (scripts/bench_growth.py's bins)
+                self.step_stats.append((n_before, step, x_new is not None, getattr(res, "solves", 1),
+                                        getattr(res, "first_solve_its", its), its))
                 if x_new is None:
                     if step * 0.5 < T.dt_min:
                         # the accepted state's pressures (the failed trial set the growth)
@@ -440,6 +459,7 @@ class GrowingClusterRun(ClusterRun):
                     continue
                 k += 1
                 self._last = (self.store.x.copy(), step)
+                self._fresh = None  # every cell has a history now
                 self.store.x[:] = x_new
                 self.store.age[:] = self._ages_at(step)
                 self.store.g[:] = self._g_trial
@@ -522,6 +542,12 @@ class GrowingClusterRun(ClusterRun):
             surfaces.steps = [(float(a), str(b)) for a, b in resume.get("surfaces", [])]
         return series, surfaces
 
+    def request_stop(self, reason: str) -> None:
+        """Ask the run to stop after the step under way, with a checkpoint, as a signal
+        does (safe from another thread, e.g. a benchmark's wall-clock timer); the ranks
+        agree on it at the end of the step."""
+        self._signal = reason
+
     def _install_signal_handlers(self):
         def handler(signum, frame):
             self._signal = signal.Signals(signum).name
@@ -550,6 +576,8 @@ class GrowingClusterRun(ClusterRun):
         packs = []
         for c in range(st.n_cells):
             p = self._pack(c, x_last)
+            if self._fresh is not None and self._fresh[c]:
+                p["x_last"] = None  # a daughter without a history: a restart grows its guess too
             p["parent"], p["birth_time"] = self.lineage[p["id"]][1], self.lineage[p["id"]][2]
             packs.append(p)
         dt_last = self._last[1] if self._last is not None else None
@@ -598,6 +626,8 @@ class GrowingClusterRun(ClusterRun):
                 "newton_its": int(sum(r[8] for r in rows)), "time_h": rows[-1][0] if rows else 0.0,
                 "implied_doubling_time_h": float(np.log(2) / self.rates.growth_rate()),
                 "wall_s": rows[-1][-1] if rows else 0.0, "migrations": self.migrations,
+                "contact_formulation": self.scene.contact.formulation,
+                "active_set_resolves": self.active_set_resolves, "skin_resolves": self.skin_resolves,
                 "active_sets_accepted": self.active_set_accepted, "cycling_sets_accepted": self.cycle_accepted,
                 "cycling_gap_max_nN": self.cycle_gap_max,
                 "shell_pressure_kPa": self.shell_pressure(), "stopped_by": getattr(self, "stopped_by", None),

@@ -110,23 +110,33 @@ class ContactSpec:
                             doc="cluster runs: slave points of the node-to-surface penalty: the surface nodes, "
                                 "or the nodes and every edge midpoint (a coarse edge passing through a face "
                                 "with both end nodes outside is felt; ~4x the contact points)")
+    formulation: str = param("frozen", choices=("smooth", "frozen"),
+                             doc="cluster runs (the growing-cluster scenes set smooth): \"smooth\": every "
+                                 "evaluation measures each slave point "
+                                 "against its closest point afresh, energy κ_p/2 A d² (C¹ where the closest "
+                                 "feature changes; no frozen sets, no re-solves); \"frozen\": each Newton solve "
+                                 "keeps the closest features it started with and the run re-solves until the "
+                                 "set at the solution is that one (freeze_margin, set_tolerance, set_rtol, "
+                                 "cycle_rtol; docs/lifecycle.md#smooth-contact)")
     freeze_margin: float = param(0.4, unit="µm", ge=-1.0,
-                                 doc="nodes closer than this to the other cell when a Newton solve starts keep "
-                                     "their closest feature for the solve (unilateral penalty); < 0: only the "
-                                     "penetrating nodes, as bilateral springs")
+                                 doc="formulation = frozen: nodes closer than this to the other cell when a Newton "
+                                     "solve starts keep their closest feature for the solve (unilateral penalty); "
+                                     "< 0: only the penetrating nodes, as bilateral springs")
     set_tolerance: float = param(0.1, unit="nN", ge=0.0,
-                                 doc="a solve whose active set changed at the solution is accepted when no "
+                                 doc="formulation = frozen: a solve whose active set changed at the solution is "
+                                     "accepted when no "
                                      "nodal contact force moves by more than this with the fresh set "
                                      "(else it is re-solved); 0 = always re-solve")
     set_rtol: float = param(0.02, ge=0.0,
                             doc="... or by no more than this fraction of the largest nodal contact force "
                                 "(re-solves that cycle are accepted up to contact.cycle_rtol of it)")
     max_resolves: int = param(6, ge=0, le=100,
-                              doc="cluster runs: re-solves of a step whose active set changed at the solution "
-                                  "(or whose nodes left the skin); the last one is accepted within cycle_rtol, "
-                                  "else the step is cut")
+                              doc="cluster runs: re-solves of a step whose nodes left the neighbour-list skin "
+                                  "(formulation = frozen: also whose active set changed at the solution; the last "
+                                  "one is accepted within cycle_rtol), else the step is cut")
     cycle_rtol: float = param(0.3, ge=0.0,
-                              doc="a re-solve whose fresh active set was seen before in the step (a node "
+                              doc="formulation = frozen: a re-solve whose fresh active set was seen before in the "
+                                  "step (a node "
                                   "flipping between features) is accepted when no nodal contact force moves "
                                   "by more than this fraction of the largest one")
     max_step: float = param(0.4, unit="µm", gt=0.0,

@@ -93,7 +93,7 @@ class QuasiStaticRun:
         self.store.g[:] = g
         self.elastic.set_growth(self.store.per_tet(g))
 
-    def _before_solve(self, x: np.ndarray) -> None:
+    def _before_solve(self, x: np.ndarray, guess: np.ndarray) -> None:
         """Hook: refresh position-dependent candidates before a solve from x."""
 
     def _after_solve(self, x_new: np.ndarray) -> bool:
@@ -116,10 +116,11 @@ class QuasiStaticRun:
         else:
             guess = x0.copy()
         self._grow_guess(guess, g0)
-        self._before_solve(x0)
+        self._before_solve(x0, guess)
         res = self.solver.solve(guess)
         its, lits = res.newton_its, res.linear_its
-        most = its
+        most = first = its
+        solves = 1
         valid = False
         for _ in range(self.max_resolves + 1):
             if not res.converged:
@@ -128,6 +129,7 @@ class QuasiStaticRun:
                 valid = True
                 break
             res = self.solver.solve(guess)
+            solves += 1
             its += res.newton_its
             lits += res.linear_its
             most = max(most, res.newton_its)
@@ -135,6 +137,7 @@ class QuasiStaticRun:
         # the hardest single solve: the adaptive Δt judges a step by it, since re-solves
         # come from nodes on feature boundaries, not from the step length
         res.max_solve_its = most
+        res.solves, res.first_solve_its = solves, first
         if res.converged and not valid:  # the candidate/active set never settled: cut the step
             res.converged, res.reason = False, f"active set still changing after {self.max_resolves} re-solves"
         if not res.converged:
@@ -144,6 +147,10 @@ class QuasiStaticRun:
     def _trial_growth(self) -> np.ndarray:
         """Every own cell's growth stretch g for the step being tried."""
         return self.store.g
+
+    #: own cells (store order) whose predictor history is their current position (the
+    #: daughters of the last division), or None: _grow_guess grows their guess
+    _fresh: np.ndarray | None = None
 
     def _grow_guess(self, guess: np.ndarray, g0: np.ndarray) -> None:
         """A growth-consistent first guess where the motion predictor has no history (the
@@ -156,8 +163,12 @@ class QuasiStaticRun:
         (confined cells grow less than g), and scaling it again would overlap them."""
         st = self.store
         ratio = self._trial_growth() / g0
-        if self._last is not None or st.n_cells == 0 or np.all(ratio == 1.0):
+        if st.n_cells == 0 or np.all(ratio == 1.0):
             return
+        if self._last is not None:  # only the cells without a history of their own
+            if self._fresh is None or not self._fresh.any():
+                return
+            ratio = np.where(self._fresh, ratio, 1.0)
         ptr = st.node_ptr
         counts = np.diff(ptr)
         cell = np.repeat(np.arange(st.n_cells), counts)

@@ -110,7 +110,14 @@ class TwoCellRun(ClusterRun):
         fc, fa = self.interaction_forces(1)
         pmax = area = 0.0
         xe = self.ext_positions(st.x)
-        if self.contacts:
+        if self.smooth and self.contact_term is not None:
+            t = self.contact_term
+            pen = t.penetration(xe)
+            if pen.size:
+                pmax = float(self.kappa_p * pen.max())
+                two = self.ext_ids[t.slave_cell] == 1  # points of cell 2 against cell 1
+                area = float(t.areas[two & (pen > 0)].sum())
+        elif self.contacts:
             rows2 = set(self.cell_rows(1).tolist())
             for t in self.contacts:
                 pen = t.penetration(xe)

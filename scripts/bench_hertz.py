@@ -49,9 +49,9 @@ def single(spec, strain, steps):
     return out
 
 
-def stack(spec, strain, steps):
+def stack(spec, strain, steps, extra=()):
     sc = load_scene("two_cells", mesh_overrides(spec) + ["growth.law=none", "adhesion.kappa=0", "constraints.fixed=[]",
-                                                         "output.every=0", "loading.duration=1.0"])
+                                                         "output.every=0", "loading.duration=1.0"] + list(extra))
     R = sc.semi_axes()[2]
     run = PlateStackRun(sc, MPI.COMM_SELF, max_travel=2 * strain * 2 * R)
     t0 = time.perf_counter()
@@ -72,6 +72,8 @@ def main():
     ap.add_argument("--stack", nargs="*", default=["3,4,1", "4,8,2", "4,16,2"])
     ap.add_argument("--strain", type=float, default=0.02)
     ap.add_argument("--steps", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], help="scene overrides of the stack (e.g. "
+                    "contact.formulation=frozen)")
     ap.add_argument("--json")
     a = ap.parse_args()
     rows = []
@@ -79,7 +81,7 @@ def main():
         rows.append(single(spec, a.strain, a.steps))
         print(rows[-1]["setup"], spec, [round(v, 4) for v in rows[-1]["ratio"]], flush=True)
     for spec in a.stack:
-        rows.append(stack(spec, a.strain, a.steps))
+        rows.append(stack(spec, a.strain, a.steps, a.set))
         print(rows[-1]["setup"], spec, [round(v, 4) for v in rows[-1]["ratio"]], flush=True)
     print(f"\n| set-up | mesh s,r,c | nodes | " + " | ".join(f"F/F_H at {k + 1}/{a.steps}" for k in range(a.steps))
           + " | wall s |")
@@ -90,7 +92,7 @@ def main():
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps({"commit": git_commit(), "strain": a.strain, "steps": a.steps,
-                                            "rows": rows}, indent=2) + "\n")
+                                            "overrides": a.set, "rows": rows}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

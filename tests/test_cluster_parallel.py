@@ -173,10 +173,12 @@ def test_divisions_deaths_and_apoptotic_removals_are_the_same_on_any_rank_count(
     assert counts[-1] == s_counts[-1]
 
 
-def _pressed(comm):
+def _pressed(comm, formulation="smooth"):
+    extra = [] if formulation == "smooth" else ["contact.formulation=frozen", "contact.cycle_rtol=1",
+                                                 "contact.max_resolves=3"]  # the scene's frozen settings
     sc = load_scene("cluster_pressure", ["confinement.pressure=5", "time.end=4", "cluster.initial_cells=3",
                                          "lifecycle.min_age=2", "growth.duration=2", "output.every=0",
-                                         "checkpoint.every=0"])
+                                         "checkpoint.every=0"] + extra)
     run = GrowingClusterRun(sc, comm)
     try:
         events = run.run(writers=False)
@@ -186,17 +188,20 @@ def _pressed(comm):
         run.destroy()
 
 
-def test_the_servo_shell_is_the_same_on_any_rank_count():
+@pytest.mark.parametrize("formulation", ["smooth", "frozen"])
+def test_the_servo_shell_is_the_same_on_any_rank_count(formulation):
     """The external pressure's shell (collective force sums, extent and centre) on 2-3
     ranks, some owning one cell or none: the event history, the steps and the pressure
     held per step as on one rank, to round-off (before the contact's tie rule, alternating
-    contact sets let round-off pick the member from the third step on)."""
-    events, rows, acc = _pressed(WORLD)
-    s_events, s_rows, s_acc = _serial(_pressed)
+    contact sets let round-off pick the member from the third step on); with both contact
+    formulations."""
+    events, rows, acc = _pressed(WORLD, formulation)
+    s_events, s_rows, s_acc = _serial(lambda comm: _pressed(comm, formulation))
     assert events == s_events
     # changed contact sets accepted (within the set tolerance, or cycling within
-    # contact.cycle_rtol): decided on global maxima and set names, so on any rank count
-    assert acc == s_acc and s_acc[0] > 0
+    # contact.cycle_rtol): decided on global maxima and set names, so on any rank count;
+    # the smooth contact has none to accept
+    assert acc == s_acc and (s_acc[0] > 0 if formulation == "frozen" else s_acc == (0, 0))
     assert len(rows) == len(s_rows) and rows[-1][1] == 5.0
     r, s_r = np.array(rows), np.array(s_rows)
     assert np.array_equal(r[:, :2], s_r[:, :2])

@@ -6,7 +6,7 @@ import pytest
 from hpccell import mesh as M
 from hpccell.cells import CellStore
 from hpccell.neighbours import node_triangle_candidates
-from hpccell.physics.contact import (FACE, TIE, NodeSurfaceContact, _signed_distance_grad, closest_feature,
+from hpccell.physics.contact import (FACE, TIE, VERT0, NodeSurfaceContact, _signed_distance_grad, closest_feature,
                                      face_distance_hessian, snap_feature)
 from tests.test_terms import _check_term
 
@@ -262,3 +262,93 @@ def test_cluster_slave_points_cover_the_surface(quadrature):
             assert len(np.unique(sp["name"][edge])) > 0 and np.all(sp["name"][edge] < 0)
     finally:
         run.destroy()
+
+
+# -- the smooth formulation (contact.formulation = "smooth") ------------------------------
+
+def _smooth_of(*terms):
+    from hpccell.physics.contact import SmoothContact
+    return SmoothContact.from_terms(list(terms))
+
+
+def dented_pair():
+    """The pressed level-1 pair with a pit in cell 1's surface (its node nearest to cell 2
+    pushed 0.6 µm in): cell 2's nearest node is put 0.05 µm under the pit's vertex, its
+    next 0.02 µm under a reflex edge of the pit, so that their closest features are a
+    vertex and an edge (inside a convex surface every closest point is on a face)."""
+    from hpccell.physics.contact import EDGE01, EDGE20, VERT0
+    st = pressed_pair(overlap=0.8, level=1)
+    x = st.x
+    c0, c1 = (x[st.node_ptr[i]:st.node_ptr[i + 1]].mean(axis=0) for i in (0, 1))
+    tris0 = st.tris[st.tri_ptr[0]:st.tri_ptr[1]]
+    surf0 = np.unique(tris0)
+    k = surf0[np.argmin(np.linalg.norm(x[surf0] - c1, axis=1))]
+    u = (c0 - x[k]) / np.linalg.norm(c0 - x[k])
+    x[k] += 0.6 * u
+    surf1 = np.unique(st.tris[st.tri_ptr[1]:st.tri_ptr[2]])
+    s1, s2 = surf1[np.argsort(np.linalg.norm(x[surf1] - x[k], axis=1))[:2]]
+    x[s1] = x[k] + 0.05 * u
+    for j in np.unique(tris0[(tris0 == k).any(axis=1)]):
+        if j == k:
+            continue
+        x[s2] = 0.5 * (x[k] + x[j]) + 0.02 * u
+        act = _smooth_of(contact_of(st, 1, 0)).active(x)
+        f = act[2][np.isin(act[0], np.flatnonzero(np.unique(st.tris[st.tri_ptr[1]:st.tri_ptr[2]]) == s2))]
+        if len(f) and EDGE01 <= f[0] <= EDGE20:
+            return st
+    raise AssertionError("no reflex edge found")  # pragma: no cover
+
+
+@pytest.mark.parametrize("points", ["nodes", "edges"])
+def test_smooth_contact_gradient_and_exact_tangent(points):
+    """κ/2 Σ A d² to the closest point, both directions in one term: gradient and exact
+    tangent by finite differences, at a state whose active set has face, edge and vertex
+    features."""
+    from hpccell.physics.contact import EDGE01, EDGE20, FACE, VERT0
+    st = dented_pair()
+    make = contact_of if points == "nodes" else edge_contact_of
+    t = _smooth_of(make(st, 0, 1), make(st, 1, 0))
+    x = st.x + 1e-4 * np.random.default_rng(11).standard_normal(st.x.shape)
+    af = t.active(x)[2]
+    assert (af == FACE).sum() >= 3 and ((af >= EDGE01) & (af <= EDGE20)).any() and (af >= VERT0).any()
+    _check_term(t, x, h=1e-7)
+
+
+def test_smooth_contact_is_c1_where_the_closest_feature_changes():
+    """Cell 2's node under the pit's vertex walked sideways out of its vertex region over
+    edge and face regions: the closest feature changes, and the force on the node stays
+    Lipschitz with the constant κ A of ½ κ A d² (∇²(½d²) has norm ≤ 1 in the node's
+    position): no step of the path changes it by more than κ A times the step, as a
+    feature change would if the energy had a kink there; the positive semi-definite
+    part is semi-definite."""
+    import scipy.sparse as sp
+    from tests.test_terms import _bind
+    st = dented_pair()
+    t = _smooth_of(contact_of(st, 1, 0))
+    x = st.x.copy()
+    an, at, af, nr, tp = t.active(x)
+    s = an[np.argmax(af >= VERT0)]
+    node = t.pts[s, 0]
+    side = np.cross(nr[np.argmax(af >= VERT0)], [0.3, 0.5, 0.8])
+    side /= np.linalg.norm(side)
+    feats, forces = [], []
+    path = np.linspace(0.0, 0.6, 301)
+    for a in path:
+        y = x.copy()
+        y[node] += a * side
+        r = np.zeros_like(y)
+        t.add_residual(y, r)
+        forces.append(r[node].copy())
+        act = t.active(y)
+        k = np.flatnonzero(act[0] == s)
+        feats.append(int(act[2][k[0]]) if len(k) else -1)
+    assert len(set(feats) - {-1}) >= 2, feats  # the closest feature changed along the path
+    jumps = np.linalg.norm(np.diff(np.array(forces), axis=0), axis=1)
+    bound = t.kappa * t.areas[s] * (path[1] - path[0])
+    assert jumps.min() > 0 and jumps.max() <= bound * (1 + 1e-9)
+    pat = _bind(t, len(x))
+    vals = np.zeros(pat.nnz)
+    t.add_tangent_psd(x, vals)
+    K = sp.csr_matrix((vals, pat.indices, pat.indptr), shape=(3 * len(x),) * 2).toarray()
+    assert abs(K - K.T).max() <= 1e-12 * abs(K).max()
+    assert np.linalg.eigvalsh(K).min() >= -1e-9 * abs(K).max()

@@ -52,7 +52,7 @@ def test_penetration_shrinks_as_the_penalty_grows_and_newton_converges():
     for fac in (10.0, 100.0, 1000.0, 10000.0):
         run, recs = run_two([f"contact.penalty_factor={fac}", "loading.steps=5", "loading.duration=5.0",
                              "adhesion.kappa=0", "output.every=0"])
-        pens.append(max(t.penetration(run.store.x).max() for t in run.contacts))
+        pens.append(run.contact_term.penetration(run.store.x).max())
         assert len(recs) == 5  # finished (a StepFailure would have raised)
         assert sum(r.cuts for r in recs) <= 5  # stiff penalties cut the step where contact spreads
     assert all(a > 3 * b for a, b in zip(pens, pens[1:]))  # ~1/κ over three decades

@@ -209,6 +209,28 @@ def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, 
     dists = np.empty(width)
     scales = np.empty(width)
     points = np.empty((width, 3))
+    # every triangle's bounding sphere (centroid, farthest corner) and scale (longest
+    # edge) at x, for the triangles some point may touch: a triangle whose sphere is
+    # farther than the best distance so far plus its tie width cannot be the closest nor
+    # tie with it, and is skipped without changing the result
+    nt = len(tris)
+    used = np.zeros(nt, dtype=np.bool_)
+    for q in range(len(cand_tri)):
+        used[cand_tri[q]] = True
+    tc = np.empty((nt, 3))
+    tr = np.empty(nt)
+    ts = np.empty(nt)
+    for t in range(nt):
+        if not used[t]:
+            continue
+        a, b, c = x[tris[t, 0]], x[tris[t, 1]], x[tris[t, 2]]
+        for i in range(3):
+            tc[t, i] = (a[i] + b[i] + c[i]) / 3.0
+        r2 = 0.0
+        for v in (a, b, c):
+            r2 = max(r2, (v[0] - tc[t, 0]) ** 2 + (v[1] - tc[t, 1]) ** 2 + (v[2] - tc[t, 2]) ** 2)
+        tr[t] = np.sqrt(r2)
+        ts[t] = np.sqrt(max((b - a) @ (b - a), (c - b) @ (c - b), (a - c) @ (a - c)))
     m = 0
     for k in range(n):
         xa = wts[k, 0] * x[pts[k, 0]] + wts[k, 1] * x[pts[k, 1]]
@@ -219,6 +241,11 @@ def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, 
         best = 1e300
         for j in range(nq):
             t = cand_tri[q0 + j]
+            scales[j] = ts[t]
+            lb = np.sqrt((xa[0] - tc[t, 0]) ** 2 + (xa[1] - tc[t, 1]) ** 2 + (xa[2] - tc[t, 2]) ** 2) - tr[t]
+            if lb > best + 2.0 * TIE * ts[t]:  # farther than the closest so far: not it, nor a tie
+                dists[j] = 1e300
+                continue
             a, b, c = x[tris[t, 0]], x[tris[t, 1]], x[tris[t, 2]]
             f, pt = closest_feature(xa, a, b, c)
             f, pt = snap_feature(xa, a, b, c, f, pt, TIE)
@@ -226,7 +253,6 @@ def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, 
             feats[j] = f
             points[j] = pt
             dists[j] = np.sqrt(d @ d)
-            scales[j] = np.sqrt(max((b - a) @ (b - a), (c - b) @ (c - b), (a - c) @ (a - c)))
             best = min(best, dists[j])
         # the first triangle (in the cell's order) within TIE of the closest
         j = 0
@@ -783,7 +809,343 @@ class ContactBatch(_ActiveSetTerm):
     def _evaluation_set(self, x):
         return self._batch()
 
+    def penetration(self, x) -> np.ndarray:
+        """Penetration of every term's slave points, measured afresh, term after term."""
+        return np.concatenate([t.penetration(x) for t in self.terms]) if self.terms else np.empty(0)
+
     def _kmap(self, st):
         if self._kmap_cache is None:
             self._kmap_cache = self.pattern.element_map(np.column_stack([st[0][st[4]], st[3][st[5]]]))
         return self._kmap_cache
+
+
+# -- the smooth formulation -----------------------------------------------------------------
+#
+# The frozen formulation above fixes each node's closest feature (and, for an edge or a
+# vertex, its pseudo-normal ν and edge parameter) for a whole Newton solve, and the run
+# re-solves until the set at the solution is the one it was solved with. The smooth one
+# measures every slave point against its closest point afresh at every evaluation, and
+# its energy is the penalty on the squared Euclidean distance to that point,
+#
+#     E = κ_p/2 Σ_a A_a d_a²   over the penetrating points (sign from the pseudo-normal),
+#
+# which is the same law (π = d) but a function that is continuously differentiable where
+# the closest feature changes: the squared distance to a triangle is C¹ across its face,
+# edge and vertex regions, and it is zero with a zero gradient where a point enters or
+# leaves contact. So one Newton solve sees one C¹ energy, with its exact Hessian; no set
+# is frozen and none is re-solved. (The gradient still turns where the closest triangle
+# changes inside the other cell, on the bisector of a convex edge: by the dihedral angle,
+# times κ_p d, which is small at the penetrations a penalty allows.)
+
+
+@njit(cache=True)
+def _closest_point(p, feature, tpar):
+    """(closest point p* of the triangle p[1:4] for the feature, its nodes i, j in p and the
+    edge parameter τ: p* = (1 − τ) p[i] + τ p[j]; a vertex has i = j, τ = 0)."""
+    if feature >= VERT0:
+        i = 1 + feature - VERT0
+        return p[i].copy(), i, i, 0.0
+    if feature == EDGE01:
+        i, j = 1, 2
+    elif feature == EDGE12:
+        i, j = 2, 3
+    else:
+        i, j = 3, 1
+    return (1.0 - tpar) * p[i] + tpar * p[j], i, j, tpar
+
+
+@njit(cache=True)
+def smooth_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, r, want_grad):
+    """κ_p/2 Σ A d² over an active set of penetrating points (:func:`find_active` at x,
+    margin 0) and, with ``want_grad``, its gradient into r: a face's d is the plane
+    distance n̂·(x − t0) (its gradient as in :func:`_signed_distance_grad`), an edge's or
+    vertex's the distance to the closest point p*, whose gradient is κ A (x − p*) on the
+    slave point and −κ A (1 − τ)(x − p*), −κ A τ (x − p*) on the edge's ends (τ is optimal,
+    so its own variation does not enter)."""
+    p = np.empty((4, 3))
+    g = np.empty((4, 3))
+    e = 0.0
+    for m in range(len(act_node)):
+        s = act_node[m]
+        a0, a1 = pts[s, 0], pts[s, 1]
+        w0, w1 = wts[s, 0], wts[s, 1]
+        t = act_tri[m]
+        p[0] = w0 * x[a0] + w1 * x[a1]
+        for k in range(3):
+            p[1 + k] = x[tris[t, k]]
+        A = areas[s]
+        f = act_feat[m]
+        if f == FACE:
+            dist = _signed_distance_grad(p, FACE, act_nrm[m], 0.0, g)
+            e += 0.5 * kappa * A * dist * dist
+            if want_grad:
+                c = kappa * A * dist
+                r[a0] += (c * w0) * g[0]
+                if w1 != 0.0:
+                    r[a1] += (c * w1) * g[0]
+                for k in range(3):
+                    r[tris[t, k]] += c * g[1 + k]
+            continue
+        ps, i, j, tau = _closest_point(p, f, act_t[m])
+        d = p[0] - ps
+        e += 0.5 * kappa * A * (d @ d)
+        if want_grad:
+            c = kappa * A * d
+            r[a0] += w0 * c
+            if w1 != 0.0:
+                r[a1] += w1 * c
+            if i == j:
+                r[tris[t, i - 1]] -= c
+            else:
+                r[tris[t, i - 1]] -= (1.0 - tau) * c
+                r[tris[t, j - 1]] -= tau * c
+    return e
+
+
+@njit(cache=True)
+def _edge_hessian(d, e, tau, h, psd):
+    """Hessian (9 × 9 over (x, p_i, p_j)) of ½ min_τ |x − p_i − τ (p_j − p_i)|² at the
+    optimal τ (interior of the edge), with r = x − p* = d and e = p_j − p_i: with
+    J = [I, −(1 − τ) I, −τ I] and v = (−e, (1 − τ) e + r, τ e − r) (∂²φ/∂τ∂y),
+    H = JᵀJ − v vᵀ / |e|² (the optimal τ eliminated). ``psd``: Jᵀ (I − ê êᵀ) J, the part
+    without the terms in r (positive semi-definite)."""
+    c = np.array([1.0, -(1.0 - tau), -tau])
+    ee = e @ e
+    v = np.empty(9)
+    for k in range(3):
+        v[k] = -e[k]
+        v[3 + k] = (1.0 - tau) * e[k] + (0.0 if psd else d[k])
+        v[6 + k] = tau * e[k] - (0.0 if psd else d[k])
+    for bi in range(3):
+        for bj in range(3):
+            cij = c[bi] * c[bj]
+            for k in range(3):
+                for q in range(3):
+                    h[3 * bi + k, 3 * bj + q] = (cij if k == q else 0.0) - v[3 * bi + k] * v[3 * bj + q] / ee
+
+
+@njit(cache=True)
+def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, pvals, kmap,
+                    want_exact, want_psd):
+    """The Hessian of :func:`smooth_energy_grad`'s energy into ``vals`` (``want_exact``)
+    and its positive semi-definite part into ``pvals`` (``want_psd``), each entry's
+    (12 × 12) block over (slave point, t0, t1, t2) expanded onto the element (a0, a1, t0,
+    t1, t2) with the slave point's weights (kmap: (m, 15 * 15)). A face: κ A (∇Δ∇Δᵀ +
+    Δ ∇²Δ) exactly, κ A ∇Δ∇Δᵀ as its part; an edge: :func:`_edge_hessian`; a vertex:
+    κ A [I −I; −I I] (exact and semi-definite)."""
+    pr = np.empty((4, 3))
+    gr = np.empty((4, 3))
+    h = np.empty((12, 12))
+    hp = np.empty((12, 12))
+    hf = np.empty((12, 12))
+    h9 = np.empty((9, 9))
+    work = np.empty((14, 3, 3))
+    we = np.empty(5)
+    blk = np.array([0, 0, 1, 2, 3])
+    loc = np.empty(3, dtype=np.int64)
+    for m in range(len(act_node)):
+        s = act_node[m]
+        a0, a1 = pts[s, 0], pts[s, 1]
+        we[0], we[1] = wts[s, 0], wts[s, 1]
+        we[2] = we[3] = we[4] = 1.0
+        t = act_tri[m]
+        for c in range(3):
+            pr[0, c] = we[0] * x[a0, c] + we[1] * x[a1, c]
+            for k in range(3):
+                pr[1 + k, c] = x[tris[t, k], c]
+        kA = kappa * areas[s]
+        f = act_feat[m]
+        for row in range(12):
+            for col in range(12):
+                h[row, col] = 0.0
+                hp[row, col] = 0.0
+        if f == FACE:
+            dist = _signed_distance_grad(pr, FACE, act_nrm[m], 0.0, gr)
+            if want_exact:
+                face_distance_hessian(pr, hf, work)
+            for row in range(12):
+                for col in range(12):
+                    gg = kA * gr[row // 3, row % 3] * gr[col // 3, col % 3]
+                    hp[row, col] = gg
+                    if want_exact:
+                        h[row, col] = gg + kA * dist * hf[row, col]
+        else:
+            ps, i, j, tau = _closest_point(pr, f, act_t[m])
+            if i == j:  # a vertex: ½|x − p_v|²
+                for k in range(3):
+                    h[k, k] = h[3 * i + k, 3 * i + k] = kA
+                    h[k, 3 * i + k] = h[3 * i + k, k] = -kA
+                for row in range(12):
+                    for col in range(12):
+                        hp[row, col] = h[row, col]
+            else:
+                loc[0], loc[1], loc[2] = 0, i, j
+                d = pr[0] - ps
+                ev = pr[j] - pr[i]
+                for pass_ in range(2):
+                    psd = pass_ == 1
+                    if (not psd and not want_exact) or (psd and not want_psd):
+                        continue
+                    _edge_hessian(d, ev, tau, h9, psd)
+                    out = hp if psd else h
+                    for bi in range(3):
+                        for bj in range(3):
+                            for k in range(3):
+                                for q in range(3):
+                                    out[3 * loc[bi] + k, 3 * loc[bj] + q] = kA * h9[3 * bi + k, 3 * bj + q]
+        for p in range(5):
+            if we[p] == 0.0:
+                continue
+            for q in range(5):
+                if we[q] == 0.0:
+                    continue
+                wpq = we[p] * we[q]
+                for i2 in range(3):
+                    for j2 in range(3):
+                        pos = kmap[m, (3 * p + i2) * 15 + 3 * q + j2]
+                        if want_exact:
+                            vals[pos] += wpq * h[3 * blk[p] + i2, 3 * blk[q] + j2]
+                        if want_psd:
+                            pvals[pos] += wpq * hp[3 * blk[p] + i2, 3 * blk[q] + j2]
+
+
+class SmoothContact(Term):
+    """The smooth contact formulation (``contact.formulation = "smooth"``): slave points
+    (``pts`` (n, 2) node pairs with ``wts`` (n, 2), tributary ``areas``) against master
+    triangles ``tris`` (every master surface once, closed and outward), with each point's
+    candidate triangles (CSR ``cand_ptr``, ``cand_tri``) and the surfaces' connectivity
+    (``topology`` = (edges, edge id of each triangle's edges, vertices, triangles in
+    vertex ids), as :func:`edge_topology` gives for them all). At every new position one
+    compiled search finds each point's closest feature (:func:`find_active`, with the
+    pseudo-normals of every master surface); its penetrating points carry κ_p/2 A d²
+    (:func:`smooth_energy_grad`, :func:`smooth_tangents`). ``slave_cell``: the cell of
+    each point (any numbering; for measurements per cell)."""
+
+    name = "contact"
+
+    def __init__(self, pts, wts, areas, cand_ptr, cand_tri, tris, topology, penalty: float, slave_cell=None):
+        if penalty <= 0:
+            raise ValueError("contact penalty must be > 0")
+        self.pts = np.ascontiguousarray(pts, dtype=np.int64).reshape(-1, 2)
+        self.wts = np.ascontiguousarray(wts, dtype=float).reshape(-1, 2)
+        self.areas = np.ascontiguousarray(areas, dtype=float)
+        self.cand_ptr = np.ascontiguousarray(cand_ptr, dtype=np.int64)
+        self.cand_tri = np.ascontiguousarray(cand_tri, dtype=np.int64)
+        self.tris = np.ascontiguousarray(tris, dtype=np.int64).reshape(-1, 3)
+        self.n_edges, edge_of, verts, local = topology
+        self.n_edges = int(self.n_edges)
+        self.edge_of = np.ascontiguousarray(edge_of, dtype=np.int64).reshape(-1, 3)
+        self.local = np.ascontiguousarray(local, dtype=np.int64).reshape(-1, 3)
+        self.n_verts = len(verts)
+        self.kappa = float(penalty)
+        self.slave_cell = None if slave_cell is None else np.asarray(slave_cell)
+        self._dep = np.unique(np.concatenate([self.pts.ravel(), self.tris.ravel()]))
+        self._found = (None, None)
+        self._kmap_cache = (None, None)
+
+    @classmethod
+    def from_terms(cls, terms):
+        """The points, candidates and master surfaces (each once) of
+        :class:`NodeSurfaceContact` terms, as one smooth term."""
+        ts = [t for t in terms if len(t.cand_tri)]
+        if not ts:
+            raise ValueError("smooth contact: no term with candidates")
+        if len({t.kappa for t in ts}) > 1:
+            raise ValueError("smooth contact: every pair needs the same penalty")
+        surf: dict = {}  # a master surface (its first node, size) -> its triangle offset
+        tris, edge_of, local, verts = [], [], [], []
+        n_tri = n_edge = 0
+        for t in ts:
+            key = (int(t.tris.min()), len(t.tris))
+            if key in surf:
+                continue
+            surf[key] = n_tri
+            ne, eo, vs, lo = t._topology
+            tris.append(t.tris)
+            edge_of.append(eo + n_edge)
+            local.append(lo + sum(len(v) for v in verts))
+            verts.append(vs)
+            n_tri += len(t.tris)
+            n_edge += ne
+        cand_ptr = np.zeros(sum(len(t.pts) for t in ts) + 1, np.int64)
+        np.cumsum(np.concatenate([np.diff(t.cand_ptr) for t in ts]), out=cand_ptr[1:])
+        cand_tri = np.concatenate([t.cand_tri + surf[(int(t.tris.min()), len(t.tris))] for t in ts])
+        return cls(np.concatenate([t.pts for t in ts]), np.concatenate([t.wts for t in ts]),
+                   np.concatenate([t.areas for t in ts]), cand_ptr, cand_tri, np.concatenate(tris),
+                   (n_edge, np.concatenate(edge_of), np.concatenate(verts), np.concatenate(local)), ts[0].kappa)
+
+    def node_pairs(self):
+        k = np.repeat(np.arange(len(self.pts)), np.diff(self.cand_ptr))
+        return _candidate_couplings(self.pts, k, self.tris[self.cand_tri])
+
+    def bind(self, pattern):
+        self.pattern = pattern
+        self._kmap_cache = (None, None)
+
+    def active(self, x):
+        """The penetrating points at x with their closest features (cached for the last
+        positions searched): (point, triangle, feature, pseudo-normal, edge parameter)."""
+        xd = x[self._dep]
+        last_x, last = self._found
+        if last_x is not None and np.array_equal(last_x, xd):
+            return last
+        fn, en, vn = _pseudo_normals(x, self.tris, self.edge_of, self.local, self.n_edges, self.n_verts)
+        found = find_active(x, self.pts, self.wts, self.cand_ptr, self.cand_tri, self.tris, self.local,
+                            fn, en, vn, self.edge_of)
+        self._found = (xd, found)
+        return found
+
+    def _kmap(self, act):
+        key, kmap = self._kmap_cache
+        ent = np.column_stack([act[0], act[1]])
+        if key is not None and np.array_equal(key, ent):
+            return kmap
+        kmap = self.pattern.element_map(np.column_stack([self.pts[act[0]], self.tris[act[1]]]))
+        self._kmap_cache = (ent, kmap)
+        return kmap
+
+    def energy(self, x):
+        if not len(self.pts):
+            return 0.0
+        return smooth_energy_grad(x, self.pts, self.wts, self.areas, self.tris, *self.active(x), self.kappa,
+                                  np.empty((0, 3)), False)
+
+    def add_residual(self, x, r):
+        if len(self.pts):
+            smooth_energy_grad(x, self.pts, self.wts, self.areas, self.tris, *self.active(x), self.kappa, r, True)
+        return True
+
+    def _tangents(self, x, vals, pvals, exact, psd):
+        if not len(self.pts):
+            return
+        act = self.active(x)
+        if not len(act[0]):
+            return
+        smooth_tangents(x, self.pts, self.wts, self.areas, self.tris, *act, self.kappa, vals, pvals, self._kmap(act),
+                        exact, psd)
+
+    def add_tangent(self, x, vals):
+        self._tangents(x, vals, vals, True, False)
+
+    def add_tangent_psd(self, x, vals):
+        self._tangents(x, vals, vals, False, True)
+
+    def add_tangents(self, x, vals, pvals):
+        self._tangents(x, vals, pvals, True, True)
+
+    def penetration(self, x) -> np.ndarray:
+        """Penetration d of every slave point (µm; 0 where not in contact)."""
+        an, at, af, nr, tp = self.active(x)
+        out = np.zeros(len(self.pts))
+        p = np.empty((4, 3))
+        g = np.empty((4, 3))
+        for m in range(len(an)):
+            s = an[m]
+            p[0] = self.wts[s, 0] * x[self.pts[s, 0]] + self.wts[s, 1] * x[self.pts[s, 1]]
+            p[1:] = x[self.tris[at[m]]]
+            if af[m] == FACE:
+                out[s] = -_signed_distance_grad(p, FACE, nr[m], 0.0, g)
+            else:
+                ps = _closest_point(p, af[m], tp[m])[0]
+                out[s] = np.linalg.norm(p[0] - ps)
+        return out
