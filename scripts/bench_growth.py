@@ -125,12 +125,14 @@ def plot(rows: list, path: str) -> None:
             continue
         n = [(x["bin"][0] * x["bin"][1]) ** 0.5 for x in b]
         ax[0].loglog(n, [x["ms_per_cell_per_hour"] for x in b], "o-", label=f"{r['ranks']} rank(s)")
-        ax[1].semilogx(n, [x["its_per_step"] for x in b], "o-", label=f"{r['ranks']} rank(s)")
+        line, = ax[1].semilogx(n, [x["its_per_step"] for x in b], "o-", label=f"{r['ranks']} rank(s), per step")
+        ax[1].semilogx(n, [x["its_per_half_hour"] for x in b], "s--", color=line.get_color(),
+                       label=f"{r['ranks']} rank(s), per 0.5 h simulated")
     ax[0].axhline(PHYSICELL_MS, color="k", ls="--", lw=0.8, label="PhysiCell, 10⁴ agents (3.7 ms)")
     ax[0].set_xlabel("cells (bin's geometric centre)")
     ax[0].set_ylabel("ms per cell per simulated hour")
     ax[1].set_xlabel("cells (bin's geometric centre)")
-    ax[1].set_ylabel("Newton iterations per step")
+    ax[1].set_ylabel("Newton iterations")
     for x in ax:
         x.grid(True, which="both", alpha=0.3)
         x.legend()
@@ -153,8 +155,11 @@ def main():
                     help="seconds per run; the run then stops after its current step (killed 600 s later)")
     ap.add_argument("--json")
     ap.add_argument("--plot", help="PNG of ms per cell per simulated hour and Newton its per step against N")
+    ap.add_argument("--replot", metavar="JSON", help="only redraw --plot from a JSON this script wrote")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.replot:
+        return plot(json.loads(Path(a.replot).read_text())["rows"], a.plot or "bench_growth.png")
     if a.end is None and a.scene == "cluster":
         a.end = 240.0
     if a.worker:
