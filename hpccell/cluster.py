@@ -303,7 +303,6 @@ class ClusterRun(QuasiStaticRun):
         global ids, then slave point, then triangle: the order of the frozen formulation's
         terms): the slave points, their candidates as triangles of ``ext_tris`` (every own
         and ghost surface, with its cached connectivity)."""
-        self.contact_term = None
         if not len(key):
             return
         new = np.r_[True, (key[1:] != key[:-1]) | (cand_pts[1:] != cand_pts[:-1])]
@@ -610,11 +609,8 @@ class ClusterRun(QuasiStaticRun):
         cells = keep + [p for q in got for p in q]
         cells.sort(key=lambda p: p["id"])
         store = _store_from_packs(cells, self.scene)
-        xl = np.concatenate([p["x"] if p["x_last"] is None else p["x_last"] for p in cells]) \
-            if cells and self._last is not None else (np.empty((0, 3)) if self._last is not None else None)
+        xl, self._fresh = pack_history(cells, self._last is not None)
         self._build(store, xl)
-        mask = np.array([p["x_last"] is None for p in cells], dtype=bool)
-        self._fresh = mask if self._last is not None and mask.any() else None
         self.migrations += 1
         self.cells_moved += moved
         ev.end()
@@ -644,6 +640,19 @@ class ClusterRun(QuasiStaticRun):
         if self.exchange is not None:
             self.exchange.destroy()
         super().destroy()
+
+
+def pack_history(cells: list[dict], has_history: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The predictor's last positions of packed cells in their order (a pack without
+    ``x_last``, a daughter that has none yet, at rest: its positions) and which cells
+    those are (None when none is), for a run that has a history (``has_history``);
+    (None, None) otherwise."""
+    if not has_history:
+        return None, None
+    xl = np.concatenate([p["x"] if p["x_last"] is None else p["x_last"] for p in cells]) if cells else \
+        np.empty((0, 3))
+    fresh = np.array([p["x_last"] is None for p in cells], dtype=bool)
+    return xl, (fresh if fresh.any() else None)
 
 
 def _store_from_packs(cells: list[dict], scene: Scene) -> CellStore:

@@ -30,7 +30,7 @@ from hpccell import __version__
 from hpccell import checkpoint as ckpt
 from hpccell import lifecycle as lc
 from hpccell import mesh as meshmod
-from hpccell.cluster import ClusterRun, _store_from_packs, initial_parts
+from hpccell.cluster import ClusterRun, _store_from_packs, initial_parts, pack_history
 from hpccell.parallel import Log, on_root
 from hpccell.petsc import event
 from hpccell.physics.base import TermContext
@@ -115,11 +115,9 @@ class GrowingClusterRun(ClusterRun):
             self.migrations = int(m.get("migrations", 0))
             has_last = m["dt_last"] is not None
             self._last = (None, m["dt_last"]) if has_last else None
-            xl = np.concatenate([p["x"] if p["x_last"] is None else p["x_last"] for p in packs]) \
-                if has_last and packs else (np.empty((0, 3)) if has_last else None)
+            xl, fresh = pack_history(packs, has_last)
             self._build(_store_from_packs(packs, sc), xl)
-            fresh = np.array([p["x_last"] is None for p in packs], dtype=bool)
-            self._fresh = fresh if has_last and fresh.any() else None
+            self._fresh = fresh
 
     def _extra_terms(self, store) -> list:
         """The confining shell on every own surface node: rigid (``confinement.shell_radius``
@@ -354,12 +352,7 @@ class GrowingClusterRun(ClusterRun):
         # rest (its positions as the last ones) and its first guess is grown instead
         # (_grow_guess). Dropping every cell's history at a division left the whole
         # cluster without a predictor at nearly every step of a large one
-        if self._last is not None:
-            xl = np.concatenate([p["x"] if p["x_last"] is None else p["x_last"] for p in packs]) if packs else \
-                np.empty((0, 3))
-            fresh = np.array([p["x_last"] is None for p in packs], dtype=bool)
-        else:
-            xl, fresh = None, None
+        xl, fresh = pack_history(packs, self._last is not None)
         self._build(_store_from_packs(packs, sc), xl)
         self._fresh = fresh
         self.n_cells_total = int(self.comm.allreduce(self.store.n_cells))

@@ -21,6 +21,8 @@ iterations; the run then re-solves until the set at the solution is the frozen o
 """
 from __future__ import annotations
 
+from abc import abstractmethod
+
 import numpy as np
 from numba import njit
 
@@ -337,6 +339,34 @@ def _pseudo_normals(x, tris, edge_of, local, n_edges, n_verts):
     return fn, en, vn
 
 
+@njit(cache=True, inline="always")
+def _entry_points(x, pts, wts, tris, s, t, p):
+    """p (4, 3) = (slave point s as its weighted nodes, triangle t's three corners)."""
+    w0, w1 = wts[s, 0], wts[s, 1]
+    a0, a1 = pts[s, 0], pts[s, 1]
+    for c in range(3):
+        p[0, c] = w0 * x[a0, c] + w1 * x[a1, c]
+        for k in range(3):
+            p[1 + k, c] = x[tris[t, k], c]
+
+
+@njit(cache=True, inline="always")
+def _scatter_weighted(vals, kmap, m, we, blk, h):
+    """Add entry m's (12 × 12) block h over (slave point, t0, t1, t2) into vals, expanded
+    onto the element (a0, a1, t0, t1, t2) with the slave point's weights ``we`` (kmap:
+    (m, 15 * 15); blk maps the element's five nodes to h's four)."""
+    for p in range(5):
+        if we[p] == 0.0:
+            continue
+        for q in range(5):
+            if we[q] == 0.0:
+                continue
+            wpq = we[p] * we[q]
+            for i in range(3):
+                for j in range(3):
+                    vals[kmap[m, (3 * p + i) * 15 + 3 * q + j]] += wpq * h[3 * blk[p] + i, 3 * blk[q] + j]
+
+
 @njit(cache=True)
 def contact_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, r, want_grad,
                         clip=True):
@@ -348,9 +378,7 @@ def contact_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, a
         a0, a1 = pts[s, 0], pts[s, 1]
         w0, w1 = wts[s, 0], wts[s, 1]
         t = act_tri[m]
-        p[0] = w0 * x[a0] + w1 * x[a1]
-        for k in range(3):
-            p[1 + k] = x[tris[t, k]]
+        _entry_points(x, pts, wts, tris, s, t, p)
         dist = _signed_distance_grad(p, act_feat[m], act_nrm[m], act_t[m], g)
         if clip and dist >= 0.0:
             continue
@@ -373,10 +401,7 @@ def active_distances(x, pts, wts, tris, act_node, act_tri, act_feat, act_nrm, ac
     g = np.empty((4, 3))
     out = np.empty(len(act_node))
     for m in range(len(act_node)):
-        s = act_node[m]
-        p[0] = wts[s, 0] * x[pts[s, 0]] + wts[s, 1] * x[pts[s, 1]]
-        for k in range(3):
-            p[1 + k] = x[tris[act_tri[m], k]]
+        _entry_points(x, pts, wts, tris, act_node[m], act_tri[m], p)
         out[m] = _signed_distance_grad(p, act_feat[m], act_nrm[m], act_t[m], g)
     return out
 
@@ -513,14 +538,9 @@ def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
     blk = np.array([0, 0, 1, 2, 3])
     for m in range(len(act_node)):
         s = act_node[m]
-        a0, a1 = pts[s, 0], pts[s, 1]
         we[0], we[1] = wts[s, 0], wts[s, 1]
         we[2] = we[3] = we[4] = 1.0
-        t = act_tri[m]
-        for c in range(3):
-            pr[0, c] = we[0] * x[a0, c] + we[1] * x[a1, c]
-            for k in range(3):
-                pr[1 + k, c] = x[tris[t, k], c]
+        _entry_points(x, pts, wts, tris, s, act_tri[m], pr)
         A = areas[s]
         # an edge or vertex feature's Δ = ν·(x − p*) is linear in the positions (ν and
         # the edge parameter frozen): its Hessian is κ A ∇Δ ∇Δᵀ exactly
@@ -540,16 +560,7 @@ def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
             for row in range(12):
                 for col in range(12):
                     h[row, col] = kappa * A * (gr[row // 3, row % 3] * gr[col // 3, col % 3] + dist * hf[row, col])
-        for p in range(5):
-            if we[p] == 0.0:
-                continue
-            for q in range(5):
-                if we[q] == 0.0:
-                    continue
-                wpq = we[p] * we[q]
-                for i in range(3):
-                    for j in range(3):
-                        vals[kmap[m, (3 * p + i) * 15 + 3 * q + j]] += wpq * h[3 * blk[p] + i, 3 * blk[q] + j]
+        _scatter_weighted(vals, kmap, m, we, blk, h)
 
 
 class _ActiveSetTerm(Term):
@@ -560,11 +571,13 @@ class _ActiveSetTerm(Term):
 
     terms: list = []
 
+    @abstractmethod
     def _evaluation_set(self, x):
-        raise NotImplementedError
+        """The set to evaluate at x (the tuple above), or None."""
 
+    @abstractmethod
     def _kmap(self, st):
-        raise NotImplementedError
+        """The set's positions in the tangent's values ((m, 15 * 15))."""
 
     def energy(self, x):
         st = self._evaluation_set(x)
@@ -870,9 +883,7 @@ def smooth_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, ac
         a0, a1 = pts[s, 0], pts[s, 1]
         w0, w1 = wts[s, 0], wts[s, 1]
         t = act_tri[m]
-        p[0] = w0 * x[a0] + w1 * x[a1]
-        for k in range(3):
-            p[1 + k] = x[tris[t, k]]
+        _entry_points(x, pts, wts, tris, s, t, p)
         A = areas[s]
         f = act_feat[m]
         if f == FACE:
@@ -945,14 +956,9 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
     loc = np.empty(3, dtype=np.int64)
     for m in range(len(act_node)):
         s = act_node[m]
-        a0, a1 = pts[s, 0], pts[s, 1]
         we[0], we[1] = wts[s, 0], wts[s, 1]
         we[2] = we[3] = we[4] = 1.0
-        t = act_tri[m]
-        for c in range(3):
-            pr[0, c] = we[0] * x[a0, c] + we[1] * x[a1, c]
-            for k in range(3):
-                pr[1 + k, c] = x[tris[t, k], c]
+        _entry_points(x, pts, wts, tris, s, act_tri[m], pr)
         kA = kappa * areas[s]
         f = act_feat[m]
         for row in range(12):
@@ -993,20 +999,10 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
                             for k in range(3):
                                 for q in range(3):
                                     out[3 * loc[bi] + k, 3 * loc[bj] + q] = kA * h9[3 * bi + k, 3 * bj + q]
-        for p in range(5):
-            if we[p] == 0.0:
-                continue
-            for q in range(5):
-                if we[q] == 0.0:
-                    continue
-                wpq = we[p] * we[q]
-                for i2 in range(3):
-                    for j2 in range(3):
-                        pos = kmap[m, (3 * p + i2) * 15 + 3 * q + j2]
-                        if want_exact:
-                            vals[pos] += wpq * h[3 * blk[p] + i2, 3 * blk[q] + j2]
-                        if want_psd:
-                            pvals[pos] += wpq * hp[3 * blk[p] + i2, 3 * blk[q] + j2]
+        if want_exact:
+            _scatter_weighted(vals, kmap, m, we, blk, h)
+        if want_psd:
+            _scatter_weighted(pvals, kmap, m, we, blk, hp)
 
 
 class SmoothContact(Term):
