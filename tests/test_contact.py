@@ -352,3 +352,45 @@ def test_smooth_contact_is_c1_where_the_closest_feature_changes():
     K = sp.csr_matrix((vals, pat.indices, pat.indptr), shape=(3 * len(x),) * 2).toarray()
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()
     assert np.linalg.eigvalsh(K).min() >= -1e-9 * abs(K).max()
+
+
+def _closest_by_brute_force(t, x):
+    """find_active's answer the plain way: every candidate's closest feature (snapped),
+    the first candidate within TIE of the nearest, the sign by its pseudo-normal."""
+    from hpccell.physics.contact import EDGE01, _pseudo_normals
+    fn, en, vn = _pseudo_normals(x, t.tris, t.edge_of, t.local, t.n_edges, t.n_verts)
+    out = []
+    for k in range(len(t.pts)):
+        xa = t.wts[k, 0] * x[t.pts[k, 0]] + t.wts[k, 1] * x[t.pts[k, 1]]
+        found = []
+        for q in range(t.cand_ptr[k], t.cand_ptr[k + 1]):
+            tri = t.cand_tri[q]
+            a, b, c = (x[i] for i in t.tris[tri])
+            f, p = snap_feature(xa, a, b, c, *closest_feature(xa, a, b, c), TIE)
+            scale = max(np.linalg.norm(b - a), np.linalg.norm(c - b), np.linalg.norm(a - c))
+            found.append((np.linalg.norm(xa - p), scale, tri, f, p))
+        if not found:
+            continue
+        best = min(d for d, *_ in found)
+        d, _, tri, f, p = next(e for e in found if e[0] <= best + TIE * e[1])
+        nrm = fn[tri] if f == FACE else vn[t.local[tri, f - VERT0]] if f >= VERT0 else en[t.edge_of[tri, f - EDGE01]]
+        if (xa - p) @ nrm < 0.0:
+            out.append((k, tri, f))
+    return out
+
+
+@pytest.mark.parametrize("points", ["nodes", "edges"])
+def test_smooth_search_finds_what_a_brute_force_search_finds(points):
+    """The compiled search (scalar screening, the nearest bounding sphere first, pruning,
+    then the winner's exact feature) against the plain one, with many candidates per
+    point (a 3 µm reach) on the dented pair, jittered: the same penetrating points, the
+    same triangles and features."""
+    st = dented_pair()
+    make = contact_of if points == "nodes" else edge_contact_of
+    t = _smooth_of(make(st, 0, 1, reach=3.0), make(st, 1, 0, reach=3.0))
+    assert np.diff(t.cand_ptr).max() >= 20
+    for seed in range(3):
+        x = st.x + 0.05 * np.random.default_rng(seed).standard_normal(st.x.shape)
+        an, at, af = t.active(x)[:3]
+        assert len(an) >= 5
+        assert list(zip(an.tolist(), at.tolist(), af.tolist())) == _closest_by_brute_force(t, x)

@@ -191,6 +191,55 @@ def snap_feature(x, a, b, c, f, pt, tol):
 
 
 @njit(cache=True)
+def _dist2(x, t0, t1, t2, px, py, pz):
+    """Squared distance from (px, py, pz) to the triangle of the rows t0, t1, t2 of x:
+    :func:`closest_feature`'s regions in scalars (no temporaries; the search screens
+    every candidate with it)."""
+    ax, ay, az = x[t0, 0], x[t0, 1], x[t0, 2]
+    abx, aby, abz = x[t1, 0] - ax, x[t1, 1] - ay, x[t1, 2] - az
+    acx, acy, acz = x[t2, 0] - ax, x[t2, 1] - ay, x[t2, 2] - az
+    apx, apy, apz = px - ax, py - ay, pz - az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0.0 and d2 <= 0.0:
+        return apx * apx + apy * apy + apz * apz
+    bpx, bpy, bpz = px - x[t1, 0], py - x[t1, 1], pz - x[t1, 2]
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0.0 and d4 <= d3:
+        return bpx * bpx + bpy * bpy + bpz * bpz
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        v = d1 / (d1 - d3)
+        qx, qy, qz = apx - v * abx, apy - v * aby, apz - v * abz
+        return qx * qx + qy * qy + qz * qz
+    cpx, cpy, cpz = px - x[t2, 0], py - x[t2, 1], pz - x[t2, 2]
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0.0 and d5 <= d6:
+        return cpx * cpx + cpy * cpy + cpz * cpz
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = d2 / (d2 - d6)
+        qx, qy, qz = apx - w * acx, apy - w * acy, apz - w * acz
+        return qx * qx + qy * qy + qz * qz
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        qx = bpx - w * (x[t2, 0] - x[t1, 0])
+        qy = bpy - w * (x[t2, 1] - x[t1, 1])
+        qz = bpz - w * (x[t2, 2] - x[t1, 2])
+        return qx * qx + qy * qy + qz * qz
+    denom = 1.0 / (va + vb + vc)
+    v = vb * denom
+    w = vc * denom
+    qx = apx - abx * v - acx * w
+    qy = apy - aby * v - acy * w
+    qz = apz - abz * v - acz * w
+    return qx * qx + qy * qy + qz * qz
+
+
+@njit(cache=True)
 def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert, edge_of,
                 margin=0.0):
     """For each slave point: closest candidate triangle, feature and sign; returns the
@@ -234,33 +283,52 @@ def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, 
         tr[t] = np.sqrt(r2)
         ts[t] = np.sqrt(max((b - a) @ (b - a), (c - b) @ (c - b), (a - c) @ (a - c)))
     m = 0
+    xa = np.empty(3)
     for k in range(n):
-        xa = wts[k, 0] * x[pts[k, 0]] + wts[k, 1] * x[pts[k, 1]]
         q0 = cand_ptr[k]
         nq = cand_ptr[k + 1] - q0
         if nq == 0:
             continue
+        i0, i1, w0, w1 = pts[k, 0], pts[k, 1], wts[k, 0], wts[k, 1]
+        px = w0 * x[i0, 0] + w1 * x[i1, 0]
+        py = w0 * x[i0, 1] + w1 * x[i1, 1]
+        pz = w0 * x[i0, 2] + w1 * x[i1, 2]
+        xa[0], xa[1], xa[2] = px, py, pz
+        # screening, in scalars: the candidate with the nearest bounding sphere first (a
+        # tight bound early prunes the rest), then the others; the distances decide the
+        # closest triangle and its ties as before; its feature is then found exactly
+        # (closest_feature and snap_feature, once per point)
         best = 1e300
-        for j in range(nq):
-            t = cand_tri[q0 + j]
-            scales[j] = ts[t]
-            lb = np.sqrt((xa[0] - tc[t, 0]) ** 2 + (xa[1] - tc[t, 1]) ** 2 + (xa[2] - tc[t, 2]) ** 2) - tr[t]
-            if lb > best + 2.0 * TIE * ts[t]:  # farther than the closest so far: not it, nor a tie
-                dists[j] = 1e300
-                continue
-            a, b, c = x[tris[t, 0]], x[tris[t, 1]], x[tris[t, 2]]
-            f, pt = closest_feature(xa, a, b, c)
-            f, pt = snap_feature(xa, a, b, c, f, pt, TIE)
-            d = xa - pt
-            feats[j] = f
-            points[j] = pt
-            dists[j] = np.sqrt(d @ d)
-            best = min(best, dists[j])
-        # the first triangle (in the cell's order) within TIE of the closest
-        j = 0
-        while dists[j] > best + TIE * scales[j]:
-            j += 1
-        bt, bf, bp = cand_tri[q0 + j], feats[j], points[j]
+        if nq > 1:
+            first = 0
+            lb_first = 1e300
+            for j in range(nq):
+                t = cand_tri[q0 + j]
+                scales[j] = ts[t]
+                lb = np.sqrt((px - tc[t, 0]) ** 2 + (py - tc[t, 1]) ** 2 + (pz - tc[t, 2]) ** 2) - tr[t]
+                dists[j] = lb
+                if lb < lb_first:
+                    lb_first, first = lb, j
+            for jj in range(nq):
+                j = first if jj == 0 else (jj - 1 if jj <= first else jj)
+                t = cand_tri[q0 + j]
+                if dists[j] > best + 2.0 * TIE * ts[t]:  # farther than the closest so far: not it, nor a tie
+                    dists[j] = 1e300
+                    continue
+                dists[j] = np.sqrt(_dist2(x, tris[t, 0], tris[t, 1], tris[t, 2], px, py, pz))
+                best = min(best, dists[j])
+            # the first triangle (in the cell's order) within TIE of the closest
+            j = 0
+            while dists[j] > best + TIE * scales[j]:
+                j += 1
+        else:
+            j = 0
+        bt = cand_tri[q0 + j]
+        a, b, c = x[tris[bt, 0]], x[tris[bt, 1]], x[tris[bt, 2]]
+        bf, bp = closest_feature(xa, a, b, c)
+        bf, bp = snap_feature(xa, a, b, c, bf, bp, TIE)
+        dd = xa - bp
+        dists[j] = np.sqrt(dd @ dd)
         if bf == FACE:
             nrm = pseudo_face[bt]
         elif bf >= VERT0:
