@@ -420,10 +420,14 @@ class GrowingClusterRun(ClusterRun):
         try:
             while t < T.end - 1e-12:
                 t_decide = (m + 1) * interval
-                # the step to take: the adaptive Δt, cut short at the next tick or the end
-                # (a cut-short step does not shrink the adaptive Δt that follows)
+                # the step to take: the time to the next tick (or the end) in equal steps
+                # of at most the adaptive Δt (0.25 + 0.25 h rather than 0.375 + 0.125 h:
+                # a step's Newton iterations hardly depend on its length, so a short
+                # remainder costs nearly a whole step); a cut-short step does not shrink
+                # the adaptive Δt that follows
                 dt = min(dt, T.dt_max)
-                step = min(dt, t_decide - t, T.end - t)
+                left = min(t_decide, T.end) - t
+                step = left / max(1, int(np.ceil(left / dt * (1.0 - 1e-12))))
                 n_before = self.n_cells_total
                 res, x_new = self.try_step(t, t + step)
                 its = res.newton_its

@@ -131,3 +131,29 @@ def test_smooth_contact_grows_a_cluster_without_active_set_resolves():
     assert res_f + acc_f > 0  # the frozen formulation re-solves (or accepts changed sets) here
     assert sorted(c_s) == sorted(c_f) and len(c_s) >= 6
     assert max(np.linalg.norm(c_s[i] - c_f[i]) for i in c_s) < 0.5  # µm, against a 2.8 µm radius
+
+
+def test_steps_split_the_time_to_the_next_tick_evenly():
+    """A Δt that does not divide the decision interval (0.375 h of 0.5 h) takes each
+    interval in equal steps, 0.25 + 0.25 h, not 0.375 h and a 0.125 h remainder (a short
+    step costs nearly the Newton iterations of a whole one); the steps end on the ticks."""
+    import numpy as np
+    from mpi4py import MPI
+
+    from hpccell.growing import GrowingClusterRun
+    from hpccell.scene import load_scene
+    run = GrowingClusterRun(load_scene("cluster", ["time.end=3", "time.dt=0.375", "time.grow=1.01",
+                                                   "output.every=0"]), MPI.COMM_SELF)
+    try:
+        run.run(writers=False)
+        steps = [s[1] for s in run.step_stats if s[2]]
+    finally:
+        run.destroy()
+    ticks, t = {}, 0.0
+    for h in steps:
+        ticks.setdefault(int(np.floor(t / 0.5 + 1e-9)), []).append(h)
+        t += h
+    assert sorted(ticks) == list(range(6)) and abs(t - 3.0) < 1e-12
+    for hs in ticks.values():
+        assert abs(sum(hs) - 0.5) < 1e-12 and max(hs) - min(hs) < 1e-12
+    assert max(len(hs) for hs in ticks.values()) == 2
