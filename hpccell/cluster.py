@@ -27,7 +27,7 @@ from hpccell.analytic import young_poisson
 from hpccell.cells import CellStore
 from hpccell.halo import GhostExchange, HaloCells, exchange_spheres, owner_pattern_extra, request_halo
 from hpccell.neighbours import (BoundingSpheres, bounding_spheres, candidate_pairs,
-                                cluster_point_triangle_candidates, triangle_pair_candidates)
+                                cluster_point_triangle_candidates, cluster_triangle_pair_candidates)
 from hpccell.parallel import Log
 from hpccell.petsc import Layout, event
 from hpccell.physics.adhesion import Adhesion
@@ -160,11 +160,34 @@ class ClusterRun(QuasiStaticRun):
         return nodes + self.layout.start, inv.reshape(-1, 3), self._areas[nodes]
 
     def _needs_rebuild(self, x: np.ndarray) -> bool:
-        if self._x_built is None or self._x_built.shape != x.shape:
-            return True
-        d = x - self._x_built
-        moved = np.einsum("ij,ij->i", d, d)
-        return bool(moved.size and moved.max() > (0.5 * self.scene.contact.skin) ** 2)
+        """Collective. Have the lists gone stale: has some node moved more than skin/2
+        since they were built, once the displacement's part that cannot bring two
+        surfaces closer is taken out? That part is a translation t and a dilation ε ≥ 0
+        about the centroid c of the nodes at the build, u ≈ t + ε (x₀ − c), fitted by least
+        squares over all nodes of all ranks. Under it every distance grows by the factor
+        1 + ε, so a pair farther than the skin at the build is still farther than the
+        skin less twice the largest remainder |u − t − ε (x₀ − c)| (the Verlet-list
+        argument, whose remainder is u itself). A growing cluster expands about its
+        centre: its outer nodes move 0.1-0.2 µm per 0.5 h step at a few hundred cells,
+        while its cells move against their neighbours far less, and the lists, with the
+        pattern and the solver built on them, last several steps instead of less than
+        one."""
+        mpi = self.layout.mpi
+        x0 = self._x_built
+        stale = x0 is None or x0.shape != x.shape
+        if stale:
+            x0 = u = np.empty((0, 3))
+        else:
+            u = x - x0
+        s = mpi.allreduce(np.concatenate([[len(u)], x0.sum(axis=0), u.sum(axis=0)]))
+        n = max(s[0], 1.0)
+        c, t = s[1:4] / n, s[4:7] / n
+        d0 = x0 - c
+        a = mpi.allreduce(np.array([np.einsum("ij,ij->", u, d0), np.einsum("ij,ij->", d0, d0)]))
+        eps = max(a[0] / a[1], 0.0) if a[1] > 0.0 else 0.0
+        r = u - t - eps * d0
+        moved = np.einsum("ij,ij->i", r, r)
+        return bool(stale or (moved.size and moved.max() > (0.5 * self.scene.contact.skin) ** 2))
 
     def ext_positions(self, x_own: np.ndarray) -> np.ndarray:
         """Collective. Own positions followed by the ghost positions."""
@@ -286,16 +309,11 @@ class ClusterRun(QuasiStaticRun):
             # one term over every candidate triangle pair, cell pair after cell pair in
             # the order of ``mine`` (the same values, added in the same order, as one
             # term per cell pair, without a Python call per pair)
-            ti, tj = [], []
-            for i, j in mine:
-                a, b = pos[int(i)], pos[int(j)]
-                tri = [self.ext_tris[self.ext_tri_ptr[c]:self.ext_tri_ptr[c + 1]] for c in (a, b)]
-                pairs = triangle_pair_candidates(xe, tri[0], tri[1], sc.adhesion.delta0 + skin)
-                if len(pairs):
-                    ti.append(tri[0][pairs[:, 0]])
-                    tj.append(tri[1][pairs[:, 1]])
-            if ti:
-                self.adhesions.append(Adhesion(np.concatenate(ti), np.concatenate(tj), sc.adhesion.kappa,
+            cells = np.array([[pos[int(i)], pos[int(j)]] for i, j in mine], dtype=np.int64)
+            ta, tb = cluster_triangle_pair_candidates(xe, self.ext_tris, self.ext_tri_ptr, cells,
+                                                      sc.adhesion.delta0 + skin)
+            if len(ta):
+                self.adhesions.append(Adhesion(self.ext_tris[ta], self.ext_tris[tb], sc.adhesion.kappa,
                                                sc.adhesion.delta0, sc.adhesion.smoothing))
 
     def _build_smooth(self, sp: dict, key, cand_pts, cand_tris, cell_n) -> None:
@@ -372,8 +390,13 @@ class ClusterRun(QuasiStaticRun):
             rows = np.concatenate([pairs[:, 0], pairs[:, 1], g])
             cols = np.concatenate([pairs[:, 1], pairs[:, 0], g])
             ghost = rows >= n_own
-            gp = np.unique(np.column_stack([self.col_map[rows[ghost]], self.col_map[cols[ghost]]]), axis=0) \
-                if ghost.any() else np.empty((0, 2), np.int64)
+            if ghost.any():  # the distinct (row, column) pairs, as one integer key each
+                gr, gc = self.col_map[rows[ghost]], self.col_map[cols[ghost]]
+                width = int(gc.max()) + 1
+                key = np.unique(gr * width + gc)
+                gp = np.column_stack([key // width, key % width])
+            else:
+                gp = np.empty((0, 2), np.int64)
             extra = owner_pattern_extra(self.layout.mpi, self.layout, gp)
         pb.n_own = n_own
         pb.rebuild_pattern(n_nodes=self.n_ext, col_map=self.col_map, extra=extra)

@@ -100,6 +100,39 @@ def triangle_pair_candidates(x, tris_a: np.ndarray, tris_b: np.ndarray, reach: f
     return out[np.lexsort((out[:, 1], out[:, 0]))]
 
 
+
+def cluster_triangle_pair_candidates(x: np.ndarray, tris: np.ndarray, tri_ptr: np.ndarray, pairs: np.ndarray,
+                                     reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`triangle_pair_candidates` for every cell pair (a, b) of ``pairs`` (cell
+    indices into ``tri_ptr``) in one pass: one k-d tree over all triangle centres.
+    Returns the global triangle ids (of a, of b), cell pair after cell pair in the order
+    of ``pairs``, each pair's sorted by (triangle of a, triangle of b): the same list as
+    concatenating the per-pair calls, without a Python call and two trees per pair."""
+    empty = np.empty(0, np.int64)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    if len(pairs) == 0 or len(tris) == 0:
+        return empty, empty
+    n_cells = len(tri_ptr) - 1
+    cell_of_tri = np.repeat(np.arange(n_cells), np.diff(tri_ptr))
+    c = x[tris].mean(axis=1)
+    near = cKDTree(c).query_pairs(reach, output_type="ndarray")
+    if len(near) == 0:
+        return empty, empty
+    p, q = near[:, 0].astype(np.int64), near[:, 1].astype(np.int64)
+    cp, cq = cell_of_tri[p], cell_of_tri[q]
+    lo, hi = np.minimum(cp, cq), np.maximum(cp, cq)
+    want = np.minimum(pairs[:, 0], pairs[:, 1]) * n_cells + np.maximum(pairs[:, 0], pairs[:, 1])
+    order = np.argsort(want, kind="stable")
+    key = lo * n_cells + hi
+    k = np.searchsorted(want[order], key)
+    hit = (cp != cq) & (k < len(want))
+    hit[hit] = want[order][k[hit]] == key[hit]
+    p, q, cp, k = p[hit], q[hit], cp[hit], order[k[hit]]
+    swap = cp != pairs[k, 0]  # orient each pair as (triangle of a, triangle of b)
+    ta, tb = np.where(swap, q, p), np.where(swap, p, q)
+    s = np.lexsort((tb, ta, k))
+    return ta[s], tb[s]
+
 class VerletList:
     """Candidate cell pairs that stay valid until a node has moved more than skin/2.
 

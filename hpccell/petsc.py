@@ -312,8 +312,8 @@ class DirectValues:
 
 def _direct_writer(A: PETSc.Mat, pattern) -> DirectValues | None:
     """Collective (on the first call per matrix and pattern). The matrix's
-    :class:`DirectValues`, checked by a write-and-read-back of test values on every rank,
-    or None (then ``setValuesCSR``)."""
+    :class:`DirectValues`, checked by a write-and-read-back of test values on every rank
+    for the first matrix of its type, or None (then ``setValuesCSR``)."""
     cache = pattern.__dict__.setdefault("_direct_writers", {})
     key = A.handle
     if key in cache:
@@ -327,7 +327,9 @@ def _direct_writer(A: PETSc.Mat, pattern) -> DirectValues | None:
             writer = None
     mpi = A.getComm().tompi4py()
     ok = mpi.allreduce(ok, op=MPI.LAND)
-    if ok:
+    if ok and A.getType() not in _DIRECT_VERIFIED:
+        # once per matrix type and process: the layout DirectValues assumes is PETSc's,
+        # not the pattern's (a probe per pattern rebuild cost 15 ms at 250 cells)
         probe = np.arange(1, len(pattern.indices_petsc) + 1, dtype=float)
         writer.write(probe)
         A.assemble()
@@ -335,8 +337,14 @@ def _direct_writer(A: PETSc.Mat, pattern) -> DirectValues | None:
         same = np.array_equal(indptr, pattern.indptr_petsc) and np.array_equal(indices, pattern.indices_petsc) \
             and np.array_equal(back, probe)
         ok = mpi.allreduce(same, op=MPI.LAND)
+        if ok:
+            _DIRECT_VERIFIED.add(A.getType())
     cache[key] = writer if ok else None
     return cache[key]
+
+
+#: matrix types whose in-place writes a probe has verified in this process
+_DIRECT_VERIFIED: set = set()
 
 
 def release_writers(pattern) -> None:

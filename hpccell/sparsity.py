@@ -41,14 +41,12 @@ class Pattern:
             extra = np.asarray(extra, dtype=np.int64).reshape(-1, 2)
             rows = np.concatenate([rows, extra[:, 0]])
             cols = np.concatenate([cols, extra[:, 1]])
-        width = int(cols.max()) + 1 if len(cols) else 1
-        key = np.unique(rows * width + cols)
-        rows, cols = key // width, key % width
         self.n_nodes = n_nodes
         self.col_map = cmap
-        self.node_ptr = np.zeros(n_nodes + 1, dtype=np.int64)
-        np.cumsum(np.bincount(rows, minlength=n_nodes), out=self.node_ptr[1:])
-        self.node_cols = cols  # global column nodes, sorted within each row
+        # global column nodes, sorted and unique within each row (a bucket per row: the
+        # rows are short, and one sort of all the keys cost more than the rest of a
+        # pattern rebuild)
+        self.node_ptr, self.node_cols = _unique_by_row(rows, cols, n_nodes)
         deg = np.diff(self.node_ptr)
         # scalar CSR
         row_len = np.repeat(3 * deg, 3)
@@ -103,6 +101,33 @@ class Pattern:
         """(3n,) position of each scalar diagonal entry."""
         d = self.diagonal_map(np.arange(self.n_nodes)).reshape(-1, 3, 3)
         return np.stack([d[:, i, i] for i in range(3)], axis=1).ravel()
+
+
+@njit(cache=True)
+def _unique_by_row(rows, cols, n_rows):
+    """CSR (ptr, cols) of the distinct (row, col) pairs, the columns sorted in each row:
+    a counting sort by row, then a sort of each row's short bucket."""
+    count = np.zeros(n_rows + 1, dtype=np.int64)
+    for k in range(len(rows)):
+        count[rows[k] + 1] += 1
+    for r in range(n_rows):
+        count[r + 1] += count[r]
+    fill = count[:-1].copy()
+    bucket = np.empty(len(rows), dtype=np.int64)
+    for k in range(len(rows)):
+        r = rows[k]
+        bucket[fill[r]] = cols[k]
+        fill[r] += 1
+    ptr = np.zeros(n_rows + 1, dtype=np.int64)
+    m = 0
+    for r in range(n_rows):
+        seg = np.sort(bucket[count[r]:count[r + 1]])
+        for q in range(len(seg)):
+            if q == 0 or seg[q] != seg[q - 1]:
+                bucket[m] = seg[q]
+                m += 1
+        ptr[r + 1] = m
+    return ptr, bucket[:m].copy()
 
 
 @njit(cache=True)

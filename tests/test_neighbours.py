@@ -7,8 +7,8 @@ import pytest
 
 from hpccell import mesh as M
 from hpccell.cells import CellStore
-from hpccell.neighbours import (VerletList, bounding_spheres, candidate_pairs, node_triangle_candidates,
-                                triangle_pair_candidates)
+from hpccell.neighbours import (VerletList, bounding_spheres, candidate_pairs, cluster_triangle_pair_candidates,
+                                node_triangle_candidates, triangle_pair_candidates)
 
 RNG = np.random.default_rng(7)
 
@@ -123,3 +123,75 @@ def test_cluster_narrow_phase_matches_per_pair_narrow_phase():
             ni, ti = node_triangle_candidates(st.x, na, st.tris[st.tri_ptr[b]:st.tri_ptr[b + 1]], reach)
             want |= set(zip(na[ni].tolist(), (ti + st.tri_ptr[b]).tolist()))
     assert got == want and len(got) > 0
+
+
+def _stale(x0, x, skin):
+    """ClusterRun._needs_rebuild on its own (one rank)."""
+    from types import SimpleNamespace
+    from mpi4py import MPI
+    from hpccell.cluster import ClusterRun
+    run = SimpleNamespace(_x_built=x0, layout=SimpleNamespace(mpi=MPI.COMM_SELF),
+                          scene=SimpleNamespace(contact=SimpleNamespace(skin=skin)))
+    return ClusterRun._needs_rebuild(run, x)
+
+
+def test_cluster_lists_outlive_a_translation_and_an_expansion_but_not_a_contraction():
+    """The cluster's staleness test takes out a translation and a dilation ε ≥ 0 (under
+    which no two surfaces come closer): a cluster moved by 5 skins and grown by 10 % keeps
+    its lists, one node moved by 0.6 skin against it does not, nor does a 10 %
+    contraction (it brings surfaces together)."""
+    rng = np.random.default_rng(4)
+    x0 = rng.uniform(-20.0, 20.0, (500, 3))
+    skin = 0.4
+    c = x0.mean(axis=0)
+    grown = c + 1.1 * (x0 - c) + np.array([2.0, -0.5, 1.0])
+    assert not _stale(x0, x0.copy(), skin)
+    assert not _stale(x0, grown, skin)
+    moved = grown.copy()
+    moved[17] += 0.6 * skin * np.array([0.0, 0.6, 0.8])
+    assert _stale(x0, moved, skin)
+    assert _stale(x0, c + 0.9 * (x0 - c), skin)
+    assert _stale(None, x0, skin)
+
+
+def test_cluster_lists_miss_no_pair_while_they_are_not_stale():
+    """Random expansions and contractions, translations and motions of their own: whenever the lists are
+    not stale, no two points came closer than their distance at the build less the skin
+    (the guarantee a candidate list built with that skin needs)."""
+    rng = np.random.default_rng(5)
+    skin = 0.4
+    checked = 0
+    for trial in range(40):
+        x0 = rng.uniform(-5.0, 5.0, (120, 3))
+        c = x0.mean(axis=0)
+        x = c + (1.0 + rng.uniform(-0.05, 0.2)) * (x0 - c) + rng.normal(0.0, 1.0, 3) \
+            + rng.normal(0.0, rng.uniform(0.02, 0.2), x0.shape)
+        if _stale(x0, x, skin):
+            continue
+        checked += 1
+        d0 = np.linalg.norm(x0[:, None] - x0[None], axis=2)
+        d = np.linalg.norm(x[:, None] - x[None], axis=2)
+        assert (d >= d0 - skin - 1e-12).all()
+    assert checked >= 10
+
+
+def test_cluster_triangle_pairs_are_the_per_pair_lists_in_one_pass():
+    """The adhesion candidates of many cell pairs from one k-d tree: the concatenation of
+    the per-pair lists, pair after pair in the given order and orientation (a pair given
+    as (j, i) lists j's triangles first)."""
+    st = lattice(3, spacing=10.0, radius=5.3, level=1)
+    reach = 1.4
+    pairs = candidate_pairs(bounding_spheres(st.x, st.tris, st.tri_ptr), reach)
+    assert len(pairs) >= 20
+    pairs = np.array(pairs)[np.random.default_rng(3).permutation(len(pairs))]
+    pairs[::3] = pairs[::3, ::-1]
+    ta, tb = cluster_triangle_pair_candidates(st.x, st.tris, st.tri_ptr, pairs, reach)
+    wa, wb = [], []
+    for i, j in pairs:
+        a = np.arange(st.tri_ptr[i], st.tri_ptr[i + 1])
+        b = np.arange(st.tri_ptr[j], st.tri_ptr[j + 1])
+        tt = triangle_pair_candidates(st.x, st.tris[a], st.tris[b], reach)
+        wa.append(a[tt[:, 0]])
+        wb.append(b[tt[:, 1]])
+    assert len(ta) > 100
+    assert np.array_equal(ta, np.concatenate(wa)) and np.array_equal(tb, np.concatenate(wb))
