@@ -105,7 +105,8 @@ class PlatesSpec:
 class ContactSpec:
     penalty: float = param(0.0, unit="kPa/µm", ge=0.0, doc="κ_p; 0 = penalty_factor · E / h")
     penalty_factor: float = param(100.0, gt=0.0, doc="κ_p = factor · E / h when penalty = 0")
-    skin: float = param(0.4, unit="µm", gt=0.0, doc="neighbour-list skin; rebuilt when a node moves skin/2")
+    skin: float = param(0.4, unit="µm", gt=0.0, doc="neighbour-list skin; rebuilt when a node moves skin/2 "
+                                                        "beyond a common translation and dilation")
     quadrature: str = param("edges", choices=("nodes", "edges"),
                             doc="cluster runs: slave points of the node-to-surface penalty: the surface nodes, "
                                 "or the nodes and every edge midpoint (a coarse edge passing through a face "
