@@ -256,10 +256,8 @@ def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, 
     width = 0
     for k in range(n):
         width = max(width, cand_ptr[k + 1] - cand_ptr[k])
-    feats = np.empty(width, dtype=np.int64)
     dists = np.empty(width)
     scales = np.empty(width)
-    points = np.empty((width, 3))
     # every triangle's bounding sphere (centroid, farthest corner) and scale (longest
     # edge) at x, for the triangles some point may touch: a triangle whose sphere is
     # farther than the best distance so far plus its tie width cannot be the closest nor
