@@ -121,8 +121,11 @@ class Rates:
     def growth_rate(self) -> float:
         """The population growth rate r (1/h) these hazards imply without stress and
         death: the root of the Euler-Lotka equation 2 E[exp(−r τ)] = 1 over the cycle
-        time τ (exponential: τ = a_min + Exp(k); gamma: τ = a_min + Gamma)."""
+        time τ (exponential: τ = a_min + Exp(k); gamma: τ = a_min + Gamma). 0 when the
+        cells never divide (cycle = exponential with division_rate = 0)."""
         from scipy.optimize import brentq
+        if self.cycle == "exponential" and self.division_rate <= 0.0:
+            return 0.0
         if self.cycle == "exponential":
             def f(r):
                 return 2.0 * np.exp(-r * self.min_age) * self.division_rate / (self.division_rate + r) - 1.0

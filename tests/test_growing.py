@@ -157,3 +157,19 @@ def test_steps_split_the_time_to_the_next_tick_evenly():
     for hs in ticks.values():
         assert abs(sum(hs) - 0.5) < 1e-12 and max(hs) - min(hs) < 1e-12
     assert max(len(hs) for hs in ticks.values()) == 2
+
+
+def test_a_cluster_that_never_divides_runs_and_says_so(tmp_path):
+    """division_rate = 0 (cells that grow but never divide, e.g. a confinement study of a
+    fixed number of cells): the run starts, logs "no divisions" instead of a doubling
+    time, and its summary has no doubling time (it was a traceback from the Euler-Lotka
+    root finder)."""
+    out = tmp_path / "nodiv"
+    r = subprocess.run([sys.executable, "-m", "hpccell.cli", "run", "cluster", "--out", str(out),
+                        "--set", "lifecycle.division_rate=0", "--set", "time.end=2", "--set", "cluster.initial_cells=2",
+                        "--set", "output.every=0"], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "no divisions (division_rate = 0)" in r.stdout + r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["implied_doubling_time_h"] is None and s["divisions"] == 0 and s["cells"] == 2
