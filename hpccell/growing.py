@@ -389,9 +389,10 @@ class GrowingClusterRun(ClusterRun):
                         "phase": st.phase.astype(np.int64),
                         "owner_rank": np.full(st.n_cells, self.comm.rank, dtype=np.int64)})
 
-    def _doubling_text(self) -> str:
+    def _doubling_time(self) -> float | None:
+        """The doubling time (h) the hazards imply, None when the cells never divide."""
         r = self.rates.growth_rate()
-        return f"implied doubling time {np.log(2) / r:.1f} h" if r > 0 else "no divisions (division_rate = 0)"
+        return float(np.log(2) / r) if r > 0 else None
 
     # -- the run ------------------------------------------------------------------------
     def run(self, writers: bool = True, stop_cells: int | None = None) -> list[tuple]:
@@ -405,9 +406,12 @@ class GrowingClusterRun(ClusterRun):
         C = sc.checkpoint
         resume = self._resume
         series, surfaces = self._open_writers(writers, resume)
+        doubling = self._doubling_time()
         self.log(f"{sc.scene.name}: {self.n_cells_total} cell(s) of {self.quality}; division hazard above "
-                 f"a_min = {self.rates.min_age:g} h ({self.rates.cycle}), {self._doubling_text()}; "
-                 f"{self.comm.size} rank(s); to t = {T.end:g} h"
+                 f"a_min = {self.rates.min_age:g} h ({self.rates.cycle}), "
+                 + (f"implied doubling time {doubling:.1f} h; " if doubling is not None
+                    else "no divisions (division_rate = 0); ")
+                 + f"{self.comm.size} rank(s); to t = {T.end:g} h"
                  + (f"; restarted from {resume['path']} (t = {resume['time']:g} h, step {resume['step']}, written "
                     f"on {resume['n_ranks_written']} rank(s))" if resume else ""))
         wall0 = time.perf_counter() - (resume["wall_s"] if resume else 0.0)
@@ -625,8 +629,7 @@ class GrowingClusterRun(ClusterRun):
         return {"scene": self.scene.scene.name, "ranks": self.comm.size, "cells": self.n_cells_total,
                 "divisions": self.n_divisions, "deaths": self.n_deaths, "steps": len(rows),
                 "newton_its": int(sum(r[8] for r in rows)), "time_h": rows[-1][0] if rows else 0.0,
-                "implied_doubling_time_h": (float(np.log(2) / self.rates.growth_rate())
-                                            if self.rates.growth_rate() > 0 else None),
+                "implied_doubling_time_h": self._doubling_time(),
                 "wall_s": rows[-1][-1] if rows else 0.0, "migrations": self.migrations,
                 "contact_formulation": self.scene.contact.formulation,
                 "active_set_resolves": self.active_set_resolves, "skin_resolves": self.skin_resolves,

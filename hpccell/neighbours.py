@@ -100,7 +100,6 @@ def triangle_pair_candidates(x, tris_a: np.ndarray, tris_b: np.ndarray, reach: f
     return out[np.lexsort((out[:, 1], out[:, 0]))]
 
 
-
 def cluster_triangle_pair_candidates(x: np.ndarray, tris: np.ndarray, tri_ptr: np.ndarray, pairs: np.ndarray,
                                      reach: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`triangle_pair_candidates` for every cell pair (a, b) of ``pairs`` (cell
@@ -123,15 +122,17 @@ def cluster_triangle_pair_candidates(x: np.ndarray, tris: np.ndarray, tri_ptr: n
     lo, hi = np.minimum(cp, cq), np.maximum(cp, cq)
     want = np.minimum(pairs[:, 0], pairs[:, 1]) * n_cells + np.maximum(pairs[:, 0], pairs[:, 1])
     order = np.argsort(want, kind="stable")
+    wanted = want[order]
     key = lo * n_cells + hi
-    k = np.searchsorted(want[order], key)
-    hit = (cp != cq) & (k < len(want))
-    hit[hit] = want[order][k[hit]] == key[hit]
+    k = np.searchsorted(wanted, key)
+    hit = (cp != cq) & (k < len(wanted))
+    hit[hit] = wanted[k[hit]] == key[hit]
     p, q, cp, k = p[hit], q[hit], cp[hit], order[k[hit]]
     swap = cp != pairs[k, 0]  # orient each pair as (triangle of a, triangle of b)
     ta, tb = np.where(swap, q, p), np.where(swap, p, q)
     s = np.lexsort((tb, ta, k))
     return ta[s], tb[s]
+
 
 class VerletList:
     """Candidate cell pairs that stay valid until a node has moved more than skin/2.
