@@ -5,6 +5,11 @@ a step costs at each size.
     .venv/bin/python scripts/bench_growth.py --targets 100 1000 --ranks 2 --timeout 900 \\
         --json docs/data/bench_growth.json --plot docs/img/bench_growth.png
     .venv/bin/python scripts/bench_growth.py --scene cluster_large --targets 1000 4096 10000 --ranks 2 ...
+    .venv/bin/python scripts/bench_growth.py --series out/cluster_large --targets 1000 4096 10000
+
+The second form tabulates a run made with ``hpccell run`` (e.g. cluster_large, continued
+over several sittings with ``--restart latest``) from its series.csv: the same bins, without
+the per-attempt statistics and memory a benchmark run records.
 
 For each rank count, one run of the scene (its defaults, plus --set overrides; the
 `cluster` scene's end time is lifted to the largest --end) under ``mpirun -n P`` that
@@ -142,6 +147,57 @@ def plot(rows: list, path: str) -> None:
     fig.savefig(path, dpi=110)
 
 
+def read_series(path: str) -> list[tuple]:
+    """The rows of a run's series.csv (``path``: the file or its run folder) as bin_table
+    takes them. A run continued with ``--restart`` writes the file anew from the
+    checkpoint's rows, and its wall time goes on from the checkpoint's: the rows are one
+    run, and its wall time is the sum of the pieces (less what a killed piece did after
+    its last checkpoint)."""
+    import csv
+    f = Path(path)
+    if f.is_dir():
+        f = f / "series.csv"
+    if not f.is_file():
+        raise SystemExit(f"bench_growth: --series {path}: no series.csv there")
+    with f.open() as fh:
+        rows = [tuple(float(v) for v in r) for r in csv.reader(fh) if r and r[0] != "time"]
+    if not rows or len(rows[0]) < 10:
+        raise SystemExit(f"bench_growth: {f}: expected the growing cluster's series (10 columns: time, n_cells, "
+                         "..., newton_its, wall_s)")
+    return rows
+
+
+def tabulate_series(a) -> None:
+    """--series: the per-bin table of runs already made (e.g. cluster_large in pieces)."""
+    sys.path.insert(0, str(HERE))
+    from _benchlib import git_commit
+    rows = []
+    for path in a.series:
+        s = read_series(path)
+        rows.append({"run": str(path), "cells": int(s[-1][1]), "time_h": s[-1][0], "wall_s": s[-1][9],
+                     "newton_its": int(sum(r[8] for r in s)), "steps": len(s),
+                     "reached": {str(n): next(({"time_h": r[0], "wall_s": r[9]} for r in s if r[1] >= n), None)
+                                 for n in a.targets},
+                     "bins": bin_table(s)})
+    print("| run | cells | t (h) | wall s | Newton its | steps | " + " | ".join(f"wall s to {n}" for n in a.targets) + " |")
+    print("|---|---|---|---|---|---|" + "---|" * len(a.targets))
+    for r in rows:
+        print(f"| {r['run']} | {r['cells']} | {r['time_h']:.1f} | {r['wall_s']:.0f} | {r['newton_its']} | {r['steps']} | "
+              + " | ".join(f"{v['wall_s']:.0f}" if v else "not reached" for v in r["reached"].values()) + " |")
+    print("\n| run | cells | steps | Newton its per step | per 0.5 h | wall s per step | ms per cell per simulated h |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        for b in r["bins"]:
+            print(f"| {r['run']} | {b['bin'][0]:,}-{b['bin'][1]:,} | {b['steps']} | {b['its_per_step']:.1f} | "
+                  f"{b['its_per_half_hour']:.1f} | {b['wall_per_step_s']:.2f} | {b['ms_per_cell_per_hour']:.1f} |")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps({"commit": git_commit(), "series": a.series, "targets": a.targets,
+                                            "rows": rows}, indent=2) + "\n")
+    if a.plot:
+        plot([dict(r, ranks=r["run"]) for r in rows], a.plot)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", default="cluster", help="a cluster-kind scene (cluster, cluster_large, a file)")
@@ -156,10 +212,15 @@ def main():
     ap.add_argument("--json")
     ap.add_argument("--plot", help="PNG of ms per cell per simulated hour and Newton its per step against N")
     ap.add_argument("--replot", metavar="JSON", help="only redraw --plot from a JSON this script wrote")
+    ap.add_argument("--series", metavar="RUN", nargs="+",
+                    help="tabulate the series.csv of runs made with `hpccell run` (a run folder or the file; a run "
+                         "continued with --restart counts its pieces' wall time) instead of running the scene")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.replot:
         return plot(json.loads(Path(a.replot).read_text())["rows"], a.plot or "bench_growth.png")
+    if a.series:
+        return tabulate_series(a)
     if a.end is None and a.scene == "cluster":
         a.end = 240.0
     if a.worker:
