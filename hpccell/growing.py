@@ -33,6 +33,7 @@ from hpccell import mesh as meshmod
 from hpccell.cluster import ClusterRun, _store_from_packs, initial_parts, pack_history
 from hpccell.parallel import Log, on_root
 from hpccell.petsc import event
+from hpccell.progress import growth_eta
 from hpccell.physics.base import TermContext
 from hpccell.physics.growth import growth_factor
 from hpccell.scene import Scene
@@ -407,6 +408,7 @@ class GrowingClusterRun(ClusterRun):
         resume = self._resume
         series, surfaces = self._open_writers(writers, resume)
         doubling = self._doubling_time()
+        self._rate = np.log(2.0) / doubling if doubling else 0.0
         self.log(f"{sc.scene.name}: {self.n_cells_total} cell(s) of {self.quality}; division hazard above "
                  f"a_min = {self.rates.min_age:g} h ({self.rates.cycle}), "
                  + (f"implied doubling time {doubling:.1f} h; " if doubling is not None
@@ -484,7 +486,7 @@ class GrowingClusterRun(ClusterRun):
                     series.append(row)
                 if surfaces is not None and k % sc.output.every == 0:
                     self.write_surfaces(surfaces, t)
-                eta = wall / t * (T.end - t)
+                eta = growth_eta(self.series_rows, T.end, self._rate)
                 shell = ""
                 if self.shell is not None:
                     p_shell = self.shell_pressure()
