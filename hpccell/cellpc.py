@@ -40,7 +40,7 @@ from numba import njit
 
 from mpi4py import MPI
 
-from hpccell.petsc import PETSc, IntType, _libpetsc, has_package
+from hpccell.petsc import PETSc, IntType, OptionDefaults, _libpetsc, has_package
 from hpccell.scene import TWO_LEVEL_MAX_DOFS
 
 #: PCMGGalerkinType values (petscpctypes.h): PC_MG_GALERKIN_BOTH, PC_MG_GALERKIN_PMAT
@@ -453,7 +453,8 @@ def set_mg_galerkin(pc, which: int = _PC_MG_GALERKIN_BOTH) -> None:
         raise RuntimeError(f"PCMGSetGalerkin returned {err}")
 
 
-def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, krylov: TruncatedCG) -> CellBlocks:
+def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, krylov: TruncatedCG,
+                        defaults: OptionDefaults) -> CellBlocks:
     """Collective. The default cluster solver on ``ksp`` (before its setFromOptions):
     TruncatedCG, PCMG with two levels, the rigid-mode prolongation, Galerkin coarse
     operator, a one-step Richardson smoother with :class:`CellBlocks`, and a redundant
@@ -497,7 +498,7 @@ def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, kryl
     # 0.29 against 0.49 s of factorisations and solves per step); by the global size, so
     # every rank and rank count takes the same one. Options the user gave win.
     native = prolongation.Nc <= COARSE_NATIVE_MAX or not has_package("mumps")
-    _default_options(prefix + "mg_coarse_redundant_", {
+    defaults.set(prefix + "mg_coarse_redundant_", {
         "pc_type": "cholesky",
         "pc_factor_mat_solver_type": "petsc" if native else "mumps",
         "pc_factor_mat_ordering_type": "nd" if native else None})
@@ -507,23 +508,3 @@ def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, kryl
 #: the largest coarse problem (unknowns: 6 per cell) factorised by PETSc's own Cholesky;
 #: larger ones by MUMPS where PETSc has it
 COARSE_NATIVE_MAX = 6 * 256
-#: option names (with prefix) that hold this module's defaults, not the user's
-_OURS: set[str] = set()
-
-
-def _default_options(prefix: str, values: dict) -> None:
-    """Set each option under ``prefix`` to its default unless the user gave it: a name
-    already in the database that this module did not put there is the user's. A value
-    None removes this module's earlier default."""
-    opts = PETSc.Options(prefix)
-    for name, value in values.items():
-        full = prefix + name
-        if opts.hasName(name) and full not in _OURS:
-            continue
-        if value is None:
-            if full in _OURS:
-                opts.delValue(name)
-                _OURS.discard(full)
-            continue
-        opts[name] = value
-        _OURS.add(full)

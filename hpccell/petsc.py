@@ -35,6 +35,60 @@ def options() -> PETSc.Options:
     return PETSc.Options()
 
 
+class OptionDefaults:
+    """The defaults one solver puts into PETSc's options database, under its prefixes, for
+    as long as it lives. PETSc objects read their options at set-up (MUMPS' ICNTLs at each
+    factorisation), so a default must be in the database then; ``release`` takes out what
+    this owner put there once no other live owner holds the same name, so that nothing of
+    a destroyed solver is left in the global database (where the next solver, or the
+    unused-options report, would find it as if the user had given it). A name already in
+    the database that no owner put there is the user's and is never touched."""
+
+    #: full option name -> number of live owners holding it as their default
+    _held: dict[str, int] = {}
+
+    def __init__(self):
+        self._mine: set[str] = set()
+
+    def set(self, prefix: str, values: dict) -> None:
+        """Each option ``prefix + name`` to ``value`` unless the user gave it; a value None
+        takes back this owner's earlier default of that name."""
+        opts = PETSc.Options(prefix)
+        for name, value in values.items():
+            full = prefix + name
+            if value is None:
+                if full in self._mine:
+                    self._drop(full)
+                continue
+            if opts.hasName(name) and full not in self._held:
+                continue  # the user's
+            if full not in self._mine:
+                self._mine.add(full)
+                self._held[full] = self._held.get(full, 0) + 1
+            opts[name] = value
+
+    def _drop(self, full: str) -> None:
+        self._mine.discard(full)
+        left = self._held.get(full, 1) - 1
+        if left > 0:
+            self._held[full] = left
+            return
+        self._held.pop(full, None)
+        opts = PETSc.Options()
+        if opts.hasName(full):
+            opts.delValue(full)
+
+    def release(self) -> None:
+        """Take this owner's defaults out of the database (those no other owner holds)."""
+        for full in list(self._mine):
+            self._drop(full)
+
+    @classmethod
+    def held(cls) -> set[str]:
+        """The option names some live owner holds as its default (not the user's)."""
+        return set(cls._held)
+
+
 #: per MPI communicator (Fortran handle): a vector that keeps PETSc's inner communicator
 #: alive for the whole run (see :func:`hold_communicator`)
 _HELD: dict = {}

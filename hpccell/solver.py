@@ -21,8 +21,8 @@ from mpi4py import MPI
 
 _MPI_MAX = MPI.MAX
 
-from hpccell.petsc import (PETSc, Layout, ensure_petsc_arrays, event, get_lag_preconditioner, has_package,
-                           release_writers, set_function_domain_error, set_lag_preconditioner)
+from hpccell.petsc import (PETSc, Layout, ensure_petsc_arrays, OptionDefaults, event, get_lag_preconditioner,
+                           has_package, release_writers, set_function_domain_error, set_lag_preconditioner)
 from hpccell.problem import Problem
 
 
@@ -97,6 +97,7 @@ class NonlinearSolver:
         self.exchange = exchange  # hpccell.halo.GhostExchange when the problem has ghost nodes
         self.mpi = layout.mpi
         self.prefix = prefix
+        self.defaults = OptionDefaults()  # the option defaults it put into the database
         self._destroyed = False
         _LIVE.add(self)
         self.cells = None
@@ -144,9 +145,7 @@ class NonlinearSolver:
         if hasattr(self.snes, "getLineSearch"):  # petsc4py >= 3.19
             self.snes.getLineSearch().setType("bt")
         else:
-            opts = PETSc.Options(prefix)
-            if not opts.hasName("snes_linesearch_type"):
-                opts["snes_linesearch_type"] = "bt"
+            self.defaults.set(prefix, {"snes_linesearch_type": "bt"})
         ksp = self.snes.getKSP()
         self._configure_ksp(ksp)
         # inexact Newton for the two-level solver (-newton_ksp_ew, on by default): the
@@ -205,7 +204,7 @@ class NonlinearSolver:
         self._set_default_linear_solver(ksp)
         if self.cells is not None:
             from hpccell import cellpc
-            self.blocks = cellpc.configure_two_level(ksp, self.cells, self.prolongation, self.krylov)
+            self.blocks = cellpc.configure_two_level(ksp, self.cells, self.prolongation, self.krylov, self.defaults)
             self.blocks.source = lambda P: self.layout.diagonal_csr(P, self.problem.pattern)
 
     def linear_stats(self) -> dict:
@@ -230,22 +229,17 @@ class NonlinearSolver:
         if has_package("mumps"):
             pc.setType("cholesky")
             pc.setFactorSolverType("mumps")
-            # keep MUMPS when an option changes only the PC type (-pc_type lu): PETSc
-            # would otherwise fall back to its own, much slower factorisation
-            opts = PETSc.Options(ksp.getOptionsPrefix() or "")
-            if not opts.hasName("pc_factor_mat_solver_type"):
-                opts["pc_factor_mat_solver_type"] = "mumps"
-            # null-pivot detection: the tangent of loosely held cells (just after a
-            # division) can be singular to round-off; without it parallel LDLᵀ stops with
-            # DIVERGED_LINEAR_SOLVE (a 16-cell cluster on 2 ranks at t = 46.5 h)
-            if not opts.hasName("mat_mumps_icntl_24"):
-                opts["mat_mumps_icntl_24"] = 1
-            # 200 % more working space than MUMPS' estimate: the pivoting LDLᵀ of an
-            # indefinite tangent delays pivots beyond it, and the factorisation then stops
-            # (DIVERGED_LINEAR_SOLVE: a 51-cell cluster on 2 ranks at t = 64.5 h; with
-            # 200 it goes on, restarted from the same checkpoint)
-            if not opts.hasName("mat_mumps_icntl_14"):
-                opts["mat_mumps_icntl_14"] = 200
+            # defaults under the KSP's prefix, for this solver's lifetime (OptionDefaults):
+            # * MUMPS also when an option changes only the PC type (-pc_type lu): PETSc
+            #   would otherwise fall back to its own, much slower factorisation
+            # * null-pivot detection (ICNTL 24): the tangent of loosely held cells (just
+            #   after a division) can be singular to round-off; without it parallel LDLᵀ
+            #   stops with DIVERGED_LINEAR_SOLVE (a 16-cell cluster on 2 ranks at 46.5 h)
+            # * 200 % more working space than MUMPS' estimate (ICNTL 14): the pivoting LDLᵀ
+            #   of an indefinite tangent delays pivots beyond it, and the factorisation then
+            #   stops (a 51-cell cluster on 2 ranks at t = 64.5 h; with 200 it goes on)
+            self.defaults.set(ksp.getOptionsPrefix() or "", {"pc_factor_mat_solver_type": "mumps",
+                                                             "mat_mumps_icntl_24": 1, "mat_mumps_icntl_14": 200})
         elif self.mpi.size == 1:
             pc.setType("lu")
         elif has_package("superlu_dist"):
@@ -495,6 +489,8 @@ class NonlinearSolver:
             return
         self._destroyed = True
         _LIVE.discard(self)
+        if getattr(self, "defaults", None) is not None:
+            self.defaults.release()
         release_writers(getattr(self, "_pattern", None))
         if getattr(self, "prolongation", None) is not None:
             self.prolongation.destroy()

@@ -309,26 +309,68 @@ def test_cell_blocks_set_up_once_per_jacobian_and_read_the_matrix_in_place(monke
 def test_coarse_solver_defaults_follow_the_size_and_yield_to_the_user():
     """The coarse factorisation's defaults (PETSc's Cholesky for small coarse problems,
     MUMPS beyond) are set per KSP, a later one replaces an earlier default (a cluster
-    that grew past COARSE_NATIVE_MAX gets MUMPS), and an option the user gave is never
-    touched."""
-    from hpccell.cellpc import _default_options
-    from hpccell.petsc import PETSc
+    that grew past COARSE_NATIVE_MAX gets MUMPS), an option the user gave is never
+    touched, and the owner's release leaves the database as it found it."""
+    from hpccell.petsc import PETSc, OptionDefaults
     pre = "hpccell_test_coarse_"
     opts = PETSc.Options(pre)
+    mine = OptionDefaults()
     try:
-        _default_options(pre, {"pc_factor_mat_solver_type": "petsc", "pc_factor_mat_ordering_type": "nd"})
+        mine.set(pre, {"pc_factor_mat_solver_type": "petsc", "pc_factor_mat_ordering_type": "nd"})
         assert opts.getString("pc_factor_mat_solver_type") == "petsc"
         assert opts.getString("pc_factor_mat_ordering_type") == "nd"
-        _default_options(pre, {"pc_factor_mat_solver_type": "mumps", "pc_factor_mat_ordering_type": None})
+        mine.set(pre, {"pc_factor_mat_solver_type": "mumps", "pc_factor_mat_ordering_type": None})
         assert opts.getString("pc_factor_mat_solver_type") == "mumps"
         assert not opts.hasName("pc_factor_mat_ordering_type")
         opts["pc_type"] = "lu"  # the user's
-        _default_options(pre, {"pc_type": "cholesky"})
+        mine.set(pre, {"pc_type": "cholesky"})
         assert opts.getString("pc_type") == "lu"
+        # a second live owner of the same default keeps it until both are gone
+        other = OptionDefaults()
+        other.set(pre, {"pc_factor_mat_solver_type": "mumps"})
+        mine.release()
+        assert opts.getString("pc_factor_mat_solver_type") == "mumps"
+        other.release()
+        assert not opts.hasName("pc_factor_mat_solver_type")
+        assert opts.getString("pc_type") == "lu"  # still the user's
+        assert not any(n.startswith(pre) for n in OptionDefaults.held())
     finally:
         for name in ("pc_factor_mat_solver_type", "pc_factor_mat_ordering_type", "pc_type"):
             if opts.hasName(name):
                 opts.delValue(name)
+
+
+@pytest.mark.parametrize("solver", ["two_level", "direct"])
+def test_a_destroyed_solver_leaves_no_option_in_the_global_database(solver):
+    """The defaults a run's solvers put into PETSc's options database (the line search,
+    MUMPS' ICNTLs, the coarse solver) are gone once the run is destroyed, whichever
+    linear solver it used: the database holds what it held before."""
+    from mpi4py import MPI
+    from hpccell.petsc import OptionDefaults
+    from hpccell.scene import load_scene
+    from hpccell.twocells import TwoCellRun
+    opts = PETSc.Options()
+    before = opts.getAll()
+    sets = ["loading.steps=2", "loading.duration=4.0", "output.every=0"]
+    user = {"ksp_type": "preonly", "pc_type": "cholesky"} if solver == "direct" else {}  # docs/solvers.md
+    for k, v in user.items():
+        opts[k] = v
+    try:
+        run = TwoCellRun(load_scene("two_cells", sets), MPI.COMM_SELF)
+        try:
+            run.run(writers=False)
+            during = set(opts.getAll()) - set(before)
+            assert during & OptionDefaults.held()  # it did put defaults there
+        finally:
+            run.destroy()
+        after = opts.getAll()
+        assert {k: after.pop(k) for k in user} == user  # the user's options stay
+        assert after == before
+        assert not OptionDefaults.held()
+    finally:
+        for k in user:
+            if opts.hasName(k) and k not in before:
+                opts.delValue(k)
 
 
 def test_no_parallel_object_is_left_to_petscs_deferred_destruction():
