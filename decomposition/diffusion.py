@@ -6,7 +6,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 
-from decomposition.graph import IDX, CellGraph, _n_parts, check_parts, part_weights
+from decomposition.graph import CellGraph, _n_parts, check_parts, part_weights
 
 
 def _flows(graph: CellGraph, parts: np.ndarray, n_parts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

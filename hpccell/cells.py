@@ -12,6 +12,8 @@ import numpy as np
 
 from hpccell.mesh import Mesh, nodal_areas, nodal_volumes
 
+#: a cell's phase: the store's ``phase`` holds the index, PHASES the name
+GROWING, QUIESCENT, DIVIDING, DEAD = 0, 1, 2, 3
 PHASES = ("growing", "quiescent", "dividing", "dead")
 
 
@@ -43,8 +45,10 @@ class CellStore:
             tet_ptr[c + 1] = tet_ptr[c] + len(m.tets)
             tri_ptr[c + 1] = tri_ptr[c] + len(m.tris)
         X = np.concatenate([m.nodes for m in meshes]) if nc else np.empty((0, 3))
-        tets = np.concatenate([m.tets + node_ptr[c] for c, m in enumerate(meshes)]) if nc else np.empty((0, 4), np.int64)
-        tris = np.concatenate([m.tris + node_ptr[c] for c, m in enumerate(meshes)]) if nc else np.empty((0, 3), np.int64)
+        tets = np.concatenate([m.tets + node_ptr[c] for c, m in enumerate(meshes)]) if nc else \
+            np.empty((0, 4), np.int64)
+        tris = np.concatenate([m.tris + node_ptr[c] for c, m in enumerate(meshes)]) if nc else \
+            np.empty((0, 3), np.int64)
         names = set().union(*(m.node_sets for m in meshes)) if nc else {"centre", "surface", "top", "bottom"}
         sets = {n: (np.concatenate([m.node_sets[n] + node_ptr[c] for c, m in enumerate(meshes)])
                     if nc else np.empty(0, np.int64)) for n in names}

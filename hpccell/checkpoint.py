@@ -712,7 +712,8 @@ def _read_span(path, f, a: int, b: int, wanted, dxpl) -> tuple[dict, str | None]
             i = int(p) - a
             pk = {"id": int(col["id"][i]), "X": X[nptr[i]:nptr[i + 1]].copy(), "x": x[nptr[i]:nptr[i + 1]].copy(),
                   "x_last": xl[nptr[i]:nptr[i + 1]].copy() if col["has_x_last"][i] else None,
-                  "tets": tets[tptr[i]:tptr[i + 1]].astype(np.int64), "tris": tris[rptr[i]:rptr[i + 1]].astype(np.int64),
+                  "tets": tets[tptr[i]:tptr[i + 1]].astype(np.int64),
+                  "tris": tris[rptr[i]:rptr[i + 1]].astype(np.int64),
                   "sets": {name: v[sp[i]:sp[i + 1]].astype(np.int64) for name, (pr, v, sp) in sets.items() if pr[i]}}
             pk.update({k: float(col[k][i]) for k in _FLOATS})
             pk.update({k: int(col[k][i]) for k in _INTS})

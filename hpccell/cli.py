@@ -140,8 +140,7 @@ def _make_out(comm, out: str | None, default: str) -> Path:
 
 def _mesh(scene) -> int:
     from hpccell import mesh as M
-    m = M.ellipsoid_mesh(scene.semi_axes(), scene.mesh.surface_level, scene.mesh.layers,
-                         pole_refinement=scene.mesh.pole_refinement)
+    m = scene.cell_mesh()
     q = M.quality(m.nodes, m.tets)
     print(f"surface level {scene.mesh.surface_level}, {scene.mesh.layers} layer(s), shell levels "
           f"{M.shell_levels(scene.mesh.surface_level, scene.mesh.layers, scene.mesh.pole_refinement)}: {q}; "
@@ -240,8 +239,9 @@ def _run(scene, args, comm, log) -> int:
     try:
         run.run()
     except StepFailure as exc:
-        log(f"hpccell: run stopped: {exc}")
-        on_root(comm, lambda: (out / "FAILED").write_text(str(exc) + "\n", encoding="utf-8"))
+        why = str(exc)
+        log(f"hpccell: run stopped: {why}")
+        on_root(comm, lambda: (out / "FAILED").write_text(why + "\n", encoding="utf-8"))
         status = EXIT_STEP
     if getattr(run, "stopped_by", None):
         status = EXIT_SIGNAL

@@ -53,6 +53,18 @@ def initial_parts(comm, centres: np.ndarray, radii: np.ndarray, weights: np.ndar
     return comm.bcast(parts, root=0)
 
 
+def place_cells(comm, template: meshmod.Mesh, centres: np.ndarray, reach: float) -> list:
+    """Collective. Copies of the ``template`` cell at ``centres`` (cell i at centres[i]),
+    distributed by METIS on their candidate-pair graph (their bounding spheres within
+    ``reach``): this rank's (global id, mesh) pairs, as ClusterRun takes them."""
+    centres = np.asarray(centres, float)
+    n = len(centres)
+    radius = float(np.linalg.norm(template.nodes, axis=1).max())
+    parts = initial_parts(comm, centres, np.full(n, radius), np.full(n, 3 * template.n_nodes), reach) \
+        if comm.size > 1 else np.zeros(n, np.int64)
+    return [(int(i), meshmod.Mesh(template.nodes + centres[i], template.tets, template.tris, template.node_sets))
+            for i in np.flatnonzero(parts == comm.rank)]
+
 
 class ClusterRun(QuasiStaticRun):
     """Collective. ``cells``: this rank's own cells as (global id, mesh) pairs. The
@@ -74,9 +86,9 @@ class ClusterRun(QuasiStaticRun):
         h = meshmod.mean_surface_edge(first.nodes, first.tris) if first is not None else 0.0
         self.h = float(comm.allreduce(h, op=MPI.MAX))
         E, _ = young_poisson(sc.material.lam, sc.material.mu)
-        self.kappa_p = sc.contact.penalty if sc.contact.penalty > 0 else sc.contact.penalty_factor * E / self.h
+        self.kappa_p = sc.contact.stiffness(E, self.h)
         self.with_adhesion = sc.adhesion.kappa > 0
-        self.reach = (sc.adhesion.delta0 if self.with_adhesion else 0.0) + sc.contact.skin
+        self.reach = sc.interaction_reach
         self.freeze_margin = sc.contact.freeze_margin if sc.contact.freeze_margin >= 0 else None
         # contact.formulation: "smooth" evaluates the closest points afresh (one C¹ energy
         # per solve, no frozen sets); "frozen" freezes them per solve and re-solves
@@ -215,7 +227,7 @@ class ClusterRun(QuasiStaticRun):
         return rebuilt
 
     def _build_halo_and_terms(self, x: np.ndarray) -> None:
-        st, sc = self.store, self.scene
+        st = self.store
         mpi = self.layout.mpi
         spheres = bounding_spheres(x, st.tris, st.tri_ptr) if st.n_cells else BoundingSpheres(
             np.empty((0, 3)), np.empty(0))
@@ -225,7 +237,8 @@ class ClusterRun(QuasiStaticRun):
         me = mpi.rank
         mine = pairs[[owner[int(i)] == me for i in pairs[:, 0]]] if len(pairs) else pairs
         self.pairs = mine
-        foreign = np.unique(mine[:, 1][[owner[int(j)] != me for j in mine[:, 1]]]) if len(mine) else np.empty(0, np.int64)
+        foreign = np.unique(mine[:, 1][[owner[int(j)] != me for j in mine[:, 1]]]) if len(mine) else \
+            np.empty(0, np.int64)
         self.halo = halo = request_halo(mpi, foreign, np.array([owner[int(j)] for j in foreign], np.int64),
                                         self._surface_of)
         n_own = st.n_nodes
@@ -646,7 +659,8 @@ class ClusterRun(QuasiStaticRun):
         sets = {k: v[(v >= n0) & (v < n1)] - n0 for k, v in st.node_sets.items()}
         return {"id": int(st.ids[c]), "X": st.X[sl].copy(), "x": st.x[sl].copy(),
                 "x_last": None if x_last is None else x_last[sl].copy(),
-                "tets": st.tets[st.tet_ptr[c]:st.tet_ptr[c + 1]] - n0, "tris": st.tris[st.tri_ptr[c]:st.tri_ptr[c + 1]] - n0,
+                "tets": st.tets[st.tet_ptr[c]:st.tet_ptr[c + 1]] - n0,
+                "tris": st.tris[st.tri_ptr[c]:st.tri_ptr[c + 1]] - n0,
                 "sets": sets, "age": float(st.age[c]), "g": float(st.g[c]), "phase": int(st.phase[c]),
                 "lam": float(st.lam[c]), "mu": float(st.mu[c])}
 

@@ -30,14 +30,14 @@ from hpccell import __version__
 from hpccell import checkpoint as ckpt
 from hpccell import lifecycle as lc
 from hpccell import mesh as meshmod
-from hpccell.cluster import ClusterRun, _store_from_packs, initial_parts, pack_history
+from hpccell.cluster import ClusterRun, _store_from_packs, initial_parts, pack_history, place_cells
 from hpccell.parallel import Log, on_root
 from hpccell.petsc import event
 from hpccell.progress import growth_eta
 from hpccell.physics.base import TermContext
 from hpccell.physics.growth import growth_factor
 from hpccell.scene import Scene
-from hpccell.simulation import StepFailure
+from hpccell.simulation import StepFailure, failure_reason
 
 #: the servo shell's radius before the external pressure starts (no node reaches it)
 OFF = 1e30
@@ -57,8 +57,8 @@ class GrowingClusterRun(ClusterRun):
         self.rates = lc.Rates.from_scene(sc.lifecycle)
         n0 = sc.cluster.initial_cells
         R = sc.radius
-        template = meshmod.ellipsoid_mesh(sc.semi_axes(), sc.mesh.surface_level, sc.mesh.layers)
-        reach = (sc.adhesion.delta0 if sc.adhesion.kappa > 0 else 0.0) + sc.contact.skin
+        template = sc.cell_mesh()
+        reach = sc.interaction_reach
         self._resume = None
         packs = None
         # the external pressure's servo-controlled shell (confinement.pressure): radius
@@ -69,10 +69,7 @@ class GrowingClusterRun(ClusterRun):
         self.extra_resolves = MAX_SHELL_CORRECTIONS if sc.confinement.pressure > 0 else 0
         if restart is None:
             centres = np.column_stack([np.arange(n0) * 2.0 * R, np.zeros(n0), np.zeros(n0)])
-            parts = initial_parts(comm, centres, np.full(n0, R), np.full(n0, 3 * template.n_nodes), reach) \
-                if comm.size > 1 else np.zeros(n0, np.int64)
-            cells = [(i, meshmod.Mesh(template.nodes + centres[i], template.tets, template.tris, template.node_sets))
-                     for i in np.flatnonzero(parts == comm.rank)]
+            cells = place_cells(comm, template, centres, reach)
         else:
             meta = ckpt.read_meta(restart, comm)
             ids = np.asarray(meta["cell_id"], np.int64)
@@ -341,8 +338,7 @@ class GrowingClusterRun(ClusterRun):
                 halves, _ = lc.daughter_ellipsoids(xm, tets, self.fill, key=(self.rates.seed, cid, k),
                                                     tol=L.axis_tolerance)
                 for did, (axes, centre, rot) in zip(daughters[cid], halves):
-                    m = meshmod.ellipsoid_mesh(axes, sc.mesh.surface_level, sc.mesh.layers, centre=centre,
-                                               rotation=rot)
+                    m = sc.cell_mesh(axes, centre=centre, rotation=rot)
                     packs.append({"id": did, "X": m.nodes, "x": m.nodes.copy(), "x_last": None, "tets": m.tets,
                                   "tris": m.tris, "sets": m.node_sets, "age": 0.0, "g": 1.0,
                                   "phase": lc.GROWING, "lam": float(st.lam[c]), "mu": float(st.mu[c])})
@@ -379,16 +375,9 @@ class GrowingClusterRun(ClusterRun):
             out = (float(P.mean()), float(P.max()), float((dist + r).max()), sum(p[3] for p in parts), P, dist)
         return self.comm.bcast(out, root=0)
 
-    def write_surfaces(self, surfaces, t: float) -> None:
-        """Collective. Cell surfaces with per-node displacement and pressure and per-cell
-        id, age, pressure, phase and owner rank."""
-        st = self.store
-        node_p, cell_p = self.pressures()
-        cell_of_tri = np.repeat(np.arange(st.n_cells), np.diff(st.tri_ptr))
-        surfaces.write(t, st.x, st.tris, {"displacement_um": st.x - st.X, "pressure_kPa": node_p}, cell_of_tri,
-                       {"cell_id": st.ids.astype(np.int64), "age_h": st.age.copy(), "pressure_kPa": cell_p,
-                        "phase": st.phase.astype(np.int64),
-                        "owner_rank": np.full(st.n_cells, self.comm.rank, dtype=np.int64)})
+    def surface_cell_fields(self) -> dict:
+        """The ParaView output's per-cell age and phase (index into cells.PHASES)."""
+        return {"age_h": self.store.age.copy(), "phase": self.store.phase.astype(np.int64)}
 
     def _doubling_time(self) -> float | None:
         """The doubling time (h) the hazards imply, None when the cells never divide."""
@@ -453,8 +442,8 @@ class GrowingClusterRun(ClusterRun):
                         ids = self.comm.allgather(list(zip(cell_p.tolist(), self.store.ids.tolist())))
                         worst = sorted((p for q in ids for p in q), reverse=True)[:3]
                         born = sorted(i for i, r in self.lineage.items() if r[1] >= 0 and abs(r[2] - t) < 1e-9)
-                        msg = (f"step {k + 1} (t = {t:.6g} h): the solver failed ({res.reason}"
-                               f"{', a tet inverted (J <= 0)' if res.domain_error else ''}) at Δt = {step:.3g} h "
+                        msg = (f"step {k + 1} (t = {t:.6g} h): the solver failed ({failure_reason(res)}) "
+                               f"at Δt = {step:.3g} h "
                                f"< 2 time.dt_min; highest pressures: "
                                + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst)
                                + (f"; cells just born (at t = {t:g} h): {', '.join(map(str, born))}" if born else ""))

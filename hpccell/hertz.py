@@ -56,8 +56,7 @@ class PlateStackRun(TwoCellRun):
     def __init__(self, scene: Scene, comm, max_travel: float, prefix: str = "", log=None):
         axes = scene.semi_axes()
         R = axes[2]
-        first = meshmod.ellipsoid_mesh(axes, scene.mesh.surface_level, scene.mesh.layers,
-                                       pole_refinement=scene.mesh.pole_refinement)
+        first = scene.cell_mesh(axes)
         super().__init__(scene, comm, prefix=prefix, log=log, meshes=[first, meshmod.mirrored(first, 2, R)])
         self.R = R
         self.max_travel = float(max_travel)

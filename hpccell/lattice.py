@@ -18,8 +18,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from hpccell import mesh as meshmod
-from hpccell.cluster import ClusterRun, initial_parts
+from hpccell.cluster import ClusterRun, place_cells
 from hpccell.parallel import Log
 from hpccell.scene import Scene
 
@@ -57,15 +56,9 @@ class LatticeRun(ClusterRun):
     def __init__(self, scene: Scene, comm, out_dir: str | Path | None = None, prefix: str = "",
                  log: Log | None = None):
         sc = scene
-        template = meshmod.ellipsoid_mesh(sc.semi_axes(), sc.mesh.surface_level, sc.mesh.layers,
-                                          pole_refinement=sc.mesh.pole_refinement)
+        template = sc.cell_mesh()
         centres = lattice_centres(sc)
-        reach = (sc.adhesion.delta0 if sc.adhesion.kappa > 0 else 0.0) + sc.contact.skin
-        radii = np.full(len(centres), float(np.linalg.norm(template.nodes, axis=1).max()))
-        parts = initial_parts(comm, centres, radii, np.full(len(centres), 3 * template.n_nodes), reach) \
-            if comm.size > 1 else np.zeros(len(centres), np.int64)
-        cells = [(i, meshmod.Mesh(template.nodes + centres[i], template.tets, template.tris, template.node_sets))
-                 for i in np.flatnonzero(parts == comm.rank)]
+        cells = place_cells(comm, template, centres, sc.interaction_reach)
         super().__init__(scene, comm, cells, out_dir=out_dir, prefix=prefix, log=log)
         self.records: list[LatticeRecord] = []
 

@@ -19,11 +19,15 @@ counter every rank holds (:func:`assign_ids`).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
-GROWING, QUIESCENT, DIVIDING, DEAD = 0, 1, 2, 3
+from hpccell.cells import DEAD, DIVIDING, GROWING, QUIESCENT  # noqa: F401 - the phases, named here too
+from hpccell.scene import Lifecycle
+
+#: the scene's defaults: Rates is the part of ``[lifecycle]`` the hazards read
+_SPEC = Lifecycle()
 PURPOSE = {"divide": 1, "die": 2, "initial_age": 3, "division_axis": 4, "division_frame": 5}
 #: principal variances of a mother (or a daughter half) whose relative difference
 #: (to the largest) is below this count as equal (``lifecycle.axis_tolerance``'s default):
@@ -80,24 +84,22 @@ def keyed_normals(seed: int, cell_id: int, step: int, purpose: str, shape) -> np
 
 @dataclass(frozen=True)
 class Rates:
-    """The scene's life-cycle parameters (``[lifecycle]``), hours and kPa."""
-    seed: int = 1
-    min_age: float = 10.0
-    cycle: str = "exponential"
-    division_rate: float = 0.2
-    gamma_shape: float = 8.0
-    gamma_mean: float = 15.0
-    quiescence_pressure: float = np.inf
-    death_rate: float = 0.0
-    death_pressure: float = np.inf
-    death_slope: float = 0.0
+    """The hazards' parameters: the part of the scene's ``[lifecycle]`` (hpccell.scene.Lifecycle,
+    whose defaults these are) that the division and death rules read; hours and kPa."""
+    seed: int = _SPEC.seed
+    min_age: float = _SPEC.min_age
+    cycle: str = _SPEC.cycle
+    division_rate: float = _SPEC.division_rate
+    gamma_shape: float = _SPEC.gamma_shape
+    gamma_mean: float = _SPEC.gamma_mean
+    quiescence_pressure: float = _SPEC.quiescence_pressure
+    death_rate: float = _SPEC.death_rate
+    death_pressure: float = _SPEC.death_pressure
+    death_slope: float = _SPEC.death_slope
 
     @classmethod
-    def from_scene(cls, spec) -> "Rates":
-        return cls(seed=spec.seed, min_age=spec.min_age, cycle=spec.cycle, division_rate=spec.division_rate,
-                   gamma_shape=spec.gamma_shape, gamma_mean=spec.gamma_mean,
-                   quiescence_pressure=spec.quiescence_pressure, death_rate=spec.death_rate,
-                   death_pressure=spec.death_pressure, death_slope=spec.death_slope)
+    def from_scene(cls, spec: Lifecycle) -> "Rates":
+        return cls(**{f.name: getattr(spec, f.name) for f in fields(cls)})
 
     def division_hazard(self, age) -> np.ndarray:
         """k_div(a) (1/h): 0 below a_min."""

@@ -6,8 +6,9 @@ A cell mesh is set by a *surface level* ``s`` (icosphere subdivision: 12, 42, 16
 * ``r = 1``: every surface triangle plus the centre node is one tet (the chapter's coarse
   mesh for ``s = 1``: 43 nodes, 80 tets).
 * ``r > 1``: concentric shells (uniform radii k/r, or graded so the outermost layer is as
-  thick as the surface edge when r allows). The outer shell has level ``s``; inner shells coarsen (one icosphere level at a time, through a conforming transition
-  layer) so that tangential and radial spacing stay alike, which keeps the tets shapely.
+  thick as the surface edge when r allows). The outer shell has level ``s``; inner shells
+  coarsen (one icosphere level at a time, through a conforming transition layer) so that
+  tangential and radial spacing stay alike, which keeps the tets shapely.
 
 Shape convention: ``nodes`` (n, 3) float64, ``tets`` (m, 4) int64 positively oriented,
 ``tris`` (k, 3) int64 surface triangles oriented outward. All lengths in µm.

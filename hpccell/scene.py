@@ -95,14 +95,23 @@ class DragSpec:
                        doc="drag coefficient; default changes the compression curve < 0.1 %")
 
 
+class _PenaltyScale:
+    """A penalty given as a stiffness or as a factor of the material's E / h."""
+
+    def stiffness(self, E: float, h: float) -> float:
+        """The penalty (kPa/µm): ``penalty``, or ``penalty_factor`` · E / h when it is 0,
+        for a Young's modulus E (kPa) and a mean surface edge h (µm)."""
+        return self.penalty if self.penalty > 0 else self.penalty_factor * E / h
+
+
 @dataclass(frozen=True)
-class PlatesSpec:
+class PlatesSpec(_PenaltyScale):
     penalty: float = param(0.0, unit="kPa/µm", ge=0.0, doc="κ; 0 = penalty_factor · E / h")
     penalty_factor: float = param(100.0, gt=0.0, doc="κ = factor · E / h when penalty = 0")
 
 
 @dataclass(frozen=True)
-class ContactSpec:
+class ContactSpec(_PenaltyScale):
     penalty: float = param(0.0, unit="kPa/µm", ge=0.0, doc="κ_p; 0 = penalty_factor · E / h")
     penalty_factor: float = param(100.0, gt=0.0, doc="κ_p = factor · E / h when penalty = 0")
     skin: float = param(0.4, unit="µm", gt=0.0, doc="neighbour-list skin; rebuilt when a node moves skin/2 "
@@ -289,6 +298,21 @@ class Scene:
     @property
     def radius(self) -> float:
         return meshmod.sphere_radius(self.cell.volume)
+
+    @property
+    def interaction_reach(self) -> float:
+        """µm: how far apart two surfaces may be and still need each other's neighbour
+        lists: adhesion's range δ₀ (when adhesion is on) plus the contact skin."""
+        return (self.adhesion.delta0 if self.adhesion.kappa > 0 else 0.0) + self.contact.skin
+
+    def cell_mesh(self, semi_axes=None, centre=(0.0, 0.0, 0.0), rotation=None) -> meshmod.Mesh:
+        """One cell's tet mesh as ``[mesh]`` says (surface level, layers, pole
+        refinement): the scene's cell (``semi_axes`` None) or an ellipsoid of the given
+        semi-axes (µm), rotated, then moved to ``centre``."""
+        m = self.mesh
+        return meshmod.ellipsoid_mesh(self.semi_axes() if semi_axes is None else semi_axes, m.surface_level,
+                                      m.layers, centre=centre, rotation=rotation,
+                                      pole_refinement=m.pole_refinement)
 
     def semi_axes(self) -> tuple[float, float, float]:
         a = self.cell.aspect

@@ -45,6 +45,12 @@ class StepFailure(RuntimeError):
     """The step control ran out of cuts: names the step, the time and the reason."""
 
 
+def failure_reason(res) -> str:
+    """Why a solve failed, for a StepFailure's message: the solver's reason, and whether
+    a tet inverted."""
+    return res.reason + (", a tet inverted (J <= 0)" if res.domain_error else "")
+
+
 @dataclass
 class StepRecord:
     step: int
@@ -194,8 +200,8 @@ class QuasiStaticRun:
                 cuts += 1
                 if cuts > max_cuts:
                     raise StepFailure(
-                        f"step {k} (t = {t1:.6g} h, {where(t1)}): the solver failed {cuts} times ({res.reason}"
-                        f"{', a tet inverted (J <= 0)' if res.domain_error else ''}), down to Δt = {dt:.3g} h; "
+                        f"step {k} (t = {t1:.6g} h, {where(t1)}): the solver failed {cuts} times "
+                        f"({failure_reason(res)}), down to Δt = {dt:.3g} h; "
                         f"loading.max_cuts = {max_cuts} reached")
                 dt *= 0.5
                 continue
@@ -240,13 +246,19 @@ class QuasiStaticRun:
         return surfaces
 
     def write_surfaces(self, surfaces: SurfaceSeries, t: float) -> None:
-        """Collective. Cell surfaces with displacement, pressure, cell id and owner rank."""
+        """Collective. Cell surfaces with per-node displacement and pressure, and per-cell
+        id, pressure and owner rank (and what ``surface_cell_fields`` adds)."""
         st = self.store
         node_p, cell_p = self.pressures()
         cell_of_tri = np.repeat(np.arange(st.n_cells), np.diff(st.tri_ptr))
         surfaces.write(t, st.x, st.tris, {"displacement_um": st.x - st.X, "pressure_kPa": node_p}, cell_of_tri,
                        {"cell_id": st.ids.astype(np.int64), "pressure_kPa": cell_p,
-                        "owner_rank": np.full(st.n_cells, self.comm.rank, dtype=np.int64)})
+                        "owner_rank": np.full(st.n_cells, self.comm.rank, dtype=np.int64),
+                        **self.surface_cell_fields()})
+
+    def surface_cell_fields(self) -> dict:
+        """Per-cell fields (own cells) the ParaView output adds for this kind of run."""
+        return {}
 
     def write_summary(self) -> None:
         """Collective. summary.json in the output folder (rank 0 writes)."""
@@ -272,8 +284,7 @@ class CompressionRun(QuasiStaticRun):
         self.R = sc.radius
         axes = sc.semi_axes()
         self.half_height = axes[2]
-        self.mesh = meshmod.ellipsoid_mesh(axes, sc.mesh.surface_level, sc.mesh.layers,
-                                           pole_refinement=sc.mesh.pole_refinement)
+        self.mesh = sc.cell_mesh(axes)
         part = contiguous_partition([3 * self.mesh.n_nodes], comm.size)
         mine = [c for c in range(1) if part[c] == comm.rank]
         self.store = CellStore.from_meshes(mine, [self.mesh for _ in mine], sc.material.lam, sc.material.mu)
@@ -281,7 +292,7 @@ class CompressionRun(QuasiStaticRun):
         self.layout = Layout(comm, st.n_nodes)
         E, _ = young_poisson(sc.material.lam, sc.material.mu)
         self.h = meshmod.mean_surface_edge(self.mesh.nodes, self.mesh.tris)
-        self.kappa = sc.plates.penalty if sc.plates.penalty > 0 else sc.plates.penalty_factor * E / self.h
+        self.kappa = sc.plates.stiffness(E, self.h)
         self.elastic = NeoHookeanGrowth(st.X, st.tets, st.per_tet(st.lam), st.per_tet(st.mu))
         terms = [self.elastic]
         if sc.drag.eta > 0:
@@ -310,7 +321,7 @@ class CompressionRun(QuasiStaticRun):
             E, _ = young_poisson(float(self.store.lam[0]) if self.store.n_cells else self.scene.material.lam,
                                  float(self.store.mu[0]) if self.store.n_cells else self.scene.material.mu)
             E = self.comm.allreduce(E if self.store.n_cells else 0.0, op=MPI.MAX) if self.comm.size > 1 else E
-            self.kappa = self.scene.plates.penalty_factor * E / self.h
+            self.kappa = self.scene.plates.stiffness(E, self.h)
             self.plates.kappa = self.kappa
 
     # -- loading protocol ---------------------------------------------------------------

@@ -19,11 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 from mpi4py import MPI
 
-_MPI_MAX = MPI.MAX
 
 from hpccell.petsc import (PETSc, Layout, ensure_petsc_arrays, OptionDefaults, event, get_lag_preconditioner,
                            has_package, release_writers, set_function_domain_error, set_lag_preconditioner)
 from hpccell.problem import Problem
+
+_MPI_MAX = MPI.MAX
 
 
 @dataclass

@@ -68,12 +68,11 @@ class TwoCellRun(ClusterRun):
         d0 = sc.pulling.distance
         self.pulled = 1 if meshes is None else None
         if meshes is None:
-            first = meshmod.ellipsoid_mesh(sc.semi_axes(), sc.mesh.surface_level, sc.mesh.layers,
-                                           pole_refinement=sc.mesh.pole_refinement)
+            first = sc.cell_mesh()
             # the second cell is the mirror image of the first through the mid-plane z = d/2,
             # so the set-up (meshes included) is exactly mirror-symmetric
             meshes = [first, meshmod.mirrored(first, axis=2, at=0.5 * d0)]
-        reach = (sc.adhesion.delta0 if sc.adhesion.kappa > 0 else 0.0) + sc.contact.skin
+        reach = sc.interaction_reach
         super().__init__(scene, comm, distribute(comm, meshes, reach), out_dir=out_dir, prefix=prefix, log=log)
         self.records: list[TwoCellRecord] = []
 
@@ -134,8 +133,10 @@ class TwoCellRun(ClusterRun):
         sc = self.scene
         L = sc.loading
         series, surfaces = self.open_writers(writers, "two_cells.csv", TWO_CELL_COLUMNS)
-        self.log(f"{sc.scene.name}: 2 cells of {self.quality}; κ_p = {self.kappa_p:.4g} kPa/µm, adhesion "
-                 f"{'κ_a = %g nN/µm⁴, δ₀ = %g µm, w = %g µm' % (sc.adhesion.kappa, sc.adhesion.delta0, sc.adhesion.smoothing) if self.with_adhesion else 'off'}; "
+        A = sc.adhesion
+        adhesion = f"κ_a = {A.kappa:g} nN/µm⁴, δ₀ = {A.delta0:g} µm, w = {A.smoothing:g} µm" if self.with_adhesion \
+            else "off"
+        self.log(f"{sc.scene.name}: 2 cells of {self.quality}; κ_p = {self.kappa_p:.4g} kPa/µm, adhesion {adhesion}; "
                  f"{L.steps} steps over {L.duration:g} h")
         wall0 = time.perf_counter()
         t = 0.0

@@ -19,17 +19,49 @@ def git_commit() -> str | None:
         return None
 
 
-def mpirun_env() -> dict:
-    """The environment for a benchmark's own mpirun: one thread per rank, and Open MPI's
-    root permission when run as root (what scripts/_mpi_env.sh sets for the scripts)."""
+def machine(load_start: float | None = None) -> dict:
+    """What a benchmark's JSON records of where and how it ran: the command, date,
+    commit, host, CPU, Python, numpy and PETSc versions (PETSc's when this process has
+    imported petsc4py), the thread variables and the 1-minute load average at the start
+    (``load_start``, if the script took it) and now."""
+    import datetime
     import os
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    import platform
+    import sys
+    out = {"command": " ".join([Path(sys.executable).name] + sys.argv),
+           "date": datetime.datetime.now().isoformat(timespec="seconds"), "commit": git_commit(),
+           "host": platform.node(), "machine": platform.machine(), "processor": platform.processor(),
+           "cpu_count": os.cpu_count(), "python": platform.python_version(),
+           "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                                          "MKL_NUM_THREADS")},
+           "loadavg_1min_start_end": [load_start, os.getloadavg()[0]]}
+    if "numpy" in sys.modules:
+        out["numpy"] = sys.modules["numpy"].__version__
+    if "petsc4py.PETSc" in sys.modules:
+        out["petsc"] = ".".join(map(str, sys.modules["petsc4py.PETSc"].Sys.getVersion()))
+    return out
+
+
+def mpirun_env() -> dict:
+    """The environment for a child mpirun: one thread per rank, Open MPI's root permission
+    when run as root (what scripts/_mpi_env.sh sets for the shell scripts), and none of
+    the variables of this process's own MPI start (a test or benchmark that imported
+    mpi4py is a singleton job, and its variables would make the child mpirun believe it
+    runs inside that job)."""
+    import os
+    keep = ("OMPI_ALLOW_RUN_AS_ROOT", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM")
+    env = {k: v for k, v in os.environ.items()
+           if not (k.startswith(("OMPI_", "PMIX_", "OPAL_", "PRTE_")) and k not in keep)}
+    env["OMP_NUM_THREADS"] = "1"
     if os.geteuid() == 0:
         env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
     return env
 
 
-def mpirun_cmd(ranks: int, bind: str = "none") -> list[str]:
-    """``mpirun -n ranks`` with oversubscription allowed and the given binding."""
-    return ["mpirun", "-n", str(ranks), "--oversubscribe", "--bind-to", bind, "--mca",
-            "btl_vader_single_copy_mechanism", "none"]
+def mpirun_cmd(ranks: int, bind: str | None = None) -> list[str]:
+    """``mpirun -n ranks`` with the project's flags (scripts/mpirun.flags: oversubscription
+    allowed, no binding, no single-copy warning), the binding replaced by ``bind``."""
+    flags = (Path(__file__).resolve().parent / "mpirun.flags").read_text().split()
+    if bind is not None:
+        flags[flags.index("--bind-to") + 1] = bind
+    return ["mpirun", "-n", str(ranks), *flags]

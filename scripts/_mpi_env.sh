@@ -5,5 +5,6 @@ fi
 # one thread per rank; numba's JIT cache stays inside the checkout
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 # allow more ranks than cores (the tests use 3 ranks on 2 cores); quiet the
-# "no high-speed network" warnings of containers
-MPIRUN_FLAGS="--oversubscribe --bind-to none --mca btl_vader_single_copy_mechanism none"
+# "no high-speed network" warnings of containers. The flags live in scripts/mpirun.flags,
+# which the Python harness (scripts/_benchlib.py) reads too.
+MPIRUN_FLAGS="$(cat "$(dirname "${BASH_SOURCE[0]}")/mpirun.flags")"

@@ -48,12 +48,10 @@ its load).
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import hashlib
 import json
 import math
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -69,9 +67,9 @@ petsc4py.init(sys.argv[:1])
 
 import numpy as np  # noqa: E402
 from mpi4py import MPI  # noqa: E402
-from petsc4py import PETSc  # noqa: E402
 from scipy.optimize import brentq  # noqa: E402
 
+from _benchlib import machine  # noqa: E402
 from hpccell.analytic import hertz_force  # noqa: E402
 from hpccell.cli import reference_curve  # noqa: E402
 from hpccell.scene import load_scene  # noqa: E402
@@ -386,7 +384,7 @@ def main(argv=None) -> int:
         print(f"{res['s']:2d} {res['r']:3d} {res['nodes']:6d} {res['tets']:7d} {res['h_um']:6.3f} {res['steps']:5d} "
               f"{res['wall_s']:8.2f} {res['newton_its']:5d} {cols}")
     print()
-    print(f"reference (FEBio tet10): " + ", ".join(f"F({k}) = {v} nN" for k, v in ref.items()))
+    print("reference (FEBio tet10): " + ", ".join(f"F({k}) = {v} nN" for k, v in ref.items()))
     if not rich.get("available", True):
         print(f"Richardson: not available ({rich['why']})")
     else:
@@ -406,14 +404,8 @@ def main(argv=None) -> int:
                                             "strain": args.febio[2],
                                             "what": "FEBio fine linear-tet mesh on one core (project brief)"},
         "warmup_s": warm, "from_json": sources or None, "runs": runs,
-        "meta": {"command": " ".join([Path(sys.executable).name] + sys.argv),
-                 "date": _dt.datetime.now().isoformat(timespec="seconds"), "git_at_start": state,
-                 "hpccell": str(Path(hpccell.__file__).resolve().parent),
-                 "host": platform.node(), "machine": platform.machine(), "processor": platform.processor(),
-                 "cpu_count": os.cpu_count(), "loadavg_start": load_start, "loadavg_end": os.getloadavg(),
-                 "python": platform.python_version(),
-                 "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
-                 "numpy": np.__version__, "petsc": ".".join(map(str, PETSc.Sys.getVersion()))},
+        "meta": {**machine(load_start), "git_at_start": state,
+                 "hpccell": str(Path(hpccell.__file__).resolve().parent)},
     }
     if args.json:
         p = Path(args.json)

@@ -179,10 +179,12 @@ def tabulate_series(a) -> None:
                      "reached": {str(n): next(({"time_h": r[0], "wall_s": r[9]} for r in s if r[1] >= n), None)
                                  for n in a.targets},
                      "bins": bin_table(s)})
-    print("| run | cells | t (h) | wall s | Newton its | steps | " + " | ".join(f"wall s to {n}" for n in a.targets) + " |")
+    print("| run | cells | t (h) | wall s | Newton its | steps | "
+          + " | ".join(f"wall s to {n}" for n in a.targets) + " |")
     print("|---|---|---|---|---|---|" + "---|" * len(a.targets))
     for r in rows:
-        print(f"| {r['run']} | {r['cells']} | {r['time_h']:.1f} | {r['wall_s']:.0f} | {r['newton_its']} | {r['steps']} | "
+        print(f"| {r['run']} | {r['cells']} | {r['time_h']:.1f} | {r['wall_s']:.0f} | {r['newton_its']} | "
+              f"{r['steps']} | "
               + " | ".join(f"{v['wall_s']:.0f}" if v else "not reached" for v in r["reached"].values()) + " |")
     print("\n| run | cells | steps | Newton its per step | per 0.5 h | wall s per step | ms per cell per simulated h |")
     print("|---|---|---|---|---|---|---|")
@@ -245,7 +247,7 @@ def main():
         print(f"{p} rank(s): {row.get('cells', '?')} cells at t = {row.get('time_h', 0):.1f} h in "
               f"{row.get('wall_s', 0):.0f} s" + (f" (stopped: {row['stopped']})" if row.get("stopped") else ""),
               flush=True)
-    print(f"\n| ranks | " + " | ".join(f"wall s to {n} (t h)" for n in a.targets)
+    print("\n| ranks | " + " | ".join(f"wall s to {n} (t h)" for n in a.targets)
           + " | cells at stop | Newton its | cells per wall hour | peak RSS per rank (MB) |")
     print("|---|" + "---|" * len(a.targets) + "---|---|---|---|")
     for r in rows:
@@ -259,7 +261,8 @@ def main():
     for r in rows:
         for b in r.get("bins", []):
             print(f"| {r['ranks']} | {b['bin'][0]:,}-{b['bin'][1]:,} | {b['steps']} ({b.get('rejected', '-')}) | "
-                  f"{b['its_per_step']:.1f} | {b['its_per_half_hour']:.1f} | {b.get('first_solve_its', float('nan')):.1f} | "
+                  f"{b['its_per_step']:.1f} | {b['its_per_half_hour']:.1f} | "
+                  f"{b.get('first_solve_its', float('nan')):.1f} | "
                   f"{b.get('resolves_per_step', float('nan')):.2f} | {b['wall_per_step_s']:.2f} | "
                   f"{b['ms_per_cell_per_hour']:.1f} |")
     if a.json:

@@ -83,7 +83,7 @@ def main():
     for spec in a.stack:
         rows.append(stack(spec, a.strain, a.steps, a.set))
         print(rows[-1]["setup"], spec, [round(v, 4) for v in rows[-1]["ratio"]], flush=True)
-    print(f"\n| set-up | mesh s,r,c | nodes | " + " | ".join(f"F/F_H at {k + 1}/{a.steps}" for k in range(a.steps))
+    print("\n| set-up | mesh s,r,c | nodes | " + " | ".join(f"F/F_H at {k + 1}/{a.steps}" for k in range(a.steps))
           + " | wall s |")
     print("|---|---|---|" + "---|" * a.steps + "---|")
     for r in rows:

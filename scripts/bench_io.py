@@ -103,7 +103,7 @@ def main():
     if a.worker:
         return worker(a)
     sys.path.insert(0, str(HERE))
-    from _benchlib import git_commit, mpirun_cmd, mpirun_env
+    from _benchlib import machine, mpirun_cmd, mpirun_env
     own_dir = a.dir is None
     base = Path(a.dir or tempfile.mkdtemp(prefix="bench_io-"))
     base.mkdir(parents=True, exist_ok=True)
@@ -113,8 +113,9 @@ def main():
             with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
                 tmp = f.name
             yld = [] if a.busy_wait else ["--mca", "mpi_yield_when_idle", "1"]
-            cmd = mpirun_cmd(p) + yld + [sys.executable, str(Path(__file__).resolve()), "--worker", tmp, "--dir", str(base),
-                                   "--repeats", str(a.repeats), "--cells", *map(str, a.cells)]
+            cmd = mpirun_cmd(p) + yld + [sys.executable, str(Path(__file__).resolve()), "--worker", tmp,
+                                         "--dir", str(base), "--repeats", str(a.repeats),
+                                         "--cells", *map(str, a.cells)]
             subprocess.run(cmd, env=mpirun_env(), check=True, timeout=a.timeout)
             rows += json.loads(Path(tmp).read_text())
             os.unlink(tmp)
@@ -131,9 +132,8 @@ def main():
               f"| {r['bytes'] / 1e6 / r['write_s']:.0f} | {r['validate_serial_s']:.3f} |")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps({"commit": git_commit(), "command": "python " + " ".join(sys.argv),
-                                            "repeats": a.repeats, "cpus": os.cpu_count(), "load_before": load,
-                                            "load_after": list(os.getloadavg()), "rows": rows}, indent=2) + "\n")
+        Path(a.json).write_text(json.dumps({"machine": machine(load[0]), "repeats": a.repeats, "rows": rows},
+                                           indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -24,11 +24,9 @@ no MPI launcher needed; PETSc options on the command line (e.g. -log_view) pass 
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import json
 import math
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -44,7 +42,7 @@ from hpccell import mesh as meshmod  # noqa: E402
 from hpccell.petsc import Layout, ensure_petsc_arrays  # noqa: E402
 from hpccell.physics.elastic import NeoHookeanGrowth  # noqa: E402
 from hpccell.sparsity import Pattern  # noqa: E402
-from _benchlib import git_commit  # noqa: E402
+from _benchlib import machine  # noqa: E402
 
 #: targets the kernels are held to (one core)
 TARGET_RT_US = 0.5
@@ -296,17 +294,8 @@ def main(argv=None) -> int:
             "residual_tangent_us_per_tet_by_tets": {str(rw["tets"]): rw["residual_tangent_us_per_tet"] for rw in rows},
             "assembly_us_per_tet_by_tets": {str(rw["tets"]): rw["assembly_us_per_tet"] for rw in rows},
             "sizes": rows,
-            "meta": {"command": " ".join([Path(sys.executable).name] + sys.argv),
-                     "date": _dt.datetime.now().isoformat(timespec="seconds"),
-                     "commit": git_commit(), "host": platform.node(), "machine": platform.machine(),
-                     "processor": platform.processor(), "cpu_count": os.cpu_count(),
-                     "python": platform.python_version(),
-                     "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")},
-                     "numpy": np.__version__,
-                     "numba": __import__("numba").__version__,
-                     "petsc": ".".join(map(str, PETSc.Sys.getVersion())), "repeats": args.repeats,
-                     "min_time_s": args.min_time,
-                     "loadavg_start_end": [load0, os.getloadavg()[0]]},
+            "meta": {**machine(load0), "numba": __import__("numba").__version__, "repeats": args.repeats,
+                     "min_time_s": args.min_time},
         }
         p = Path(args.json)
         p.parent.mkdir(parents=True, exist_ok=True)

@@ -74,7 +74,7 @@ def worker(a):
         grid = np.array(np.unravel_index(np.arange(len(loose)), (side, side, side))).T * 4.0 * R
         centres[loose] = grid + np.array([centres[:, 0].max() + 10.0 * R, 0.0, 0.0])
     meshes = [meshmod.Mesh(template.nodes + c, template.tets, template.tris, template.node_sets) for c in centres]
-    reach = sc.adhesion.delta0 + sc.contact.skin
+    reach = sc.interaction_reach
     mine = distribute(comm, meshes, reach)
     run = ClusterRun(sc, comm, mine)
     stats = {"ksp_its": [], "neg_pivots": []}
@@ -181,7 +181,8 @@ def main():
                     if a.json:
                         a.json.parent.mkdir(parents=True, exist_ok=True)
                         a.json.write_text(json.dumps({"commit": git_commit(), "spacing": a.spacing, "hours": a.hours,
-                                                      "petsc_options": petsc, "max_cuts": a.max_cuts, "rows": rows}, indent=2) + "\n")
+                                                      "petsc_options": petsc, "max_cuts": a.max_cuts, "rows": rows},
+                                                     indent=2) + "\n")
     if a.plot:
         plot(rows, a.plot)
     return 0
@@ -197,7 +198,8 @@ def plot(rows, path: Path) -> None:
     for r in rows:
         if "error" in r or not r.get("newton_its"):
             continue
-        lines.setdefault((r["solver"], r["variant"], r["ranks"]), []).append((r["cells"], r["ms_per_cell_per_newton_it"]))
+        lines.setdefault((r["solver"], r["variant"], r["ranks"]), []).append(
+            (r["cells"], r["ms_per_cell_per_newton_it"]))
     fig, ax = plt.subplots(figsize=(6, 4))
     for (solver, variant, ranks), pts in sorted(lines.items()):
         pts.sort()
@@ -223,8 +225,8 @@ def _print_row(r, header=False):
         print(f"{'variant':>10} {'cells':>6} {'P':>2} {'solver':>9} {'Newton':>6} {'cuts':>4} {'Krylov/N':>8} "
               f"{'s/N it':>8} {'ms/cell/N':>9} {'PCSetUp':>8} {'KSPSolve':>8} {'assembly':>8} {'RSS MB':>7}  notes")
     if "error" in r:
-        print(f"{r['variant']:>10} {r['cells']:6d} {r['ranks']:2d} {r['solver']:>9}  {r['error'].splitlines()[-1][:90]}",
-              flush=True)
+        print(f"{r['variant']:>10} {r['cells']:6d} {r['ranks']:2d} {r['solver']:>9}  "
+              f"{r['error'].splitlines()[-1][:90]}", flush=True)
         return
     k = r["ksp_its_per_newton"]
     kr = sum(k) / max(len(k), 1)
@@ -238,7 +240,8 @@ def _print_row(r, header=False):
     if r["failure"]:
         notes.append("FAILED: " + r["failure"][:60])
     print(f"{r['variant']:>10} {r['cells']:6d} {r['ranks']:2d} {r['solver']:>9} {r['newton_its']:6d} "
-          f"{r['cuts'] if r['cuts'] is not None else '-':>4} {kr:8.1f} {r['s_per_newton_it']:8.3f} {r['ms_per_cell_per_newton_it']:9.3f} "
+          f"{r['cuts'] if r['cuts'] is not None else '-':>4} {kr:8.1f} {r['s_per_newton_it']:8.3f} "
+          f"{r['ms_per_cell_per_newton_it']:9.3f} "
           f"{ev['PCSetUp']:8.2f} {ev['KSPSolve']:8.2f} {ev['Assembly']:8.2f} "
           f"{r['peak_rss_bytes_per_rank'] / 1e6:7.0f}  {'; '.join(notes)}", flush=True)
 

@@ -101,8 +101,8 @@ def main():
     t1 = next((r["per_newton_it_s"] for r in rows if r["ranks"] == 1), None)
     for r in rows:
         r["efficiency"] = t1 / (r["ranks"] * r["per_newton_it_s"]) if t1 else None
-    print(f"\n| ranks | cells | DOFs | s per Newton it | efficiency | linear solve | assembly | residual+energy "
-          f"| halo exchange | search | imbalance | halo cells | halo kB per it |")
+    print("\n| ranks | cells | DOFs | s per Newton it | efficiency | linear solve | assembly | residual+energy "
+          "| halo exchange | search | imbalance | halo cells | halo kB per it |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         e, n = r["events_s"], max(1, r["newton_its"])
@@ -116,8 +116,8 @@ def main():
         sys.path.insert(0, str(HERE))
         from _benchlib import git_commit
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps({"commit": git_commit(), "n": a.n, "its": a.its, "petsc": a.petsc, "rows": rows},
-                                           indent=2) + "\n")
+        Path(a.json).write_text(json.dumps({"commit": git_commit(), "n": a.n, "its": a.its, "petsc": a.petsc,
+                                            "rows": rows}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -26,11 +26,9 @@ reported as not converged ("timeout"). Single process unless started under mpiru
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import json
 import math
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -44,7 +42,7 @@ from petsc4py import PETSc  # noqa: E402
 
 from hpccell.scene import load_scene  # noqa: E402
 from hpccell.simulation import CompressionRun, StepFailure  # noqa: E402
-from _benchlib import git_commit  # noqa: E402
+from _benchlib import machine  # noqa: E402
 
 #: option sets: name -> (description, options without the leading dash)
 SETS: dict[str, tuple[str, dict[str, str]]] = {
@@ -329,12 +327,7 @@ def main(argv=None) -> int:
                 print(f"  {r['mesh']} {r['set']}: {r['status']}: {r['error'][:300]}")
         if args.json:
             out = {"runs": all_rows, "fastest": best,
-                   "meta": {"commands": commands, "date": _dt.datetime.now().isoformat(timespec="seconds"),
-                            "commit": git_commit(), "host": platform.node(), "cpu_count": os.cpu_count(),
-                            "ranks": comm.size, "petsc": ".".join(map(str, PETSc.Sys.getVersion())),
-                            "python": platform.python_version(),
-                            "threads_env": {k: os.environ.get(k)
-                                            for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")},
+                   "meta": {**machine(), "commands": commands, "ranks": comm.size,
                             "common_overrides": COMMON,
                             "meshes": MESHES, "shift_mirror": not args.no_shift_mirror,
                             "max_wall_s": args.max_wall,

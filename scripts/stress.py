@@ -330,7 +330,7 @@ def main(argv=None):
     if a.worker:
         return worker(a)
     sys.path.insert(0, str(HERE))
-    from _benchlib import git_commit
+    from _benchlib import git_commit, machine
     rows = []
     load0 = os.getloadavg()[0]
     for name in a.cases:
@@ -342,8 +342,7 @@ def main(argv=None):
     print(table(rows))
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps({"commit": git_commit(), "ranks": a.ranks, "timeout_s": a.timeout,
-                                        "petsc_options": a.petsc.split(),
-                                        "cores": os.cpu_count(), "load_average_1min": [load0, os.getloadavg()[0]],
+                                        "petsc_options": a.petsc.split(), "machine": machine(load0),
                                         "rows": rows}, indent=2) + "\n")
     bad = [r["case"] for r in rows if r["status"] in BAD]
     if bad:

@@ -12,7 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 import bench_growth  # noqa: E402
 
-HEADER = "time,n_cells,n_divisions,n_deaths,n_quiescent,radius_um,mean_pressure_kPa,max_pressure_kPa,newton_its,wall_s\n"
+HEADER = ("time,n_cells,n_divisions,n_deaths,n_quiescent,radius_um,mean_pressure_kPa,max_pressure_kPa,newton_its,"
+          "wall_s\n")
 
 
 def _series(path: Path, rows) -> Path:
@@ -22,7 +23,7 @@ def _series(path: Path, rows) -> Path:
 
 def test_bins_of_a_series_are_counted_by_the_cells_a_step_started_with(tmp_path):
     # steps: 1 cell (0 -> 0.5 h), 1 cell (-> 1.0 h, 2 cells at its end), then 2 cells twice
-    f = _series(tmp_path / "series.csv", [(0.5, 1, 2, 1.0), (1.0, 2, 4, 2.0), (1.5, 2, 6, 4.0), (1.75, 20, 8, 8.0)])
+    _series(tmp_path / "series.csv", [(0.5, 1, 2, 1.0), (1.0, 2, 4, 2.0), (1.5, 2, 6, 4.0), (1.75, 20, 8, 8.0)])
     rows = bench_growth.read_series(str(tmp_path))  # the folder or the file
     assert len(rows) == 4 and rows[-1][1] == 20
     (b,) = bench_growth.bin_table(rows)  # every step started with at most 15 cells

@@ -276,7 +276,7 @@ def dented_pair():
     pushed 0.6 µm in): cell 2's nearest node is put 0.05 µm under the pit's vertex, its
     next 0.02 µm under a reflex edge of the pit, so that their closest features are a
     vertex and an edge (inside a convex surface every closest point is on a face)."""
-    from hpccell.physics.contact import EDGE01, EDGE20, VERT0
+    from hpccell.physics.contact import EDGE01, EDGE20
     st = pressed_pair(overlap=0.8, level=1)
     x = st.x
     c0, c1 = (x[st.node_ptr[i]:st.node_ptr[i + 1]].mean(axis=0) for i in (0, 1))

@@ -126,7 +126,7 @@ def test_smooth_contact_grows_a_cluster_without_active_set_resolves():
                          sum(r[8] for r in run.series_rows))
         finally:
             run.destroy()
-    (res_s, acc_s, c_s, its_s), (res_f, acc_f, c_f, its_f) = out["smooth"], out["frozen"]
+    (res_s, acc_s, c_s, _), (res_f, acc_f, c_f, _) = out["smooth"], out["frozen"]
     assert res_s == 0 and acc_s == 0
     assert res_f + acc_f > 0  # the frozen formulation re-solves (or accepts changed sets) here
     assert sorted(c_s) == sorted(c_f) and len(c_s) >= 6

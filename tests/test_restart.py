@@ -19,25 +19,16 @@ import pytest
 
 SCENE = ["--set", "time.end=14", "--set", "cluster.initial_cells=2", "--set", "lifecycle.min_age=5",
          "--set", "growth.duration=5", "--set", "checkpoint.every=3", "--set", "output.every=3", "--quiet"]
-MPIRUN = ["mpirun", "--oversubscribe", "--bind-to", "none", "--mca", "btl_vader_single_copy_mechanism", "none"]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+from _benchlib import mpirun_cmd, mpirun_env  # noqa: E402 - the project's one mpirun harness
 
-
-def clean_env():
-    """This process's environment without the variables of its own (singleton) MPI
-    start, which would make a child mpirun believe it runs inside a job."""
-    keep = ("OMPI_ALLOW_RUN_AS_ROOT", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM")
-    env = {k: v for k, v in os.environ.items()
-           if not (k.startswith(("OMPI_", "PMIX_", "OPAL_", "PRTE_")) and k not in keep)}
-    if os.geteuid() == 0:
-        env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
-    env["OMP_NUM_THREADS"] = "1"
-    return env
+clean_env = mpirun_env
 
 
 def hpccell(*args, ranks=None, timeout=300, **kw):
     cmd = [sys.executable, "-m", "hpccell.cli", *args]
     if ranks is not None:
-        cmd = MPIRUN[:1] + ["-n", str(ranks)] + MPIRUN[1:] + cmd
+        cmd = mpirun_cmd(ranks) + cmd
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=clean_env(), **kw)
 
 
@@ -147,7 +138,7 @@ def test_kill_9_on_2_ranks_then_restart_equals_the_uninterrupted_2_rank_run(tmp_
     out = tmp_path / "k"
     n_rows = len(series_without_wall(ref)) - 1
     kill_at = random.Random(os.getpid()).randint(4, n_rows - 3)
-    cmd = MPIRUN[:1] + ["-n", "2"] + MPIRUN[1:] + [sys.executable, "-m", "hpccell.cli", "run", "cluster", "--out",
+    cmd = mpirun_cmd(2) + [sys.executable, "-m", "hpccell.cli", "run", "cluster", "--out",
                                                     str(out), *SCENE]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=clean_env(),
                             start_new_session=True)

@@ -1,7 +1,6 @@
 """The two-cell scene: the expected contact/adhesion sequence, mirror symmetry, the
 penalty sweep, and that a scene pays only for the terms it declares."""
 import numpy as np
-import pytest
 from mpi4py import MPI
 
 from hpccell import mesh as M

@@ -13,8 +13,9 @@ longer convex. With the closest feature fixed, Δ is a smooth function of the no
 triangle's three nodes: face Δ = n̂·(x − x₁) (the triangle's own normal), edge or vertex
 Δ = ν·(x − p*) (frozen pseudo-normal ν and edge parameter). Gradient and tangent are
 taken of that function (tangent κ A (∇Δ∇Δᵀ + Δ∇²Δ): the face distance's Hessian
-analytic, :func:`face_distance_hessian`, zero for an edge or vertex). The active set (penetrating nodes, closest features) is
-either recomputed at every evaluation (default) or frozen for a whole Newton solve
+analytic, :func:`face_distance_hessian`, zero for an edge or vertex). The active set
+(penetrating nodes, closest features) is either recomputed at every evaluation (default)
+or frozen for a whole Newton solve
 (:meth:`NodeSurfaceContact.freeze`), which makes the energy smooth within the solve and
 avoids the 2-cycles Newton falls into when a node's closest feature flips between
 iterations; the run then re-solves until the set at the solution is the frozen one.
@@ -769,8 +770,8 @@ class NodeSurfaceContact(_ActiveSetTerm):
             self._active = self._find(x)
         else:
             fn, en, vn, edge_of = pseudo_normals(x, self.tris, self._topology)
-            self._active = find_active(x, self.pts, self.wts, self.cand_ptr, self.cand_tri, self.tris, self._topology[3],
-                                       fn, en, vn, edge_of, float(margin))
+            self._active = find_active(x, self.pts, self.wts, self.cand_ptr, self.cand_tri, self.tris,
+                                       self._topology[3], fn, en, vn, edge_of, float(margin))
         self.frozen = True
         self.unilateral = margin is not None
         self._frozen_kmap = None  # built at the first tangent of this set
