@@ -38,6 +38,8 @@ from hpccell.physics.base import TermContext
 from hpccell.physics.growth import growth_factor
 from hpccell.scene import Scene
 from hpccell.simulation import StepFailure, failure_reason
+from hpccell.stepper import (AdaptiveControl, CheckpointAndStop, Clock, Rebalance, StepLine, StepReport,
+                             SurfacesEvery)
 
 #: the servo shell's radius before the external pressure starts (no node reaches it)
 OFF = 1e30
@@ -387,15 +389,30 @@ class GrowingClusterRun(ClusterRun):
     # -- the run ------------------------------------------------------------------------
     def run(self, writers: bool = True, stop_cells: int | None = None) -> list[tuple]:
         """Collective. From t = 0 (or the checkpoint it was built from) to ``time.end`` (or
-        until ``stop_cells`` cells). Checkpoints (``[checkpoint]``) go to OUT/checkpoints/:
+        until ``stop_cells`` cells): ``step()`` after ``step()``, each followed by the
+        triggers (hpccell.stepper). Checkpoints (``[checkpoint]``) go to OUT/checkpoints/:
         every N steps, every T minutes, at the end, before a StepFailure at Δt_min is
         raised, and on SIGTERM/SIGINT/SIGUSR1, after which the run returns with
-        ``self.stopped_by`` set to the signal's name."""
+        ``self.stopped_by`` set to the signal's name. Returns the events."""
+        self.start(writers, stop_cells)
+        try:
+            while not self.done:
+                report = self.step()
+                for trigger in self.triggers:
+                    trigger(self, report)
+        finally:
+            self.finish()
+        return self.events
+
+    def start(self, writers: bool = True, stop_cells: int | None = None) -> None:
+        """Collective. Open the outputs, install the signal handlers, log the run's header
+        and set the clock (from the checkpoint the run was built from, if any)."""
         sc = self.scene
         T = sc.time
-        C = sc.checkpoint
         resume = self._resume
-        series, surfaces = self._open_writers(writers, resume)
+        self.writers = writers
+        self.stop_cells = stop_cells
+        self.series, self.surfaces = self._open_writers(writers, resume)
         doubling = self._doubling_time()
         self._rate = np.log(2.0) / doubling if doubling else 0.0
         self.log(f"{sc.scene.name}: {self.n_cells_total} cell(s) of {self.quality}; division hazard above "
@@ -405,118 +422,129 @@ class GrowingClusterRun(ClusterRun):
                  + f"{self.comm.size} rank(s); to t = {T.end:g} h"
                  + (f"; restarted from {resume['path']} (t = {resume['time']:g} h, step {resume['step']}, written "
                     f"on {resume['n_ranks_written']} rank(s))" if resume else ""))
-        wall0 = time.perf_counter() - (resume["wall_s"] if resume else 0.0)
+        self._wall0 = time.perf_counter() - (resume["wall_s"] if resume else 0.0)
         if resume:
-            t, dt, k, m = float(resume["time"]), float(resume["dt"]), int(resume["step"]), int(resume["tick"])
+            self.clock = Clock(float(resume["time"]), float(resume["dt"]), int(resume["step"]), int(resume["tick"]))
         else:
-            t, dt, k = 0.0, T.dt, 0
-            m = 0  # decisions taken so far; the next one is at (m + 1) * interval
-        interval = sc.lifecycle.interval
+            self.clock = Clock(0.0, T.dt, 0, 0)
+        self.control = AdaptiveControl(T)
         self.stopped_by = None
+        self.reached_cells = False
         self._signal = None
-        old_handlers = self._install_signal_handlers()
-        last_ckpt = time.perf_counter()
-        try:
-            while t < T.end - 1e-12:
-                t_decide = (m + 1) * interval
-                # the step to take: the time to the next tick (or the end) in equal steps
-                # of at most the adaptive Δt (0.25 + 0.25 h rather than 0.375 + 0.125 h:
-                # a step's Newton iterations hardly depend on its length, so a short
-                # remainder costs nearly a whole step); a cut-short step does not shrink
-                # the adaptive Δt that follows
-                dt = min(dt, T.dt_max)
-                left = min(t_decide, T.end) - t
-                step = left / max(1, int(np.ceil(left / dt * (1.0 - 1e-12))))
-                n_before = self.n_cells_total
-                res, x_new = self.try_step(t, t + step)
-                its = res.newton_its
-                # per attempt: (cells, Δt, accepted, solves, first solve's and all Newton
-                # its): where the iterations go (scripts/bench_growth.py's bins)
-                self.step_stats.append((n_before, step, x_new is not None, getattr(res, "solves", 1),
-                                        getattr(res, "first_solve_its", its), its))
-                if x_new is None:
-                    if step * 0.5 < T.dt_min:
-                        # the accepted state's pressures (the failed trial set the growth)
-                        self.elastic.set_growth(self.store.per_tet(self.store.g))
-                        _, cell_p = self.pressures()
-                        ids = self.comm.allgather(list(zip(cell_p.tolist(), self.store.ids.tolist())))
-                        worst = sorted((p for q in ids for p in q), reverse=True)[:3]
-                        born = sorted(i for i, r in self.lineage.items() if r[1] >= 0 and abs(r[2] - t) < 1e-9)
-                        msg = (f"step {k + 1} (t = {t:.6g} h): the solver failed ({failure_reason(res)}) "
-                               f"at Δt = {step:.3g} h "
-                               f"< 2 time.dt_min; highest pressures: "
-                               + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst)
-                               + (f"; cells just born (at t = {t:g} h): {', '.join(map(str, born))}" if born else ""))
-                        path = self.write_checkpoint(t, dt, k, m, time.perf_counter() - wall0, surfaces)
-                        if path is not None:
-                            msg += f"; the last accepted state is in {path}"
-                        raise StepFailure(msg)
-                    dt = step * 0.5
-                    continue
-                k += 1
-                self._last = (self.store.x.copy(), step)
-                self._fresh = None  # every cell has a history now
-                self.store.x[:] = x_new
-                self.store.age[:] = self._ages_at(step)
-                self.store.g[:] = self._g_trial
-                t += step
-                _, cell_p = self.pressures()
-                mean_p, max_p, radius, n_q, _, _ = self.cluster_stats(cell_p)
-                if abs(t - t_decide) <= 1e-9 * max(1.0, t_decide):
-                    # decisions on a fixed clock, keyed by its tick: the event history does
-                    # not depend on the step sizes the solver needed (nor on the ranks)
-                    t = t_decide
-                    m += 1
-                    self._events(m, t, interval, cell_p)
-                wall = time.perf_counter() - wall0
-                row = (t, self.n_cells_total, self.n_divisions, self.n_deaths, n_q, radius, mean_p, max_p, its, wall)
-                self.series_rows.append(row)
-                if series is not None:
-                    series.append(row)
-                if surfaces is not None and k % sc.output.every == 0:
-                    self.write_surfaces(surfaces, t)
-                eta = growth_eta(self.series_rows, T.end, self._rate)
-                shell = ""
-                if self.shell is not None:
-                    p_shell = self.shell_pressure()
-                    shell = f"  shell {p_shell:6.3f} kPa"
-                    if sc.confinement.pressure > 0:
-                        self.shell_rows.append((t, self._shell_target, p_shell,
-                                                self.shell_R if self.shell_R < OFF else 0.0,
-                                                self._shell_corrections))
-                        shell += f" (target {self._shell_target:.3g})"
-                self.log(f"step {k:5d}  cells {self.n_cells_total:5d}  t = {t:7.2f} h  Δt = {step:.3g} h  "
-                         f"its {its:3d}  p max {max_p:6.2f} kPa{shell}  quiescent {n_q:4d}  wall {wall:7.1f} s  "
-                         f"ETA {eta:6.0f} s")
-                if res.max_solve_its <= T.easy_its:
-                    dt *= T.grow
-                self.maybe_rebalance(k)
-                done = t >= T.end - 1e-12 or (stop_cells is not None and self.n_cells_total >= stop_cells)
-                # the triggers, agreed on by every rank (rank 0's clock, any rank's signal)
-                sig = self.comm.allreduce(self._signal or "", op=MPI.MAX) if self.comm.size > 1 else (
-                    self._signal or "")
-                by_time = C.minutes > 0 and self.comm.bcast(time.perf_counter() - last_ckpt >= 60.0 * C.minutes)
-                if (C.every > 0 and k % C.every == 0) or by_time or sig or (done and (C.every or C.minutes)):
-                    path = self.write_checkpoint(t, dt, k, m, time.perf_counter() - wall0, surfaces)
-                    last_ckpt = time.perf_counter()
-                    if path is not None:
-                        self.log(f"checkpoint {path} (step {k}, t = {t:g} h)")
-                if sig:
-                    self.stopped_by = sig
-                    self.log(f"{sig}: stopped after step {k} (t = {t:g} h) with a checkpoint; continue with "
-                             f"`hpccell run --restart latest --out {self.out}`")
-                    break
-                if stop_cells is not None and self.n_cells_total >= stop_cells:
-                    break
-        finally:
-            self._restore_signal_handlers(old_handlers)
-            if series is not None:
-                series.close()
-            if writers and self.out is not None:
-                self.write_lineage()
-                if sc.confinement.pressure > 0:
-                    self.write_shell_rows()
-        return self.events
+        self._old_handlers = self._install_signal_handlers()
+        self.triggers = [SurfacesEvery(), StepLine(), Rebalance(), CheckpointAndStop()]
+
+    def wall(self) -> float:
+        """Wall seconds of the run so far (a restarted run's include its pieces before)."""
+        return time.perf_counter() - self._wall0
+
+    def at_end(self) -> bool:
+        return self.clock.t >= self.scene.time.end - 1e-12
+
+    @property
+    def done(self) -> bool:
+        """The end time, a signal or stop request, or stop_cells reached."""
+        return self.at_end() or self.stopped_by is not None or self.reached_cells
+
+    def step(self) -> StepReport:
+        """Collective. One accepted step: attempts from the clock's time towards the next
+        decision tick (or the end) until one converges, each rejected one halving the step
+        and leaving no trace; then the new state, the tick's decisions if the step reached
+        it, and the series row. Raises StepFailure (after a checkpoint of the last accepted
+        state) when the step would fall below 2 time.dt_min."""
+        T = self.scene.time
+        clock, control = self.clock, self.control
+        interval = self.scene.lifecycle.interval
+        attempts = 0
+        while True:
+            t, k = clock.t, clock.step
+            t_decide = (clock.tick + 1) * interval
+            step = control.step_length(clock, min(t_decide, T.end))
+            n_before = self.n_cells_total
+            res, x_new = self.try_step(t, t + step)
+            attempts += 1
+            its = res.newton_its
+            # per attempt: (cells, Δt, accepted, solves, first solve's and all Newton
+            # its): where the iterations go (scripts/bench_growth.py's bins)
+            self.step_stats.append((n_before, step, x_new is not None, getattr(res, "solves", 1),
+                                    getattr(res, "first_solve_its", its), its))
+            if x_new is not None:
+                break
+            if control.exhausted(step):
+                raise self._step_failure(res, step)
+            control.rejected(clock, step)
+        k += 1
+        self._last = (self.store.x.copy(), step)
+        self._fresh = None  # every cell has a history now
+        self.store.x[:] = x_new
+        self.store.age[:] = self._ages_at(step)
+        self.store.g[:] = self._g_trial
+        t += step
+        _, cell_p = self.pressures()
+        mean_p, max_p, radius, n_q, _, _ = self.cluster_stats(cell_p)
+        ticked = abs(t - t_decide) <= 1e-9 * max(1.0, t_decide)
+        if ticked:
+            # decisions on a fixed clock, keyed by its tick: the event history does not
+            # depend on the step sizes the solver needed (nor on the ranks)
+            t = t_decide
+            clock.tick += 1
+            self._events(clock.tick, t, interval, cell_p)
+        clock.t, clock.step = t, k
+        row = (t, self.n_cells_total, self.n_divisions, self.n_deaths, n_q, radius, mean_p, max_p, its, self.wall())
+        self.series_rows.append(row)
+        if self.series is not None:
+            self.series.append(row)
+        self._max_p = max_p
+        control.accepted(clock, res.max_solve_its)
+        return StepReport(k, t, step, its, attempts, ticked, row)
+
+    def _step_failure(self, res, step: float) -> StepFailure:
+        """The StepFailure of an attempt that cannot be halved again, after a checkpoint of
+        the last accepted state: names the step, the reason, the highest pressures and the
+        cells just born."""
+        t, k = self.clock.t, self.clock.step
+        # the accepted state's pressures (the failed trial set the growth)
+        self.elastic.set_growth(self.store.per_tet(self.store.g))
+        _, cell_p = self.pressures()
+        ids = self.comm.allgather(list(zip(cell_p.tolist(), self.store.ids.tolist())))
+        worst = sorted((p for q in ids for p in q), reverse=True)[:3]
+        born = sorted(i for i, r in self.lineage.items() if r[1] >= 0 and abs(r[2] - t) < 1e-9)
+        msg = (f"step {k + 1} (t = {t:.6g} h): the solver failed ({failure_reason(res)}) "
+               f"at Δt = {step:.3g} h < 2 time.dt_min; highest pressures: "
+               + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst)
+               + (f"; cells just born (at t = {t:g} h): {', '.join(map(str, born))}" if born else ""))
+        path = self.write_checkpoint(self.clock, self.wall(), self.surfaces)
+        if path is not None:
+            msg += f"; the last accepted state is in {path}"
+        return StepFailure(msg)
+
+    def log_step(self, report: StepReport) -> None:
+        """The step line (and the confinement's row: the pressure the shell held)."""
+        T = self.scene.time
+        shell = ""
+        if self.shell is not None:
+            p_shell = self.shell_pressure()
+            shell = f"  shell {p_shell:6.3f} kPa"
+            if self.scene.confinement.pressure > 0:
+                self.shell_rows.append((report.t, self._shell_target, p_shell,
+                                        self.shell_R if self.shell_R < OFF else 0.0, self._shell_corrections))
+                shell += f" (target {self._shell_target:.3g})"
+        n_q, wall = report.row[4], report.row[9]
+        eta = growth_eta(self.series_rows, T.end, self._rate)
+        self.log(f"step {report.step:5d}  cells {self.n_cells_total:5d}  t = {report.t:7.2f} h  "
+                 f"Δt = {report.dt:.3g} h  its {report.newton_its:3d}  p max {self._max_p:6.2f} kPa{shell}  "
+                 f"quiescent {n_q:4d}  wall {wall:7.1f} s  ETA {eta:6.0f} s")
+
+    def finish(self) -> None:
+        """Collective. Close the outputs (series, lineage, confinement rows) and restore
+        the signal handlers."""
+        self._restore_signal_handlers(self._old_handlers)
+        if self.series is not None:
+            self.series.close()
+        if self.writers and self.out is not None:
+            self.write_lineage()
+            if self.scene.confinement.pressure > 0:
+                self.write_shell_rows()
 
     # -- checkpoints ------------------------------------------------------------------------
     def _open_writers(self, writers: bool, resume):
@@ -560,9 +588,9 @@ class GrowingClusterRun(ClusterRun):
         for sig, h in old.items():
             signal.signal(sig, h)
 
-    def write_checkpoint(self, t: float, dt: float, k: int, m: int, wall: float, surfaces=None) -> Path | None:
-        """Collective. A checkpoint of the state after step k in OUT/checkpoints/ (None
-        without an output folder). The cells are rebuilt from exactly what is written
+    def write_checkpoint(self, clock: Clock, wall: float, surfaces=None) -> Path | None:
+        """Collective. A checkpoint of the state after the clock's step in OUT/checkpoints/
+        (None without an output folder). The cells are rebuilt from exactly what is written
         (layout, candidate lists, solver), so a run restarted from it on the same ranks
         continues bit for bit like this one."""
         if self.out is None:
@@ -580,7 +608,9 @@ class GrowingClusterRun(ClusterRun):
         self._build(_store_from_packs(packs, sc), None if x_last is None else x_last.copy())
         owned = self.comm.allgather(self.store.ids.tolist())
         owners = {i: r for r, ids in enumerate(owned) for i in ids}
-        meta = {"time": t, "dt": dt, "step": k, "tick": m, "seed": self.rates.seed, "next_id": self.next_id,
+        k = clock.step
+        meta = {"time": clock.t, "dt": clock.dt, "step": k, "tick": clock.tick, "seed": self.rates.seed,
+                "next_id": self.next_id,
                 "n_divisions": self.n_divisions, "n_deaths": self.n_deaths, "events": [list(e) for e in self.events],
                 "lineage": [self.lineage[i] for i in sorted(self.lineage)],
                 "series_rows": [list(r) for r in self.series_rows], "wall_s": wall, "dt_last": dt_last,

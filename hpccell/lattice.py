@@ -11,7 +11,6 @@ Outputs: ``lattice.csv`` (one row per step), ParaView surfaces (``output.every``
 from __future__ import annotations
 
 import itertools
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,41 +61,36 @@ class LatticeRun(ClusterRun):
         super().__init__(scene, comm, cells, out_dir=out_dir, prefix=prefix, log=log)
         self.records: list[LatticeRecord] = []
 
-    def run(self, writers: bool = True) -> list[LatticeRecord]:
-        """Collective. ``loading.steps`` equal steps over ``loading.duration`` hours."""
-        sc = self.scene
-        L = sc.loading
-        series, surfaces = self.open_writers(writers, "lattice.csv", LATTICE_COLUMNS)
-        self.log(f"{sc.scene.name}: {self.n_cells_total} cells ({sc.lattice.n}³, spacing {sc.lattice.spacing:g} "
-                 f"diameters) of {self.quality}; κ_p = {self.kappa_p:.4g} kPa/µm; adhesion "
-                 f"{'κ_a = %g' % sc.adhesion.kappa if self.with_adhesion else 'off'}; {self.comm.size} rank(s); "
-                 f"{L.steps} steps over {L.duration:g} h")
-        wall0 = time.perf_counter()
-        t, dt = 0.0, L.duration / L.steps
-        try:
-            for k in range(1, L.steps + 1):
-                r0 = self.active_set_resolves
-                t, its, _, cuts = self.advance(k, t, k * dt, L.max_cuts, lambda t1: f"t = {t1:.4g} h")
-                _, cell_p = self.pressures()
-                vals = self.comm.gather(cell_p, root=0)
-                allp = np.concatenate(vals) if self.comm.rank == 0 else None
-                stats = self.comm.bcast((float(allp.mean()), float(allp.max())) if self.comm.rank == 0 else None)
-                halo = self.comm.allreduce(self.halo_bytes, op=MPI.MAX) / 1e3
-                rec = LatticeRecord(k, t, self.n_cells_total, stats[0], stats[1], its, cuts,
-                                    self.active_set_resolves - r0, self.load_imbalance(), halo,
-                                    time.perf_counter() - wall0)
-                self.records.append(rec)
-                if series is not None:
-                    series.append(rec.row())
-                if surfaces is not None and (k % sc.output.every == 0 or k == L.steps):
-                    self.write_surfaces(surfaces, t)
-                self.log(f"step {k:4d}/{L.steps}  t = {t:6.2f} h  p mean {rec.mean_pressure:7.3f} max "
-                         f"{rec.max_pressure:7.3f} kPa  its {its:3d}  cuts {cuts}  wall {rec.wall:7.1f} s")
-                self.maybe_rebalance(k)
-        finally:
-            if series is not None:
-                series.close()
-        return self.records
+    # -- the loading protocol's parts (QuasiStaticRun.run) ------------------------------------
+    log_every_step = True
+    rebalances = True
+
+    def open_outputs(self, writers: bool):
+        return self.open_series(writers, ("lattice.csv", LATTICE_COLUMNS))
+
+    def header(self) -> str:
+        sc, L = self.scene, self.scene.loading
+        return (f"{sc.scene.name}: {self.n_cells_total} cells ({sc.lattice.n}³, spacing {sc.lattice.spacing:g} "
+                f"diameters) of {self.quality}; κ_p = {self.kappa_p:.4g} kPa/µm; adhesion "
+                f"{'κ_a = %g' % sc.adhesion.kappa if self.with_adhesion else 'off'}; {self.comm.size} rank(s); "
+                f"{L.steps} steps over {L.duration:g} h")
+
+    def before_step(self) -> int:
+        return self.active_set_resolves
+
+    def record(self, k, t, its, lits, cuts, before, wall) -> LatticeRecord:
+        _, cell_p = self.pressures()
+        vals = self.comm.gather(cell_p, root=0)
+        allp = np.concatenate(vals) if self.comm.rank == 0 else None
+        stats = self.comm.bcast((float(allp.mean()), float(allp.max())) if self.comm.rank == 0 else None)
+        halo = self.comm.allreduce(self.halo_bytes, op=MPI.MAX) / 1e3
+        return LatticeRecord(k, t, self.n_cells_total, stats[0], stats[1], its, cuts,
+                             self.active_set_resolves - before, self.load_imbalance(), halo, wall)
+
+    def step_line(self, rec: LatticeRecord) -> str:
+        return (f"step {rec.step:4d}/{self.scene.loading.steps}  t = {rec.time:6.2f} h  p mean "
+                f"{rec.mean_pressure:7.3f} max {rec.max_pressure:7.3f} kPa  its {rec.newton_its:3d}  cuts {rec.cuts}  "
+                f"wall {rec.wall:7.1f} s")
 
     def summary(self) -> dict:
         return {"scene": self.scene.scene.name, "ranks": self.comm.size, "cells": self.n_cells_total,

@@ -34,6 +34,7 @@ from hpccell.physics.plates import Plates
 from hpccell.problem import Problem
 from hpccell.scene import Scene
 from hpccell.solver import NonlinearSolver
+from hpccell.stepper import Clock, LoadingSurfaces, Rebalance, StepLine, StepReport, WriteRows
 
 COMPRESSION_COLUMNS = ("relative_diameter_change", "force_nN", "newton_its")
 STEP_COLUMNS = ("step", "time_h", "relative_diameter_change", "force_nN", "force_bottom_nN",
@@ -212,6 +213,89 @@ class QuasiStaticRun:
             t = t1
         return t, its, lits, cuts
 
+    # -- the loading protocol's step loop (compression, two cells, lattice) ------------------
+    #: the step line of every step (else of the first, the last and every tenth of them)
+    log_every_step = False
+    #: repartition after a step when [balance] asks for it
+    rebalances = False
+
+    def run(self, writers: bool = True) -> list:
+        """Collective. ``loading.steps`` equal steps over ``loading.duration`` hours:
+        ``step()`` after ``step()``, each followed by the triggers (hpccell.stepper); raises
+        StepFailure when a step cannot be taken. Returns the records."""
+        self.start(writers)
+        try:
+            while not self.done:
+                report = self.step()
+                for trigger in self.triggers:
+                    trigger(self, report)
+        finally:
+            self.finish()
+        return self.records
+
+    def start(self, writers: bool = True) -> None:
+        """Collective. Open the outputs, log the header and set the clock."""
+        L = self.scene.loading
+        self.series, self.surfaces = self.open_outputs(writers)
+        self.log(self.header())
+        self._wall0 = time.perf_counter()
+        self.clock = Clock(0.0, L.duration / L.steps, 0, 0)
+        self.triggers = [WriteRows(), LoadingSurfaces(), StepLine()] + ([Rebalance()] if self.rebalances else [])
+
+    def wall(self) -> float:
+        return time.perf_counter() - self._wall0
+
+    @property
+    def done(self) -> bool:
+        return self.clock.step >= self.scene.loading.steps
+
+    def step(self) -> StepReport:
+        """Collective. One loading step: from the clock's time to the next of the
+        ``loading.steps`` equal targets, halving on failure (``advance``); its record."""
+        L, c = self.scene.loading, self.clock
+        k = c.step + 1
+        before = self.before_step()
+        t, its, lits, cuts = self.advance(k, c.t, k * c.dt, L.max_cuts, self.where)
+        c.t, c.step = t, k
+        rec = self.record(k, t, its, lits, cuts, before, self.wall())
+        self.records.append(rec)
+        return StepReport(k, t, c.dt, its, cuts + 1, False, rec)
+
+    def finish(self) -> None:
+        for s in self.series:
+            s.close()
+
+    def log_step(self, report: StepReport) -> None:
+        k, n = report.step, self.scene.loading.steps
+        if self.log_every_step or k == 1 or k == n or k % max(1, n // 10) == 0:
+            self.log(self.step_line(report.row))
+
+    def write_rows(self, rec) -> None:
+        """The record's rows into the run's CSV series (the first series by default)."""
+        self.series[0].append(rec.row())
+
+    # the loading protocol's parts each kind fills in
+    def open_outputs(self, writers: bool) -> tuple[list, SurfaceSeries | None]:
+        """Collective. (the CSV series, the ParaView series or None)."""
+        raise NotImplementedError
+
+    def header(self) -> str:
+        raise NotImplementedError
+
+    def before_step(self):
+        """What ``record`` needs from before the step (e.g. counters); None by default."""
+        return None
+
+    def where(self, t: float) -> str:
+        """The state at time t, for a StepFailure's message."""
+        return f"t = {t:.4g} h"
+
+    def record(self, k, t, its, lits, cuts, before, wall):
+        raise NotImplementedError
+
+    def step_line(self, rec) -> str:
+        raise NotImplementedError
+
     def pressures(self) -> tuple[np.ndarray, np.ndarray]:
         """Mean pressure p = −tr σ / 3 (kPa) per node (volume-weighted over its tets) and
         per cell (volume-weighted over the cell)."""
@@ -236,6 +320,15 @@ class QuasiStaticRun:
         if not writers or self.out is None:
             return None, None
         series = CSVSeries(self.comm, self.out / csv_name, columns)
+        return series, (self.open_surfaces() if self.scene.output.every > 0 else None)
+
+    def open_series(self, writers: bool, *files) -> tuple[list, SurfaceSeries | None]:
+        """Collective. CSV series for each (file name, columns) and the ParaView series
+        (None when output.every is 0); nothing when ``writers`` is off or the run has no
+        output folder."""
+        if not writers or self.out is None:
+            return [], None
+        series = [CSVSeries(self.comm, self.out / name, columns) for name, columns in files]
         return series, (self.open_surfaces() if self.scene.output.every > 0 else None)
 
     def open_surfaces(self) -> SurfaceSeries:
@@ -338,48 +431,35 @@ class CompressionRun(QuasiStaticRun):
         self._apply_growth(t)
         self.problem.update(TermContext(time=t, dt=dt, x_prev=x_prev))
 
-    # -- the step loop ---------------------------------------------------------------------
-    def run(self, writers: bool = True) -> list[StepRecord]:
-        """Collective. The whole loading; raises StepFailure when a step cannot be taken."""
-        sc = self.scene
-        L = sc.loading
-        series = steps = surfaces = None
-        if writers and self.out is not None:
-            series = CSVSeries(self.comm, self.out / "compression.csv", COMPRESSION_COLUMNS)
-            steps = CSVSeries(self.comm, self.out / "steps.csv", STEP_COLUMNS)
-            if sc.output.every > 0:
-                surfaces = self.open_surfaces()
-        self.log(f"{sc.scene.name}: {self.quality}; κ = {self.kappa:.4g} kPa/µm, "
-                 f"{self.comm.size} rank(s), {L.steps} steps")
-        wall0 = time.perf_counter()
-        t = 0.0
-        dt_nominal = L.duration / L.steps
-        try:
-            for k in range(1, L.steps + 1):
-                t_target = k * dt_nominal
-                n_shift0 = self.solver.n_shifted
-                t, its, lits, cuts = self.advance(k, t, t_target, L.max_cuts,
-                                                  lambda t1: f"relative diameter change {self.strain_at(t1):.4f}")
-                shifted = self.solver.n_shifted - n_shift0
-                rec = self._record(k, t, its, lits, cuts, shifted, time.perf_counter() - wall0)
-                self.records.append(rec)
-                if series is not None:
-                    series.append((rec.strain, rec.force, rec.newton_its))
-                    steps.append((rec.step, rec.time, rec.strain, rec.force, rec.force_bottom, rec.penetration,
-                                   rec.g, rec.volume, rec.min_J, rec.newton_its, rec.linear_its, rec.cuts,
-                                   rec.shifted, rec.wall))
-                if surfaces is not None and (k % sc.output.every == 0 or k == L.steps):
-                    self.write_surfaces(surfaces, t)
-                if k == 1 or k == L.steps or k % max(1, L.steps // 10) == 0:
-                    eta = rec.wall / k * (L.steps - k)
-                    self.log(f"step {k:4d}/{L.steps}  ε = {rec.strain:.3f}  F = {rec.force:10.4f} nN  "
-                             f"its = {rec.newton_its:2d}  cuts = {cuts}  min J = {rec.min_J:.3f}  "
-                             f"wall {rec.wall:7.1f} s  ETA {eta:6.1f} s")
-        finally:
-            if series is not None:
-                series.close()
-                steps.close()
-        return self.records
+    # -- the loading protocol's parts --------------------------------------------------------
+    def open_outputs(self, writers: bool):
+        return self.open_series(writers, ("compression.csv", COMPRESSION_COLUMNS), ("steps.csv", STEP_COLUMNS))
+
+    def header(self) -> str:
+        return (f"{self.scene.scene.name}: {self.quality}; κ = {self.kappa:.4g} kPa/µm, "
+                f"{self.comm.size} rank(s), {self.scene.loading.steps} steps")
+
+    def where(self, t: float) -> str:
+        return f"relative diameter change {self.strain_at(t):.4f}"
+
+    def before_step(self) -> int:
+        return self.solver.n_shifted
+
+    def record(self, k, t, its, lits, cuts, before, wall) -> StepRecord:
+        return self._record(k, t, its, lits, cuts, self.solver.n_shifted - before, wall)
+
+    def write_rows(self, rec: StepRecord) -> None:
+        self.series[0].append((rec.strain, rec.force, rec.newton_its))
+        self.series[1].append((rec.step, rec.time, rec.strain, rec.force, rec.force_bottom, rec.penetration, rec.g,
+                               rec.volume, rec.min_J, rec.newton_its, rec.linear_its, rec.cuts, rec.shifted,
+                               rec.wall))
+
+    def step_line(self, rec: StepRecord) -> str:
+        n = self.scene.loading.steps
+        eta = rec.wall / rec.step * (n - rec.step)
+        return (f"step {rec.step:4d}/{n}  ε = {rec.strain:.3f}  F = {rec.force:10.4f} nN  "
+                f"its = {rec.newton_its:2d}  cuts = {rec.cuts}  min J = {rec.min_J:.3f}  "
+                f"wall {rec.wall:7.1f} s  ETA {eta:6.1f} s")
 
     def _record(self, k, t, its, lits, cuts, shifted, wall) -> StepRecord:
         x = self.store.x

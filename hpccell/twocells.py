@@ -9,7 +9,6 @@ pair is a cross-rank pair: computed by the owner of cell 0 with cell 1 as a halo
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -129,38 +128,28 @@ class TwoCellRun(ClusterRun):
         return tuple(float(v) + 0.0 for v in (float(fc @ e), float(-(fa @ e)), pmax, area))  # + 0.0: no "-0"
 
     # -- the run ------------------------------------------------------------------------
-    def run(self, writers: bool = True) -> list[TwoCellRecord]:
-        sc = self.scene
-        L = sc.loading
-        series, surfaces = self.open_writers(writers, "two_cells.csv", TWO_CELL_COLUMNS)
-        A = sc.adhesion
+    # -- the loading protocol's parts (QuasiStaticRun.run) ------------------------------------
+    def open_outputs(self, writers: bool):
+        return self.open_series(writers, ("two_cells.csv", TWO_CELL_COLUMNS))
+
+    def header(self) -> str:
+        sc, L, A = self.scene, self.scene.loading, self.scene.adhesion
         adhesion = f"κ_a = {A.kappa:g} nN/µm⁴, δ₀ = {A.delta0:g} µm, w = {A.smoothing:g} µm" if self.with_adhesion \
             else "off"
-        self.log(f"{sc.scene.name}: 2 cells of {self.quality}; κ_p = {self.kappa_p:.4g} kPa/µm, adhesion {adhesion}; "
-                 f"{L.steps} steps over {L.duration:g} h")
-        wall0 = time.perf_counter()
-        t = 0.0
-        dt = L.duration / L.steps
-        try:
-            for k in range(1, L.steps + 1):
-                t, its, _, cuts = self.advance(k, t, k * dt, L.max_cuts,
-                                               lambda t1: f"centre distance {self.distance_at(t1):.4f} µm")
-                fc, fa, pmax, area = self.forces()
-                rec = TwoCellRecord(k, t, self.distance_at(t), fc, fa, fc - fa, pmax, area, its, cuts,
-                                    time.perf_counter() - wall0)
-                self.records.append(rec)
-                if series is not None:
-                    series.append(rec.row())
-                if surfaces is not None and (k % sc.output.every == 0 or k == L.steps):
-                    self.write_surfaces(surfaces, t)
-                if k == 1 or k == L.steps or k % max(1, L.steps // 10) == 0:
-                    self.log(f"step {k:4d}/{L.steps}  t = {t:6.2f} h  d = {rec.distance:6.3f} µm  "
-                             f"contact {fc:9.4f} nN  adhesion {fa:8.4f} nN  p_max {pmax:7.3f} kPa  "
-                             f"its {its:2d}  wall {rec.wall:6.1f} s")
-        finally:
-            if series is not None:
-                series.close()
-        return self.records
+        return (f"{sc.scene.name}: 2 cells of {self.quality}; κ_p = {self.kappa_p:.4g} kPa/µm, adhesion {adhesion}; "
+                f"{L.steps} steps over {L.duration:g} h")
+
+    def where(self, t: float) -> str:
+        return f"centre distance {self.distance_at(t):.4f} µm"
+
+    def record(self, k, t, its, lits, cuts, before, wall) -> TwoCellRecord:
+        fc, fa, pmax, area = self.forces()
+        return TwoCellRecord(k, t, self.distance_at(t), fc, fa, fc - fa, pmax, area, its, cuts, wall)
+
+    def step_line(self, rec: TwoCellRecord) -> str:
+        return (f"step {rec.step:4d}/{self.scene.loading.steps}  t = {rec.time:6.2f} h  d = {rec.distance:6.3f} µm  "
+                f"contact {rec.contact:9.4f} nN  adhesion {rec.adhesion:8.4f} nN  p_max {rec.max_pressure:7.3f} kPa  "
+                f"its {rec.newton_its:2d}  wall {rec.wall:6.1f} s")
 
     def summary(self) -> dict:
         return {"scene": self.scene.scene.name, "ranks": self.comm.size, "nodes_per_cell": self.quality.n_nodes,

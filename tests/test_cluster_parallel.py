@@ -63,14 +63,13 @@ def _lattice(comm, overrides=(), migrate_after=None):
     try:
         if migrate_after is None:
             recs = run.run(writers=False)
-        else:  # stop after some steps, move cells, and go on: the step loop of run(), by hand
-            L = run.scene.loading
-            dt = L.duration / L.steps
-            recs, t = [], 0.0
-            for k in range(1, L.steps + 1):
-                t, its, _, _ = run.advance(k, t, k * dt, L.max_cuts, str)
-                recs.append(its)
-                if k == migrate_after:
+        else:  # stop after some steps, move cells, and go on: step() by hand, no triggers
+            run.start(writers=False)
+            recs = []
+            while not run.done:
+                report = run.step()
+                recs.append(report.newton_its)
+                if report.step == migrate_after:
                     # every rank hands its lowest-id cell to the next rank
                     dest = np.full(run.store.n_cells, comm.rank)
                     if run.store.n_cells:

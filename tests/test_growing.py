@@ -173,3 +173,43 @@ def test_a_cluster_that_never_divides_runs_and_says_so(tmp_path):
     assert "no divisions (division_rate = 0)" in r.stdout + r.stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["implied_doubling_time_h"] is None and s["divisions"] == 0 and s["cells"] == 2
+
+
+def test_step_driven_by_hand_gives_the_states_of_run():
+    """``step()`` is the run loop's unit: a test that calls it by hand (start, step until
+    done, finish) sees the same series, events and positions as ``run()``, bit for bit;
+    each report says where the step ended, whether a tick ended it, and its row."""
+    import numpy as np
+    from mpi4py import MPI
+
+    from hpccell.growing import GrowingClusterRun
+    from hpccell.scene import load_scene
+    sets = ["time.end=12", "cluster.initial_cells=2", "lifecycle.min_age=4", "growth.duration=4", "output.every=0",
+            "time.dt=0.375"]
+    whole = GrowingClusterRun(load_scene("cluster", sets), MPI.COMM_SELF)
+    try:
+        events = whole.run(writers=False)
+        ref = (list(whole.series_rows), list(events), whole.store.x.copy())
+    finally:
+        whole.destroy()
+    run = GrowingClusterRun(load_scene("cluster", sets), MPI.COMM_SELF)
+    try:
+        run.start(writers=False)
+        reports = []
+        while not run.done:
+            reports.append(run.step())
+        run.finish()
+        assert [r.row[:9] for r in reports] == [r[:9] for r in ref[0]]  # all but the wall time
+        assert run.events == ref[1] and len(ref[1]) > 0  # it divided
+        assert np.array_equal(run.store.x, ref[2])
+        assert [r.step for r in reports] == list(range(1, len(reports) + 1))
+        assert reports[-1].t == 12.0
+        interval = run.scene.lifecycle.interval
+        for r in reports:
+            assert r.ticked == (abs(r.t / interval - round(r.t / interval)) < 1e-9)
+            assert r.attempts >= 1 and r.newton_its == r.row[8]
+        # Δt = 0.375 h: the first 0.5 h interval is taken in two equal steps, not 0.375 +
+        # 0.125; the first one ends no interval, the second does
+        assert [(r.t, r.dt, r.ticked) for r in reports[:2]] == [(0.25, 0.25, False), (0.5, 0.25, True)]
+    finally:
+        run.destroy()
