@@ -455,7 +455,7 @@ class GrowingClusterRun(ClusterRun):
         T = self.scene.time
         clock, control = self.clock, self.control
         interval = self.scene.lifecycle.interval
-        attempts = 0
+        attempts = spent = 0
         while True:
             t, k = clock.t, clock.step
             t_decide = (clock.tick + 1) * interval
@@ -464,6 +464,7 @@ class GrowingClusterRun(ClusterRun):
             res, x_new = self.try_step(t, t + step)
             attempts += 1
             its = res.newton_its
+            spent += its
             # per attempt: (cells, Δt, accepted, solves, first solve's and all Newton
             # its): where the iterations go (scripts/bench_growth.py's bins)
             self.step_stats.append((n_before, step, x_new is not None, getattr(res, "solves", 1),
@@ -490,13 +491,15 @@ class GrowingClusterRun(ClusterRun):
             clock.tick += 1
             self._events(clock.tick, t, interval, cell_p)
         clock.t, clock.step = t, k
-        row = (t, self.n_cells_total, self.n_divisions, self.n_deaths, n_q, radius, mean_p, max_p, its, self.wall())
+        # the step's Newton iterations, its rejected attempts' included (what it cost)
+        row = (t, self.n_cells_total, self.n_divisions, self.n_deaths, n_q, radius, mean_p, max_p, spent,
+               self.wall())
         self.series_rows.append(row)
         if self.series is not None:
             self.series.append(row)
         self._max_p = max_p
         control.accepted(clock, res.max_solve_its)
-        return StepReport(k, t, step, its, attempts, ticked, row)
+        return StepReport(k, t, step, spent, attempts, ticked, row)
 
     def _step_failure(self, res, step: float) -> StepFailure:
         """The StepFailure of an attempt that cannot be halved again, after a checkpoint of

@@ -48,7 +48,7 @@ class StepReport:
     step: int  #: its number (1, 2, ...)
     t: float  #: the time at its end (h)
     dt: float  #: its length (h)
-    newton_its: int  #: Newton iterations of the accepted attempt
+    newton_its: int  #: Newton iterations, its rejected attempts' included
     attempts: int  #: solves of the step (1 + the rejected ones)
     ticked: bool  #: a decision tick (divisions, deaths) ended it
     row: object  #: the series row it appended (growing cluster), or the step's record (loading runs)
