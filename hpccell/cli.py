@@ -169,6 +169,7 @@ def _restart(args, comm, log) -> int:
     overrides either way), its cells on this many ranks, the output series continued."""
     from hpccell import checkpoint as ckpt
     from hpccell.parallel import on_root
+    from hpccell.kinds import KINDS, kind_of
     from hpccell.scene import SceneError, load_scene, load_scene_text
 
     def fail(msg):
@@ -176,6 +177,17 @@ def _restart(args, comm, log) -> int:
             print(f"hpccell: error: {msg}", file=sys.stderr)
         return EXIT_INPUT
 
+    def not_restartable(scene):
+        restartable = ", ".join(k.name for k in KINDS.values() if k.restartable)
+        return fail(f"--restart: scene kind {scene.scene.kind!r} writes no checkpoints (only: {restartable})")
+
+    if args.scene:  # a kind without checkpoints: say so before looking for one
+        try:
+            given = on_root(comm, load_scene, args.scene, args.overrides)
+        except SceneError as exc:
+            return fail(str(exc))
+        if not kind_of(given).restartable:
+            return not_restartable(given)
     path = args.restart
     if path == "latest":
         if args.out is None and args.scene is None:
@@ -198,8 +210,8 @@ def _restart(args, comm, log) -> int:
             on_root(comm, load_scene_text, meta["scene"], f"the scene stored in {path}", args.overrides)
     except SceneError as exc:
         return fail(str(exc))
-    if scene.scene.kind != "cluster":
-        return fail(f"--restart: scene kind {scene.scene.kind!r}; only cluster runs write checkpoints")
+    if not kind_of(scene).restartable:
+        return not_restartable(scene)
     if args.out is None:
         args.out = str(Path(path).resolve().parent.parent)
     args.restart_path = path
@@ -207,8 +219,10 @@ def _restart(args, comm, log) -> int:
 
 
 def _run(scene, args, comm, log) -> int:
+    from hpccell.checkpoint import CheckpointError
+    from hpccell.kinds import kind_of
     from hpccell.parallel import on_root
-    from hpccell.simulation import CompressionRun, StepFailure
+    from hpccell.simulation import StepFailure
 
     try:
         out = _make_out(comm, args.out, scene.scene.name)
@@ -218,23 +232,13 @@ def _run(scene, args, comm, log) -> int:
                   f"{exc.strerror or exc}", file=sys.stderr)
         return EXIT_INPUT
     on_root(comm, lambda: (out / "scene.toml").write_text(scene.to_toml(), encoding="utf-8"))
-    if scene.scene.kind == "two_cells":
-        from hpccell.twocells import TwoCellRun
-        run = TwoCellRun(scene, comm, out, log=log)
-    elif scene.scene.kind == "lattice":
-        from hpccell.lattice import LatticeRun
-        run = LatticeRun(scene, comm, out, log=log)
-    elif scene.scene.kind == "cluster":
-        from hpccell import checkpoint as ckpt
-        from hpccell.growing import GrowingClusterRun
-        try:
-            run = GrowingClusterRun(scene, comm, out, log=log, restart=getattr(args, "restart_path", None))
-        except ckpt.CheckpointError as exc:
-            if comm.rank == 0:
-                print(f"hpccell: error: --restart: {exc}", file=sys.stderr)
-            return EXIT_INPUT
-    else:
-        run = CompressionRun(scene, comm, out, log=log)
+    kind = kind_of(scene)
+    try:
+        run = kind.build(scene, comm, out, log, getattr(args, "restart_path", None))
+    except CheckpointError as exc:
+        if comm.rank == 0:
+            print(f"hpccell: error: --restart: {exc}", file=sys.stderr)
+        return EXIT_INPUT
     status = 0
     try:
         run.run()
@@ -246,28 +250,10 @@ def _run(scene, args, comm, log) -> int:
     if getattr(run, "stopped_by", None):
         status = EXIT_SIGNAL
     run.write_summary()
-    two = scene.scene.kind == "two_cells"
-    if scene.scene.kind == "cluster":
-        _, cell_p = run.pressures()
-        stats = run.cluster_stats(cell_p)
-        if scene.output.plot and run.series_rows:
-            on_root(comm, _plot_growth, run, out, stats)
-        run.destroy()
-        log(f"results in {out}/ (series.csv, lineage.csv, summary.json{', growth.png' if scene.output.plot else ''}"
-            f"{', paraview/cells.xmf' if scene.output.every else ''}, scene.toml)")
-        return status
-    if scene.scene.kind == "lattice":
-        run.destroy()
-        log(f"results in {out}/ (lattice.csv, summary.json{', paraview/cells.xmf' if scene.output.every else ''}, "
-            f"scene.toml)")
-        return status
-    if scene.output.plot and run.records:
-        on_root(comm, _plot_two_cells if two else _plot_compression, run, out)
+    if scene.output.plot and kind.plot is not None:
+        kind.plot(run, out)
     run.destroy()
-    files = "two_cells.csv" if two else "compression.csv, steps.csv"
-    log(f"results in {out}/ ({files}, summary.json"
-        f"{', %s.png' % ('two_cells' if two else 'compression') if scene.output.plot else ''}"
-        f"{', paraview/cells.xmf' if scene.output.every else ''}, scene.toml)")
+    log(f"results in {out}/ ({kind.results(scene)})")
     return status
 
 
