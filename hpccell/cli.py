@@ -219,10 +219,8 @@ def _restart(args, comm, log) -> int:
 
 
 def _run(scene, args, comm, log) -> int:
-    from hpccell.checkpoint import CheckpointError
-    from hpccell.kinds import kind_of
     from hpccell.parallel import on_root
-    from hpccell.simulation import StepFailure
+    from hpccell.runlock import lock_folder, release_folder
 
     try:
         out = _make_out(comm, args.out, scene.scene.name)
@@ -231,6 +229,26 @@ def _run(scene, args, comm, log) -> int:
             print(f"hpccell: error: --out {args.out}: cannot create or write the output folder: "
                   f"{exc.strerror or exc}", file=sys.stderr)
         return EXIT_INPUT
+    holder = on_root(comm, lock_folder, out)
+    if holder is not None:
+        if comm.rank == 0:
+            print(f"hpccell: error: --out {out}: another run is writing there ({holder}); wait for it to end, "
+                  f"or give another --out", file=sys.stderr)
+        return EXIT_INPUT
+    try:
+        return _run_in(scene, args, comm, log, out)
+    finally:
+        if comm.rank == 0:  # rank 0's alone (no collective on the way out of an error)
+            release_folder(out)
+
+
+def _run_in(scene, args, comm, log, out: Path) -> int:
+    """``_run`` with the output folder made and locked."""
+    from hpccell.checkpoint import CheckpointError
+    from hpccell.kinds import kind_of
+    from hpccell.parallel import on_root
+    from hpccell.simulation import StepFailure
+
     on_root(comm, lambda: (out / "scene.toml").write_text(scene.to_toml(), encoding="utf-8"))
     kind = kind_of(scene)
     try:
