@@ -34,6 +34,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 from h5py import h5d, h5fd, h5p, h5s
+from mpi4py import MPI
+
+_MPI_LOR = MPI.LOR
 
 SCHEMA_VERSION = 1
 FORMAT = "hpccell-checkpoint"
@@ -52,6 +55,13 @@ _CHUNK_CELLS = 4096  # cells per read when a whole file is scanned (validate, ex
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be used; the message names the file and the problem."""
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint that could not be written (a full disk, a quota, an I/O error), raised
+    on every rank alike. Its temporary file is gone and the checkpoints before it are
+    untouched; the message names the file, the reason, the space it needed and had, and
+    the newest valid checkpoint left."""
 
 
 def checkpoint_path(directory, step: int) -> Path:
@@ -477,6 +487,7 @@ def write(directory, comm, step: int, meta: dict, packs: list[dict], keep: int |
         return enc, code, datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
     enc, code, created = _on_root(comm, prepare)
+    _check_space(comm, directory, checkpoint_path(directory, step), mine, enc)
     par = parallel_io(comm)
     lay, rng = _layout(comm, mine, size if par else 1)
     n = lay["n"]
@@ -498,10 +509,16 @@ def write(directory, comm, step: int, meta: dict, packs: list[dict], keep: int |
     final = checkpoint_path(directory, step)
     tmp = directory / f".{final.name}.tmp"
     if par:
-        with h5py.File(tmp, "w", driver="mpio", comm=comm) as f:
-            _write_body(f, lay, rng, enc, header, _collective_dxpl(), rank == 0)
-            f.flush()
-            f.attrs["complete"] = np.int8(1)
+        failed = None
+        try:
+            with h5py.File(tmp, "w", driver="mpio", comm=comm) as f:
+                _write_body(f, lay, rng, enc, header, _collective_dxpl(), rank == 0)
+                f.flush()
+                f.attrs["complete"] = np.int8(1)
+        except (OSError, RuntimeError) as exc:  # the MPI-IO write failed (on every rank, it is collective)
+            failed = exc
+        if comm.allreduce(failed is not None, op=_MPI_LOR):
+            raise _write_failure(comm, directory, final, tmp, failed)
         comm.Barrier()
 
     def finish():
@@ -520,7 +537,67 @@ def write(directory, comm, step: int, meta: dict, packs: list[dict], keep: int |
         _rotate(directory, final, keep)
         return final
 
-    return _on_root(comm, finish)
+    try:
+        return _on_root(comm, finish)
+    except OSError as exc:  # raised on every rank alike (on_root broadcasts it)
+        raise _write_failure(comm, directory, final, tmp, exc) from None
+
+
+#: a checkpoint's HDF5 overhead beyond its arrays and metadata (headers, attributes, B-trees)
+_OVERHEAD_BYTES = 16 * 1024
+#: test hook (docs/checkpoints.md): the free space the check sees after this many
+#: checkpoint writes of the process is 0, as on a full disk
+_FULL_AFTER = os.environ.get("HPCCELL_TEST_DISK_FULL_AFTER")
+_WRITES = [0]
+
+
+def _check_space(comm, directory: Path, final: Path, mine: list, enc: dict) -> None:
+    """Collective. Refuse, before HDF5 writes anything, a checkpoint the directory's file
+    system has no room for: its arrays and metadata, plus 10 % and the format's overhead
+    (an HDF5 write that fails half-way leaves the library in a state that crashes the
+    process). A quota the free space does not show is caught when the write fails."""
+    import shutil
+    arrays = sum(v.nbytes for p in mine for v in p.values() if isinstance(v, np.ndarray))
+    arrays = arrays if comm is None or comm.size == 1 else comm.allreduce(arrays)
+
+    def check():
+        need = int(1.1 * (arrays + sum(len(str(v)) for v in enc.values()))) + _OVERHEAD_BYTES
+        free = shutil.disk_usage(directory).free
+        if _FULL_AFTER is not None and _WRITES[0] >= int(_FULL_AFTER):
+            free = 0
+        _WRITES[0] += 1
+        return None if free >= need else (need, free)
+
+    short = _on_root(comm, check)
+    if short is not None:
+        prev = _on_root(comm, latest, directory)
+        left = f"the last valid checkpoint is {prev}" if prev is not None else "no valid checkpoint is left"
+        raise CheckpointWriteError(f"checkpoint {final} not written: no space left on device (it needs about "
+                                   f"{short[0] / 1e6:.2f} MB, {short[1] / 1e6:.2f} MB free in {directory}); {left}")
+
+
+def _write_failure(comm, directory: Path, final: Path, tmp: Path, exc) -> CheckpointWriteError:
+    """Collective. Remove the temporary file of a failed write (rank 0) and word the
+    error: the file, the reason, the free space against the newest checkpoint's size (what
+    the next one needs, about), and the newest valid checkpoint left."""
+    def clean():
+        import shutil
+        try:
+            tmp.unlink()
+        except FileNotFoundError:
+            pass
+        prev = latest(directory)
+        free = shutil.disk_usage(directory).free
+        return prev, (prev.stat().st_size if prev is not None else None), free
+
+    prev, size, free = _on_root(comm, clean)
+    reason = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+    if isinstance(exc, OSError) and exc.errno is None and "write failed" in str(exc):
+        reason = f"{exc} (a full disk or quota, or an I/O error)"
+    need = f"; the last one took {size / 1e6:.2f} MB" if size else ""
+    left = f"the last valid checkpoint is {prev}" if prev is not None else "no valid checkpoint is left"
+    return CheckpointWriteError(f"checkpoint {final} not written: {reason} ({free / 1e6:.2f} MB free in "
+                                f"{directory}{need}); {left}")
 
 
 def _listing(directory) -> list[tuple[int, Path]]:

@@ -22,6 +22,7 @@ from pathlib import Path
 EXIT_INPUT = 2
 EXIT_STEP = 3
 EXIT_SIGNAL = 4
+EXIT_IO = 5  # an output could not be written (full disk, quota, I/O error); earlier checkpoints stay valid
 
 
 def split_argv(argv: list[str]) -> tuple[list[str], list[str]]:
@@ -244,7 +245,7 @@ def _run(scene, args, comm, log) -> int:
 
 def _run_in(scene, args, comm, log, out: Path) -> int:
     """``_run`` with the output folder made and locked."""
-    from hpccell.checkpoint import CheckpointError
+    from hpccell.checkpoint import CheckpointError, CheckpointWriteError
     from hpccell.kinds import kind_of
     from hpccell.parallel import on_root
     from hpccell.simulation import StepFailure
@@ -259,20 +260,33 @@ def _run_in(scene, args, comm, log, out: Path) -> int:
         return EXIT_INPUT
     status = 0
     try:
-        run.run()
-    except StepFailure as exc:
-        why = str(exc)
-        log(f"hpccell: run stopped: {why}")
-        on_root(comm, lambda: (out / "FAILED").write_text(why + "\n", encoding="utf-8"))
-        status = EXIT_STEP
-    if getattr(run, "stopped_by", None):
-        status = EXIT_SIGNAL
-    run.write_summary()
-    if scene.output.plot and kind.plot is not None:
-        kind.plot(run, out)
+        try:
+            run.run()
+        except StepFailure as exc:
+            why = str(exc)
+            log(f"hpccell: run stopped: {why}")
+            on_root(comm, lambda: (out / "FAILED").write_text(why + "\n", encoding="utf-8"))
+            status = EXIT_STEP
+        if getattr(run, "stopped_by", None):
+            status = EXIT_SIGNAL
+        run.write_summary()
+        if scene.output.plot and kind.plot is not None:
+            kind.plot(run, out)
+    except OSError as exc:  # every rank alike: checkpoint writes agree, on_root broadcasts the rest
+        if comm.rank == 0:
+            print(f"hpccell: error: {exc if isinstance(exc, CheckpointWriteError) else _write_error(exc)}",
+                  file=sys.stderr)
+        run.destroy()
+        return EXIT_IO
     run.destroy()
     log(f"results in {out}/ ({kind.results(scene)})")
     return status
+
+
+def _write_error(exc: OSError) -> str:
+    """One line for an output that could not be written: which file, why."""
+    where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+    return f"could not write{where}: {exc.strerror or exc}; the checkpoints written before stay valid"
 
 
 def reference_curve():

@@ -400,8 +400,10 @@ class GrowingClusterRun(ClusterRun):
                 report = self.step()
                 for trigger in self.triggers:
                     trigger(self, report)
-        finally:
-            self.finish()
+        except BaseException:
+            self.finish(best_effort=True)  # a second failure (a full disk) must not hide the first
+            raise
+        self.finish()
         return self.events
 
     def start(self, writers: bool = True, stop_cells: int | None = None) -> None:
@@ -538,16 +540,22 @@ class GrowingClusterRun(ClusterRun):
                  f"Δt = {report.dt:.3g} h  its {report.newton_its:3d}  p max {self._max_p:6.2f} kPa{shell}  "
                  f"quiescent {n_q:4d}  wall {wall:7.1f} s  ETA {eta:6.0f} s")
 
-    def finish(self) -> None:
+    def finish(self, best_effort: bool = False) -> None:
         """Collective. Close the outputs (series, lineage, confinement rows) and restore
-        the signal handlers."""
+        the signal handlers. ``best_effort`` (on the way out of an error): a write that
+        fails too is logged, not raised."""
         self._restore_signal_handlers(self._old_handlers)
-        if self.series is not None:
-            self.series.close()
-        if self.writers and self.out is not None:
-            self.write_lineage()
-            if self.scene.confinement.pressure > 0:
-                self.write_shell_rows()
+        try:
+            if self.series is not None:
+                self.series.close()
+            if self.writers and self.out is not None:
+                self.write_lineage()
+                if self.scene.confinement.pressure > 0:
+                    self.write_shell_rows()
+        except OSError as exc:
+            if not best_effort:
+                raise
+            self.log(f"hpccell: also not written at the stop: {exc}")
 
     # -- checkpoints ------------------------------------------------------------------------
     def _open_writers(self, writers: bool, resume):

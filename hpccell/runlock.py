@@ -15,9 +15,14 @@ import fcntl
 import os
 import socket
 import sys
+import time
 from pathlib import Path
 
 NAME = ".hpccell.lock"
+#: how long a run waits for a held lock before it gives up: the ranks of a job whose
+#: mpirun was killed (kill -9) go on for a few seconds until they notice, and a restart
+#: started at once must wait for them, not write beside them
+WAIT_S = 15.0
 
 #: the lock this process holds (rank 0), kept open for the process's lifetime
 _HELD: dict[str, "RunLock"] = {}
@@ -28,9 +33,17 @@ class RunLock:
         self.path = Path(folder) / NAME
         self._fd: int | None = None
 
-    def acquire(self) -> str | None:
-        """Take the lock: None when taken (or when the file system has no locks: a
-        warning is printed), else who holds it."""
+    def acquire(self, wait: float = 0.0) -> str | None:
+        """Take the lock, trying for up to ``wait`` seconds: None when taken (or when the
+        file system has no locks: a warning is printed), else who holds it."""
+        deadline = time.monotonic() + wait
+        while True:
+            holder = self._try()
+            if holder is None or time.monotonic() >= deadline:
+                return holder
+            time.sleep(0.25)
+
+    def _try(self) -> str | None:
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -67,7 +80,7 @@ def lock_folder(folder: Path) -> str | None:
     if key in _HELD:
         return None
     lock = RunLock(folder)
-    holder = lock.acquire()
+    holder = lock.acquire(WAIT_S)
     if holder is None:
         _HELD[key] = lock
     return holder
