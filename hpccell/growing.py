@@ -387,23 +387,13 @@ class GrowingClusterRun(ClusterRun):
         return float(np.log(2) / r) if r > 0 else None
 
     # -- the run ------------------------------------------------------------------------
-    def run(self, writers: bool = True, stop_cells: int | None = None) -> list[tuple]:
-        """Collective. From t = 0 (or the checkpoint it was built from) to ``time.end`` (or
-        until ``stop_cells`` cells): ``step()`` after ``step()``, each followed by the
-        triggers (hpccell.stepper). Checkpoints (``[checkpoint]``) go to OUT/checkpoints/:
-        every N steps, every T minutes, at the end, before a StepFailure at Δt_min is
-        raised, and on SIGTERM/SIGINT/SIGUSR1, after which the run returns with
-        ``self.stopped_by`` set to the signal's name. Returns the events."""
-        self.start(writers, stop_cells)
-        try:
-            while not self.done:
-                report = self.step()
-                for trigger in self.triggers:
-                    trigger(self, report)
-        except BaseException:
-            self.finish(best_effort=True)  # a second failure (a full disk) must not hide the first
-            raise
-        self.finish()
+    # the step loop: QuasiStaticRun.run(writers, stop_cells=None) with the parts below.
+    # From t = 0 (or the checkpoint it was built from) to time.end (or until stop_cells
+    # cells). Checkpoints ([checkpoint]) go to OUT/checkpoints/: every N steps, every T
+    # minutes, at the end, before a StepFailure at Δt_min is raised, and on SIGTERM /
+    # SIGINT / SIGUSR1, after which the run returns with self.stopped_by set to the
+    # signal's name. It returns the events.
+    def result(self) -> list[tuple]:
         return self.events
 
     def start(self, writers: bool = True, stop_cells: int | None = None) -> None:

@@ -219,18 +219,25 @@ class QuasiStaticRun:
     #: repartition after a step when [balance] asks for it
     rebalances = False
 
-    def run(self, writers: bool = True) -> list:
-        """Collective. ``loading.steps`` equal steps over ``loading.duration`` hours:
-        ``step()`` after ``step()``, each followed by the triggers (hpccell.stepper); raises
-        StepFailure when a step cannot be taken. Returns the records."""
-        self.start(writers)
+    def run(self, writers: bool = True, **start) -> list:
+        """Collective. The step loop of every kind: ``start(writers, **start)``, then
+        ``step()`` after ``step()`` until ``done``, each followed by the triggers
+        (hpccell.stepper), then ``finish()`` (best effort on the way out of an error, so
+        that a second failure does not hide the first). Raises StepFailure when a step
+        cannot be taken. Returns ``result()``: a loading run's ``loading.steps`` records."""
+        self.start(writers, **start)
         try:
             while not self.done:
                 report = self.step()
                 for trigger in self.triggers:
                     trigger(self, report)
-        finally:
-            self.finish()
+        except BaseException:
+            self.finish(best_effort=True)
+            raise
+        self.finish()
+        return self.result()
+
+    def result(self) -> list:
         return self.records
 
     def start(self, writers: bool = True) -> None:
@@ -261,7 +268,7 @@ class QuasiStaticRun:
         self.records.append(rec)
         return StepReport(k, t, c.dt, its, cuts + 1, False, rec)
 
-    def finish(self) -> None:
+    def finish(self, best_effort: bool = False) -> None:
         for s in self.series:
             s.close()
 

@@ -1,20 +1,10 @@
 """The step loop's parts: the clock, the adaptive step control, the report of a step, and
 the triggers that act after each accepted step.
 
-A run that uses them (``GrowingClusterRun``) has ``start()``, ``step()`` (one accepted
-step, its rejected attempts included, returning a :class:`StepReport`), ``finish()`` and
-a ``run()`` that is only::
-
-    self.start(...)
-    try:
-        while not self.done:
-            report = self.step()
-            for trigger in self.triggers:
-                trigger(self, report)
-    finally:
-        self.finish()
-
-Each trigger is a small object called after every accepted step, in list order: the
+Every run kind has ``start()``, ``step()`` (one accepted step, its rejected attempts
+included, returning a :class:`StepReport`), ``done`` and ``finish()``, and one ``run()``
+(``QuasiStaticRun.run``) calls ``step()`` until ``done``, each step followed by the
+triggers. Each trigger is a small object called after every accepted step, in list order: the
 ParaView output every N steps, the step line, the rebalance, the checkpoint (by steps, by
 minutes, at the end, on a signal) and the stop requests. A test can drive ``step()``
 directly and see the same states as ``run()``.
