@@ -36,3 +36,33 @@ def test_a_full_disk_at_a_two_rank_checkpoint_ends_the_job_with_one_line(tmp_pat
                            capture_output=True, text=True, timeout=240, env=dict(mpirun_env(), PYTHONPATH=str(ROOT)))
     assert again.returncode == 0, again.stderr
     assert float((out / "series.csv").read_text().strip().splitlines()[-1].split(",")[0]) == 3.0
+
+
+def test_a_series_row_that_cannot_be_written_names_the_file(tmp_path):
+    """A CSV row the disk refuses raises OSError naming the file (on every rank alike:
+    rank 0 alone raising would leave the others in the next collective)."""
+    import errno
+
+    import pytest
+    from mpi4py import MPI
+
+    from hpccell.io.series import CSVSeries
+
+    class Full:
+        def write(self, text):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def flush(self):
+            pass
+
+        def close(self):
+            pass
+
+    s = CSVSeries(MPI.COMM_SELF, tmp_path / "series.csv", ("a", "b"))
+    s.append((1, 2.5))
+    s.fh.close()
+    s.fh = Full()
+    with pytest.raises(OSError) as info:
+        s.append((2, 3.5))
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(tmp_path / "series.csv")
+    assert (tmp_path / "series.csv").read_text() == "a,b\n1,2.5\n"  # the rows before stay

@@ -8,7 +8,9 @@ from pathlib import Path
 
 class CSVSeries:
     """Collective construction (rank 0 opens the file); ``append`` is called on all ranks
-    with the same (already reduced) row and writes on rank 0 only."""
+    with the same (already reduced) row and writes on rank 0 only. A write that fails there
+    (a full disk) raises the same OSError, naming the file, on every rank: rank 0 alone
+    raising would leave the others waiting in the next collective."""
 
     def __init__(self, comm, path: str | Path, columns, float_format: str = "{:.10g}"):
         self.comm = comm
@@ -16,10 +18,25 @@ class CSVSeries:
         self.columns = tuple(columns)
         self.fmt = float_format
         self.fh = None
-        if comm.rank == 0:
+
+        def start():
             self.fh = open(self.path, "w", encoding="utf-8", newline="")
             self.fh.write(",".join(self.columns) + "\n")
             self.fh.flush()
+        self._agreed(start)
+
+    def _agreed(self, write) -> None:
+        """Collective. ``write`` on rank 0; its OSError raised on every rank alike."""
+        err = None
+        if self.comm.rank == 0:
+            try:
+                write()
+            except OSError as exc:
+                err = (exc.errno, exc.strerror or str(exc))
+        if self.comm.size > 1:
+            err = self.comm.bcast(err, root=0)
+        if err is not None:
+            raise OSError(err[0], err[1], str(self.path))
 
     def _cell(self, v) -> str:
         if isinstance(v, bool):
@@ -35,14 +52,20 @@ class CSVSeries:
     def append(self, row) -> None:
         if len(row) != len(self.columns):
             raise ValueError(f"{self.path.name}: row of {len(row)} values for {len(self.columns)} columns")
-        if self.fh is not None:
-            self.fh.write(",".join(self._cell(v) for v in row) + "\n")
+        line = ",".join(self._cell(v) for v in row) + "\n"
+
+        def write():
+            self.fh.write(line)
             self.fh.flush()
+        self._agreed(write)
 
     def close(self) -> None:
-        if self.fh is not None:
-            self.fh.close()
-            self.fh = None
+        """Collective."""
+        def close():
+            if self.fh is not None:
+                fh, self.fh = self.fh, None
+                fh.close()
+        self._agreed(close)
 
 
 def read_csv(path: str | Path) -> dict[str, list[float]]:
