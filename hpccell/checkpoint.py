@@ -561,7 +561,8 @@ def _check_space(comm, directory: Path, final: Path, mine: list, enc: dict) -> N
     arrays = arrays if comm is None or comm.size == 1 else comm.allreduce(arrays)
 
     def check():
-        need = int(1.1 * (arrays + sum(len(str(v)) for v in enc.values()))) + _OVERHEAD_BYTES
+        meta = sum(v.nbytes if isinstance(v, np.ndarray) else len(str(v)) for _, v in enc.values())
+        need = int(1.1 * (arrays + meta)) + _OVERHEAD_BYTES
         free = shutil.disk_usage(directory).free
         if _FULL_AFTER is not None and _WRITES[0] >= int(_FULL_AFTER):
             free = 0
@@ -570,10 +571,13 @@ def _check_space(comm, directory: Path, final: Path, mine: list, enc: dict) -> N
 
     short = _on_root(comm, check)
     if short is not None:
-        prev = _on_root(comm, latest, directory)
-        left = f"the last valid checkpoint is {prev}" if prev is not None else "no valid checkpoint is left"
         raise CheckpointWriteError(f"checkpoint {final} not written: no space left on device (it needs about "
-                                   f"{short[0] / 1e6:.2f} MB, {short[1] / 1e6:.2f} MB free in {directory}); {left}")
+                                   f"{short[0] / 1e6:.2f} MB, {short[1] / 1e6:.2f} MB free in {directory}); "
+                                   f"{_what_is_left(_on_root(comm, latest, directory))}")
+
+
+def _what_is_left(prev: Path | None) -> str:
+    return f"the last valid checkpoint is {prev}" if prev is not None else "no valid checkpoint is left"
 
 
 def _write_failure(comm, directory: Path, final: Path, tmp: Path, exc) -> CheckpointWriteError:
@@ -595,9 +599,8 @@ def _write_failure(comm, directory: Path, final: Path, tmp: Path, exc) -> Checkp
     if isinstance(exc, OSError) and exc.errno is None and "write failed" in str(exc):
         reason = f"{exc} (a full disk or quota, or an I/O error)"
     need = f"; the last one took {size / 1e6:.2f} MB" if size else ""
-    left = f"the last valid checkpoint is {prev}" if prev is not None else "no valid checkpoint is left"
     return CheckpointWriteError(f"checkpoint {final} not written: {reason} ({free / 1e6:.2f} MB free in "
-                                f"{directory}{need}); {left}")
+                                f"{directory}{need}); {_what_is_left(prev)}")
 
 
 def _listing(directory) -> list[tuple[int, Path]]:

@@ -299,34 +299,6 @@ def reference_curve():
     return data[:, 0], data[:, 1]
 
 
-def _plot_compression(run, out: Path) -> None:
-    from hpccell.io.plots import compression_plot, force_time_plot
-    sc = run.scene
-    if sc.loading.max_strain == 0.0:
-        force_time_plot(out / "compression.png", [0.0] + [r.time for r in run.records],
-                        [0.0] + [r.force for r in run.records], f"{sc.scene.name}: plate force")
-        return
-    ref = reference_curve() if sc.cell.aspect == (1.0, 1.0, 1.0) else None
-    compression_plot(out / "compression.png", [0.0] + [r.strain for r in run.records],
-                     [0.0] + [r.force for r in run.records], run.R, sc.material.lam, sc.material.mu,
-                     f"{sc.scene.name}: s={sc.mesh.surface_level}, r={sc.mesh.layers} "
-                     f"({run.quality.n_nodes} nodes), λ={sc.material.lam:g}, μ={sc.material.mu:g} kPa",
-                     reference=ref if abs(sc.cell.volume - 2520.0) < 1e-9 else None)
-
-
-def _plot_growth(run, out: Path, stats) -> None:
-    from hpccell.io.plots import growth_plot
-    rows = run.series_rows
-    growth_plot(out / "growth.png", [0.0] + [r[0] for r in rows],
-                [run.scene.cluster.initial_cells] + [r[1] for r in rows], run.rates.growth_rate(), stats[5], stats[4],
-                f"{run.scene.scene.name}: {rows[-1][1]} cells at t = {rows[-1][0]:g} h, {run.comm.size} rank(s)")
-
-
-def _plot_two_cells(run, out: Path) -> None:
-    from hpccell.io.plots import two_cells_plot
-    two_cells_plot(out / "two_cells.png", run.records, run.scene.pulling.start, run.scene.scene.name)
-
-
 def _calibrate(scene, args, comm, log) -> int:
     from hpccell.calibrate import calibrate
     from hpccell.io.series import read_csv

@@ -490,6 +490,12 @@ class GrowingClusterRun(ClusterRun):
         if self.series is not None:
             self.series.append(row)
         self._max_p = max_p
+        self._p_shell = None
+        if self.shell is not None:
+            self._p_shell = p_shell = self.shell_pressure()
+            if self.scene.confinement.pressure > 0:
+                self.shell_rows.append((t, self._shell_target, p_shell,
+                                        self.shell_R if self.shell_R < OFF else 0.0, self._shell_corrections))
         control.accepted(clock, res.max_solve_its)
         return StepReport(k, t, step, spent, attempts, ticked, row)
 
@@ -514,15 +520,12 @@ class GrowingClusterRun(ClusterRun):
         return StepFailure(msg)
 
     def log_step(self, report: StepReport) -> None:
-        """The step line (and the confinement's row: the pressure the shell held)."""
+        """The step line."""
         T = self.scene.time
         shell = ""
-        if self.shell is not None:
-            p_shell = self.shell_pressure()
-            shell = f"  shell {p_shell:6.3f} kPa"
+        if self._p_shell is not None:
+            shell = f"  shell {self._p_shell:6.3f} kPa"
             if self.scene.confinement.pressure > 0:
-                self.shell_rows.append((report.t, self._shell_target, p_shell,
-                                        self.shell_R if self.shell_R < OFF else 0.0, self._shell_corrections))
                 shell += f" (target {self._shell_target:.3g})"
         n_q, wall = report.row[4], report.row[9]
         eta = growth_eta(self.series_rows, T.end, self._rate)

@@ -55,20 +55,45 @@ def _cluster(scene, comm, out, log, restart):
     return GrowingClusterRun(scene, comm, out, log=log, restart=restart)
 
 
-def _plot_loading(run, out: Path) -> None:
-    if not run.records:
+def _draw_compression(run, out: Path) -> None:
+    from hpccell.io.plots import compression_plot, force_time_plot
+    sc = run.scene
+    if sc.loading.max_strain == 0.0:
+        force_time_plot(out / "compression.png", [0.0] + [r.time for r in run.records],
+                        [0.0] + [r.force for r in run.records], f"{sc.scene.name}: plate force")
         return
-    from hpccell import cli
-    on_root(run.comm, cli._plot_two_cells if run.scene.scene.kind == "two_cells" else cli._plot_compression,
-            run, out)
+    from hpccell.cli import reference_curve
+    ref = reference_curve() if sc.cell.aspect == (1.0, 1.0, 1.0) else None
+    compression_plot(out / "compression.png", [0.0] + [r.strain for r in run.records],
+                     [0.0] + [r.force for r in run.records], run.R, sc.material.lam, sc.material.mu,
+                     f"{sc.scene.name}: s={sc.mesh.surface_level}, r={sc.mesh.layers} "
+                     f"({run.quality.n_nodes} nodes), λ={sc.material.lam:g}, μ={sc.material.mu:g} kPa",
+                     reference=ref if abs(sc.cell.volume - 2520.0) < 1e-9 else None)
+
+
+def _draw_growth(run, out: Path, stats) -> None:
+    from hpccell.io.plots import growth_plot
+    rows = run.series_rows
+    growth_plot(out / "growth.png", [0.0] + [r[0] for r in rows],
+                [run.scene.cluster.initial_cells] + [r[1] for r in rows], run.rates.growth_rate(), stats[5], stats[4],
+                f"{run.scene.scene.name}: {rows[-1][1]} cells at t = {rows[-1][0]:g} h, {run.comm.size} rank(s)")
+
+
+def _draw_two_cells(run, out: Path) -> None:
+    from hpccell.io.plots import two_cells_plot
+    two_cells_plot(out / "two_cells.png", run.records, run.scene.pulling.start, run.scene.scene.name)
+
+
+def _plot_loading(run, out: Path) -> None:
+    if run.records:
+        on_root(run.comm, _draw_two_cells if run.scene.scene.kind == "two_cells" else _draw_compression, run, out)
 
 
 def _plot_cluster(run, out: Path) -> None:
-    from hpccell import cli
     _, cell_p = run.pressures()
     stats = run.cluster_stats(cell_p)  # collective
     if run.series_rows:
-        on_root(run.comm, cli._plot_growth, run, out, stats)
+        on_root(run.comm, _draw_growth, run, out, stats)
 
 
 KINDS: dict[str, Kind] = {k.name: k for k in (

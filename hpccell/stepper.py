@@ -131,7 +131,8 @@ class CheckpointAndStop:
     def __call__(self, run, report: StepReport) -> None:
         C = run.scene.checkpoint
         comm = run.comm
-        done = run.at_end() or (run.stop_cells is not None and run.n_cells_total >= run.stop_cells)
+        reached = run.stop_cells is not None and run.n_cells_total >= run.stop_cells
+        done = run.at_end() or reached
         sig = comm.allreduce(run._signal or "", op=MPI.MAX) if comm.size > 1 else (run._signal or "")
         by_time = C.minutes > 0 and comm.bcast(time.perf_counter() - self.last >= 60.0 * C.minutes)
         if (C.every > 0 and report.step % C.every == 0) or by_time or sig or (done and (C.every or C.minutes)):
@@ -143,5 +144,5 @@ class CheckpointAndStop:
             run.stopped_by = sig
             run.log(f"{sig}: stopped after step {report.step} (t = {report.t:g} h) with a checkpoint; continue "
                     f"with `hpccell run --restart latest --out {run.out}`")
-        elif run.stop_cells is not None and run.n_cells_total >= run.stop_cells:
+        elif reached:
             run.reached_cells = True

@@ -42,7 +42,9 @@ def test_every_link_in_readme_and_docs_resolves_inside_the_repository():
 def test_the_link_check_sees_a_missing_file_an_anchor_and_a_way_out(tmp_path, monkeypatch):
     md = ROOT / "docs" / "model.md"
     probe = tmp_path / "p.md"
-    probe.write_text(f"[a]({md}#no-such-heading) [b]({ROOT}/docs/nothing.md) [c]({ROOT}/../shared/MODEL.md) "
+    outside = tmp_path / "elsewhere.md"  # a file that exists, beside the repository
+    outside.write_text("# elsewhere\n")
+    probe.write_text(f"[a]({md}#no-such-heading) [b]({ROOT}/docs/nothing.md) [c]({outside}) "
                      f"[d]({md}) [e](https://example.org)")
     kinds = sorted(k for _, _, k in broken_links([probe]))
     assert kinds == ["missing", "no such anchor", "outside the repository"]
