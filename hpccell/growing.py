@@ -24,14 +24,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-from mpi4py import MPI
 
 from hpccell import __version__
 from hpccell import checkpoint as ckpt
 from hpccell import lifecycle as lc
 from hpccell import mesh as meshmod
 from hpccell.cluster import ClusterRun, _store_from_packs, initial_parts, pack_history, place_cells
-from hpccell.parallel import Log, on_root
+from hpccell.confinement import MAX_SHELL_CORRECTIONS, ServoShell, shell_pressure
+from hpccell.parallel import Log, agreed_write, on_root
 from hpccell.petsc import event
 from hpccell.progress import growth_eta
 from hpccell.physics.base import TermContext
@@ -40,11 +40,6 @@ from hpccell.scene import Scene
 from hpccell.simulation import StepFailure, failure_reason
 from hpccell.stepper import (AdaptiveControl, CheckpointAndStop, Clock, Rebalance, StepLine, StepReport,
                              SurfacesEvery)
-
-#: the servo shell's radius before the external pressure starts (no node reaches it)
-OFF = 1e30
-#: shell radius corrections per step at most (then the step is accepted as it is)
-MAX_SHELL_CORRECTIONS = 4
 
 SERIES_COLUMNS = ("time", "n_cells", "n_divisions", "n_deaths", "n_quiescent", "radius_um", "mean_pressure_kPa",
                   "max_pressure_kPa", "newton_its", "wall_s")
@@ -63,11 +58,7 @@ class GrowingClusterRun(ClusterRun):
         reach = sc.interaction_reach
         self._resume = None
         packs = None
-        # the external pressure's servo-controlled shell (confinement.pressure): radius
-        # (OFF until the pressure starts) and centre, part of the state (checkpointed)
-        self.shell_R, self.shell_centre = OFF, np.zeros(3)
-        self.shell_rows: list[tuple] = []  # (time, target kPa, shell kPa, radius µm, corrections)
-        self._shell_target, self._shell_corrections, self._shell_tries = 0.0, 0, []
+        shell_state = None
         self.extra_resolves = MAX_SHELL_CORRECTIONS if sc.confinement.pressure > 0 else 0
         if restart is None:
             centres = np.column_stack([np.arange(n0) * 2.0 * R, np.zeros(n0), np.zeros(n0)])
@@ -87,10 +78,11 @@ class GrowingClusterRun(ClusterRun):
             cells = [(p["id"], meshmod.Mesh(p["X"], p["tets"], p["tris"], p["sets"])) for p in packs]
             self._resume = meta
             self._resume["path"] = str(restart)
-            if meta.get("shell"):
-                self.shell_R = float(meta["shell"]["radius"])
-                self.shell_centre = np.asarray(meta["shell"]["centre"], float)
-                self.shell_rows = [tuple(r) for r in meta["shell"]["rows"]]
+            shell_state = meta.get("shell")
+        # the external pressure's servo-controlled shell (confinement.pressure), with its
+        # own checkpointed state; None without one
+        self.servo = ServoShell(sc.confinement, comm, sc.contact.max_step, shell_state) \
+            if sc.confinement.pressure > 0 else None
         super().__init__(scene, comm, cells, out_dir=out_dir, prefix=prefix, log=log, template=template)
         # the fraction of an ellipsoid's volume its mesh holds: daughters are sized by it,
         # so that a division conserves the mesh volume
@@ -122,7 +114,7 @@ class GrowingClusterRun(ClusterRun):
     def _extra_terms(self, store) -> list:
         """The confining shell on every own surface node: rigid (``confinement.shell_radius``
         > 0: the contact penalty) or the external pressure's soft, servo-controlled one
-        (``confinement.pressure`` > 0: stiffness pressure / depth, radius ``shell_R``)."""
+        (``confinement.pressure`` > 0: the servo shell's, :class:`hpccell.confinement.ServoShell`)."""
         sc, c = self.scene, self.scene.confinement
         if c.shell_radius <= 0 and c.pressure <= 0:
             self.shell = None
@@ -131,123 +123,35 @@ class GrowingClusterRun(ClusterRun):
         surf = store.node_sets["surface"]
         areas = store.reference_nodal_areas()[surf]
         if c.pressure > 0:
-            self.shell = Shell(surf, areas, self.shell_centre, self.shell_R, c.pressure / c.depth)
+            self.shell = self.servo.attach(surf, areas)
         else:
             n0 = sc.cluster.initial_cells
             self.shell = Shell(surf, areas, ((n0 - 1) * sc.radius, 0.0, 0.0), c.shell_radius, self.kappa_p)
         return [self.shell]
 
     def shell_pressure(self, x: np.ndarray | None = None) -> float:
-        """Collective. Mean radial stress of the shell on the cells (kPa; 0 without one) at
-        x (default the current positions): its force F over the area of the sphere the
-        cells touch it on, of radius d̄ = Σ f_a d_a / F (the force-weighted distance of the
-        touching nodes from the centre). With d̄ the virial reads Σ_c p_c V_c ≈ F d̄ / 3 =
-        p (4/3)π d̄³; the shell's own radius R would overstate the pressure when the cells
-        sink into it."""
-        x = self.store.x if x is None else x
-        sh = getattr(self, "shell", None)
-        fd = sh.moments(x) if sh is not None and sh.radius < OFF else (0.0, 0.0)
-        F, Fd = self._sum(np.array(fd))
-        if F <= 0.0:
-            return 0.0
-        d = Fd / F
-        return float(F / (4.0 * np.pi * d * d))
-
-    # -- the external pressure: a servo-controlled soft shell -------------------------------
-    def _sum(self, a: np.ndarray) -> np.ndarray:
-        """Collective. The element-wise sum of a float array over the ranks."""
-        a = np.ascontiguousarray(a, dtype=np.float64)
-        out = np.empty_like(a)
-        self.comm.Allreduce(a, out, op=MPI.SUM)
-        return out
-
-    def pressure_target(self, t: float) -> float:
-        """The external pressure at time t (kPa): 0 before ``confinement.start``, then a
-        linear ramp over ``confinement.ramp`` hours to ``confinement.pressure``."""
-        c = self.scene.confinement
-        if c.pressure <= 0 or t <= c.start + 1e-12:
-            return 0.0
-        return c.pressure * (min(1.0, (t - c.start) / c.ramp) if c.ramp > 0 else 1.0)
-
-    def _set_shell_radius(self, R: float) -> None:
-        self.shell_R = float(R)
-        self.shell.radius = float(R)
-
-    def _surface_extent(self, x: np.ndarray, centre: np.ndarray) -> float:
-        """Collective. The largest distance of a surface node from centre (µm)."""
-        surf = self.store.node_sets["surface"]
-        r = float(np.linalg.norm(x[surf] - centre, axis=1).max()) if len(surf) else 0.0
-        return float(self.comm.allreduce(r, op=MPI.MAX))
+        """Collective. The shell's mean radial stress on the cells at x (default the
+        current positions; kPa, 0 without a shell): :func:`hpccell.confinement.shell_pressure`."""
+        return shell_pressure(self.comm, getattr(self, "shell", None), self.store.x if x is None else x)
 
     def _grown_volume(self, g: np.ndarray) -> float:
         """Collective. Σ g³ V_ref over the cells: the stress-free volume at growth g."""
         return float(self.comm.allreduce(float((g ** 3 * self._ref_volumes).sum())))
 
-    def _shell_predict(self, t: float, g_new: np.ndarray) -> None:
-        """Collective. Before a trial step to t: switch the shell on when the pressure
-        starts (centred on the cluster, touching its outermost node) and move it with the
-        cube root of the growth of the cells' stress-free volume over the step."""
-        self._shell_target = P = self.pressure_target(t)
-        self._shell_tries = []
-        self._shell_corrections = 0
-        if P <= 0:
-            return
-        st = self.store
-        if self.shell_R >= OFF:
-            surf = st.node_sets["surface"]
-            tot = self._sum(np.append(st.x[surf].sum(axis=0), len(surf)))
-            self.shell_centre = tot[:3] / max(tot[3], 1.0)
-            self.shell.centre = self.shell_centre
-            self._set_shell_radius(self._surface_extent(st.x, self.shell_centre))
-            return
-        ratio = self._grown_volume(g_new) / self._grown_volume(st.g)
-        self._set_shell_radius(self.shell_R * ratio ** (1.0 / 3.0))
-
-    def _shell_correct(self, x: np.ndarray) -> bool:
-        """Collective. After a converged solve: True if the shell's pressure is within
-        ``confinement.tolerance`` of the target (or the corrections are used up); else
-        move the shell (a secant step on p(R), the first from the rigid-cell slope
-        dp/dR ≈ −κ A_touching / (4πR²), at most ``contact.max_step``) and ask for a
-        re-solve."""
-        P = self._shell_target
-        c = self.scene.confinement
-        p = self.shell_pressure(x)
-        R = self.shell_R
-        if abs(p - P) <= c.tolerance * P or self._shell_corrections >= MAX_SHELL_CORRECTIONS:
-            return True
-        self._shell_corrections += 1
-        tries = self._shell_tries
-        tries.append((R, p))
-        if p <= 0.0:  # nothing touches: bring the shell to the outermost node
-            R_new = self._surface_extent(x, self.shell_centre) - 0.25 * c.depth * P / c.pressure
-        elif len(tries) >= 2 and abs(tries[-1][1] - tries[-2][1]) > 1e-12 * P:
-            (R0, p0), (R1, p1) = tries[-2], tries[-1]
-            R_new = R1 + (P - p1) * (R1 - R0) / (p1 - p0)
-        else:
-            touching = self.shell.penetration(x) > 0
-            a = float(self.comm.allreduce(float(self.shell.areas[touching].sum())))
-            slope = -self.shell.kappa * a / (4.0 * np.pi * R * R)
-            R_new = R + (P - p) / slope
-        step = self.scene.contact.max_step
-        self._set_shell_radius(float(np.clip(R_new, R - step, R + step)))
-        return False
-
     def try_step(self, t0: float, t1: float):
         """Collective. As :meth:`QuasiStaticRun.try_step`; a rejected step also puts the
         servo shell back where it was."""
-        saved = (self.shell_R, self.shell_centre.copy())
+        saved = self.servo.save() if self.servo is not None else None
         res, x_new = super().try_step(t0, t1)
-        if x_new is None and self.scene.confinement.pressure > 0:
-            self.shell_centre = saved[1]
-            self.shell.centre = saved[1]
-            self._set_shell_radius(saved[0])
+        if x_new is None and self.servo is not None:
+            self.servo.restore(saved)
         return res, x_new
 
     def _after_solve(self, x_new: np.ndarray) -> bool:
         if not super()._after_solve(x_new):
             return False
-        if self.scene.confinement.pressure > 0 and self._shell_target > 0:
-            return self._shell_correct(x_new)
+        if self.servo is not None:
+            return self.servo.correct(x_new, self.store.node_sets["surface"])
         return True
 
     def _build(self, store, x_last=None) -> None:
@@ -275,8 +179,10 @@ class GrowingClusterRun(ClusterRun):
             g = np.where(dying, st.g * L.apoptosis_volume ** (dt / (3.0 * L.apoptosis_duration)), g)
         self._g_trial = g
         self.elastic.set_growth(st.per_tet(g))
-        if sc.confinement.pressure > 0:
-            self._shell_predict(t, g)
+        if self.servo is not None:
+            def grown_ratio():
+                return self._grown_volume(g) / self._grown_volume(st.g)
+            self.servo.predict(t, st.x, st.node_sets["surface"], grown_ratio)
         self.problem.set_constraints(self._constraints(t))
         self.problem.update(TermContext(time=t, dt=dt, x_prev=x_prev))
 
@@ -493,9 +399,8 @@ class GrowingClusterRun(ClusterRun):
         self._p_shell = None
         if self.shell is not None:
             self._p_shell = p_shell = self.shell_pressure()
-            if self.scene.confinement.pressure > 0:
-                self.shell_rows.append((t, self._shell_target, p_shell,
-                                        self.shell_R if self.shell_R < OFF else 0.0, self._shell_corrections))
+            if self.servo is not None:
+                self.servo.record(t, p_shell)
         control.accepted(clock, res.max_solve_its)
         return StepReport(k, t, step, spent, attempts, ticked, row)
 
@@ -526,7 +431,7 @@ class GrowingClusterRun(ClusterRun):
         if self._p_shell is not None:
             shell = f"  shell {self._p_shell:6.3f} kPa"
             if self.scene.confinement.pressure > 0:
-                shell += f" (target {self._shell_target:.3g})"
+                shell += f" (target {self.servo.target:.3g})"
         n_q, wall = report.row[4], report.row[9]
         eta = growth_eta(self.series_rows, T.end, self._rate)
         self.log(f"step {report.step:5d}  cells {self.n_cells_total:5d}  t = {report.t:7.2f} h  "
@@ -543,7 +448,7 @@ class GrowingClusterRun(ClusterRun):
                 self.series.close()
             if self.writers and self.out is not None:
                 self.write_lineage()
-                if self.scene.confinement.pressure > 0:
+                if self.servo is not None:
                     self.write_shell_rows()
         except OSError as exc:
             if not best_effort:
@@ -620,8 +525,7 @@ class GrowingClusterRun(ClusterRun):
                 "series_rows": [list(r) for r in self.series_rows], "wall_s": wall, "dt_last": dt_last,
                 "owners": [owners[i] for i in sorted(owners)], "migrations": self.migrations,
                 "surfaces": [list(s) for s in surfaces.steps] if surfaces is not None else [],
-                "shell": ({"radius": self.shell_R, "centre": self.shell_centre.tolist(),
-                           "rows": [list(r) for r in self.shell_rows]} if sc.confinement.pressure > 0 else None),
+                "shell": self.servo.state() if self.servo is not None else None,
                 "scene": sc.to_toml(), "code_version": __version__}
         ev = event("Checkpoint")
         ev.begin()
@@ -631,23 +535,28 @@ class GrowingClusterRun(ClusterRun):
             ev.end()
 
     def write_shell_rows(self) -> None:
-        """OUT/confinement.csv: the external pressure's target, what the shell held, its
-        radius and the corrections it took, per accepted step."""
+        """Collective. OUT/confinement.csv: the external pressure's target, what the shell
+        held, its radius and the corrections it took, per accepted step."""
+        path = self.out / "confinement.csv"
+
         def write():
-            with (self.out / "confinement.csv").open("w", newline="") as f:
+            with path.open("w", newline="") as f:
                 w = csv.writer(f)
                 w.writerow(("time", "target_kPa", "shell_kPa", "radius_um", "corrections"))
-                w.writerows(self.shell_rows)
-        on_root(self.comm, write)
+                w.writerows(self.servo.rows)
+        agreed_write(self.comm, write, path, "series")
 
     def write_lineage(self) -> None:
+        """Collective. OUT/lineage.csv: every cell's parent, birth and death."""
+        path = self.out / "lineage.csv"
+
         def write():
-            with (self.out / "lineage.csv").open("w", newline="") as f:
+            with path.open("w", newline="") as f:
                 w = csv.writer(f)
                 w.writerow(("id", "parent", "birth_time", "death_time"))
                 for i in sorted(self.lineage):
                     w.writerow(self.lineage[i])
-        on_root(self.comm, write)
+        agreed_write(self.comm, write, path, "series")
 
     def summary(self) -> dict:
         rows = self.series_rows
@@ -662,5 +571,9 @@ class GrowingClusterRun(ClusterRun):
                 "cycling_gap_max_nN": self.cycle_gap_max,
                 "shell_pressure_kPa": self.shell_pressure(), "stopped_by": getattr(self, "stopped_by", None),
                 "external_pressure_kPa": self.scene.confinement.pressure,
-                "shell_pressure_mean_kPa": (float(np.mean([r[2] for r in self.shell_rows if r[1] > 0]))
-                                            if any(r[1] > 0 for r in self.shell_rows) else 0.0)}
+                "shell_pressure_mean_kPa": self._mean_shell_pressure()}
+
+    def _mean_shell_pressure(self) -> float:
+        """The mean pressure the servo shell held over the steps with a target (kPa)."""
+        held = [r[2] for r in self.servo.rows if r[1] > 0] if self.servo is not None else []
+        return float(np.mean(held)) if held else 0.0

@@ -181,7 +181,7 @@ def _pressed(comm, formulation="smooth"):
     run = GrowingClusterRun(sc, comm)
     try:
         events = run.run(writers=False)
-        return [list(e[:4]) for e in events], [r[:3] for r in run.shell_rows], (run.active_set_accepted,
+        return [list(e[:4]) for e in events], [r[:3] for r in run.servo.rows], (run.active_set_accepted,
                                                                                 run.cycle_accepted)
     finally:
         run.destroy()

@@ -33,10 +33,10 @@ def _run(overrides, out=None, restart=None):
 def test_the_shell_holds_the_pressure_and_the_cell_carries_it():
     run = _run(["confinement.pressure=10", "time.end=8", "checkpoint.every=0"])
     try:
-        held = [r for r in run.shell_rows if r[0] >= 2.0]  # after the 2 h ramp
+        held = [r for r in run.servo.rows if r[0] >= 2.0]  # after the 2 h ramp
         assert held and all(abs(r[2] - 10.0) <= 0.05 * 10.0 for r in held)
         assert all(abs(r[1] - 10.0) < 1e-12 for r in held)
-        ramp = [r for r in run.shell_rows if r[0] < 2.0]
+        ramp = [r for r in run.servo.rows if r[0] < 2.0]
         assert all(r[1] < 10.0 for r in ramp) and ramp[0][1] == pytest.approx(10.0 * ramp[0][0] / 2.0)
         st = run.store
         assert st.n_cells == 1 and st.phase[0] == 1  # one quiescent cell: p > p_q = 8 kPa
@@ -59,9 +59,9 @@ def test_restart_under_pressure_is_bit_for_bit(tmp_path):
               "growth.duration=3", "checkpoint.every=6", "checkpoint.keep=10"]
     full = _run(common, out=tmp_path / "full")
     try:
-        x_full, rows_full = full.store.x.copy(), list(full.shell_rows)
+        x_full, rows_full = full.store.x.copy(), list(full.servo.rows)
         events_full = list(full.events)
-        R_full = full.shell_R
+        R_full = full.servo.radius
     finally:
         full.destroy()
     assert len(events_full) >= 1  # a division under pressure
@@ -69,12 +69,12 @@ def test_restart_under_pressure_is_bit_for_bit(tmp_path):
     mid = ckpts[len(ckpts) // 2 - 1]
     again = _run(common, out=tmp_path / "again", restart=mid)
     try:
-        assert again.shell_R == R_full
+        assert again.servo.radius == R_full
         assert np.array_equal(again.store.x, x_full)
         def norm(events):  # daughters come back from the checkpoint as lists
             return [[list(v) if isinstance(v, (list, tuple)) else v for v in e] for e in events]
         assert norm(again.events) == norm(events_full)
-        assert [list(r) for r in again.shell_rows] == [list(r) for r in rows_full]
+        assert [list(r) for r in again.servo.rows] == [list(r) for r in rows_full]
     finally:
         again.destroy()
     rows = list(csv.DictReader((tmp_path / "again" / "confinement.csv").open()))
