@@ -36,6 +36,8 @@ import numpy as np
 from h5py import h5d, h5fd, h5p, h5s
 from mpi4py import MPI
 
+from hpccell.testhooks import disk_full
+
 _MPI_LOR = MPI.LOR
 
 SCHEMA_VERSION = 1
@@ -62,6 +64,8 @@ class CheckpointWriteError(OSError):
     on every rank alike. Its temporary file is gone and the checkpoints before it are
     untouched; the message names the file, the reason, the space it needed and had, and
     the newest valid checkpoint left."""
+
+    hpccell_agreed = True  # raised on every rank alike (hpccell.parallel.agreed)
 
 
 def checkpoint_path(directory, step: int) -> Path:
@@ -90,7 +94,8 @@ def _raise_any(comm, err: str | None, cls=CheckpointError) -> None:
     errs = [err] if comm is None or comm.size == 1 else comm.allgather(err)
     first = next((e for e in errs if e), None)
     if first:
-        raise cls(first)
+        from hpccell.parallel import agreed
+        raise agreed(cls(first))
 
 
 # -- packs ---------------------------------------------------------------------------------
@@ -545,10 +550,6 @@ def write(directory, comm, step: int, meta: dict, packs: list[dict], keep: int |
 
 #: a checkpoint's HDF5 overhead beyond its arrays and metadata (headers, attributes, B-trees)
 _OVERHEAD_BYTES = 16 * 1024
-#: test hook (docs/checkpoints.md): the free space the check sees after this many
-#: checkpoint writes of the process is 0, as on a full disk
-_FULL_AFTER = os.environ.get("HPCCELL_TEST_DISK_FULL_AFTER")
-_WRITES = [0]
 
 
 def _check_space(comm, directory: Path, final: Path, mine: list, enc: dict) -> None:
@@ -564,9 +565,8 @@ def _check_space(comm, directory: Path, final: Path, mine: list, enc: dict) -> N
         meta = sum(v.nbytes if isinstance(v, np.ndarray) else len(str(v)) for _, v in enc.values())
         need = int(1.1 * (arrays + meta)) + _OVERHEAD_BYTES
         free = shutil.disk_usage(directory).free
-        if _FULL_AFTER is not None and _WRITES[0] >= int(_FULL_AFTER):
+        if disk_full("checkpoint"):  # the test hook HPCCELL_TEST_DISK_FULL=checkpoint:N
             free = 0
-        _WRITES[0] += 1
         return None if free >= need else (need, free)
 
     short = _on_root(comm, check)

@@ -11,7 +11,9 @@
 PETSc options (one dash: ``-snes_monitor``, ``-ksp_type cg``, ``-log_view``) go to PETSc
 unchanged. Exit status: 0 done, 2 bad input (scene, file, option, checkpoint), 3 the run
 stopped because a step could not be taken (what was done is kept), 4 the run stopped on
-a signal (SIGTERM, SIGINT, SIGUSR1) after writing a checkpoint: restart it.
+a signal (SIGTERM, SIGINT, SIGUSR1) after writing a checkpoint: restart it, 5 an output
+could not be written, 6 an unexpected error (one line on stderr, its traceback in
+OUT/crash-rank<R>.txt; on several ranks the whole job is aborted). docs/checkpoints.md#faults.
 """
 from __future__ import annotations
 
@@ -19,10 +21,8 @@ import argparse
 import sys
 from pathlib import Path
 
-EXIT_INPUT = 2
-EXIT_STEP = 3
-EXIT_SIGNAL = 4
-EXIT_IO = 5  # an output could not be written (full disk, quota, I/O error); earlier checkpoints stay valid
+from hpccell.exits import (EXIT_INPUT, EXIT_INTERNAL, EXIT_IO, EXIT_SIGNAL, EXIT_STEP,  # noqa: F401
+                           RUN_OUT, unexpected, warn_unused, write_exit_status)
 
 
 def split_argv(argv: list[str]) -> tuple[list[str], list[str]]:
@@ -84,6 +84,21 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``hpccell`` command; returns its exit status. Its safety net: an exception
+    that no part of hpccell handled ends the command with one line naming the rank, the
+    error and the last valid checkpoint (status 6); on several ranks, MPI_Abort ends every
+    rank at once (the others may be waiting in a collective that this rank will not join),
+    and mpirun returns the same status."""
+    RUN_OUT.clear()
+    try:
+        return _main(argv)
+    except SystemExit:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - the safety net
+        return unexpected(exc)
+
+
+def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     ours, petsc_args = split_argv(argv)
     args = _parser().parse_args(ours)
@@ -99,10 +114,16 @@ def main(argv: list[str] | None = None) -> int:
     import petsc4py
     petsc4py.init([sys.argv[0]] + petsc_args)
     from hpccell.parallel import Log, on_root, world
+    from hpccell.petsc import check_options
     from hpccell.scene import SceneError, load_scene
 
     comm = world()
     log = Log(comm, quiet=getattr(args, "quiet", False))
+    bad = check_options()  # every rank alike (the same options), before anything is written
+    if bad:
+        if comm.rank == 0:
+            print(f"hpccell: error: {bad}", file=sys.stderr)
+        return EXIT_INPUT
     if args.command == "run" and args.restart:
         return _restart(args, comm, log)
     if args.scene is None:
@@ -171,7 +192,7 @@ def _restart(args, comm, log) -> int:
     from hpccell import checkpoint as ckpt
     from hpccell.parallel import on_root
     from hpccell.kinds import KINDS, kind_of
-    from hpccell.scene import SceneError, load_scene, load_scene_text
+    from hpccell.scene import RESTART_CHANGEABLE, SceneError, load_scene, load_scene_text, restart_changes
 
     def fail(msg):
         if comm.rank == 0:
@@ -204,8 +225,8 @@ def _restart(args, comm, log) -> int:
             return fail(f"--restart latest: no valid checkpoint in {folder / 'checkpoints'}/")
     try:
         meta = ckpt.read_meta(path, comm)
-    except (ckpt.CheckpointError, OSError) as exc:
-        return fail(f"--restart {path}: {exc}")
+    except (ckpt.CheckpointError, OSError) as exc:  # its message names the file
+        return fail(f"--restart: {exc}" if str(exc).startswith(str(path)) else f"--restart {path}: {exc}")
     try:
         scene = on_root(comm, load_scene, args.scene, args.overrides) if args.scene else \
             on_root(comm, load_scene_text, meta["scene"], f"the scene stored in {path}", args.overrides)
@@ -213,6 +234,17 @@ def _restart(args, comm, log) -> int:
         return fail(str(exc))
     if not kind_of(scene).restartable:
         return not_restartable(scene)
+    try:  # the restart policy: what may change for cells that already exist
+        stored = on_root(comm, load_scene_text, meta["scene"], f"the scene stored in {path}")
+    except SceneError as exc:
+        return fail(str(exc))
+    applied, refused = restart_changes(stored, scene)
+    if refused:
+        return fail(f"--restart {path}: {refused[0].split(':')[0]} cannot change for the cells that already exist "
+                    f"({'; '.join(refused)}); a restart may change only {', '.join(RESTART_CHANGEABLE)} "
+                    f"(docs/checkpoints.md#restart-policy)")
+    for line in applied:
+        log(f"restart: {line} (applied)")
     if args.out is None:
         args.out = str(Path(path).resolve().parent.parent)
     args.restart_path = path
@@ -236,27 +268,39 @@ def _run(scene, args, comm, log) -> int:
             print(f"hpccell: error: --out {out}: another run is writing there ({holder}); wait for it to end, "
                   f"or give another --out", file=sys.stderr)
         return EXIT_INPUT
+    status = None
     try:
-        return _run_in(scene, args, comm, log, out)
+        status = _run_in(scene, args, comm, log, out)
+        return status
     finally:
         if comm.rank == 0:  # rank 0's alone (no collective on the way out of an error)
+            if status is not None:
+                write_exit_status(out, status)
             release_folder(out)
 
 
 def _run_in(scene, args, comm, log, out: Path) -> int:
     """``_run`` with the output folder made and locked."""
+    from petsc4py import PETSc
+
     from hpccell.checkpoint import CheckpointError, CheckpointWriteError
     from hpccell.kinds import kind_of
-    from hpccell.parallel import on_root
+    from hpccell.parallel import is_agreed, on_root
+    from hpccell.petsc import option_error
     from hpccell.simulation import StepFailure
 
     on_root(comm, lambda: (out / "scene.toml").write_text(scene.to_toml(), encoding="utf-8"))
+    RUN_OUT.append(out)
     kind = kind_of(scene)
     try:
         run = kind.build(scene, comm, out, log, getattr(args, "restart_path", None))
     except CheckpointError as exc:
         if comm.rank == 0:
             print(f"hpccell: error: --restart: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except PETSc.Error as exc:  # an option of a solver part that only the run creates (every rank alike)
+        if comm.rank == 0:
+            print(f"hpccell: error: {option_error(str(exc), PETSc.Options().getAll(), '')}", file=sys.stderr)
         return EXIT_INPUT
     status = 0
     try:
@@ -273,6 +317,8 @@ def _run_in(scene, args, comm, log, out: Path) -> int:
         if scene.output.plot and kind.plot is not None:
             kind.plot(run, out)
     except OSError as exc:  # every rank alike: checkpoint writes agree, on_root broadcasts the rest
+        if not is_agreed(exc, comm):
+            raise  # one rank's own: the safety net (main)
         if comm.rank == 0:
             print(f"hpccell: error: {exc if isinstance(exc, CheckpointWriteError) else _write_error(exc)}",
                   file=sys.stderr)
@@ -280,6 +326,7 @@ def _run_in(scene, args, comm, log, out: Path) -> int:
         return EXIT_IO
     run.destroy()
     log(f"results in {out}/ ({kind.results(scene)})")
+    warn_unused(comm)
     return status
 
 

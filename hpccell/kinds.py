@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from hpccell.parallel import on_root
+from hpccell.parallel import agreed_write
 
 
 @dataclass(frozen=True)
@@ -86,14 +86,16 @@ def _draw_two_cells(run, out: Path) -> None:
 
 def _plot_loading(run, out: Path) -> None:
     if run.records:
-        on_root(run.comm, _draw_two_cells if run.scene.scene.kind == "two_cells" else _draw_compression, run, out)
+        two = run.scene.scene.kind == "two_cells"
+        path = out / ("two_cells.png" if two else "compression.png")
+        agreed_write(run.comm, lambda: (_draw_two_cells if two else _draw_compression)(run, out), path, "plot")
 
 
 def _plot_cluster(run, out: Path) -> None:
     _, cell_p = run.pressures()
     stats = run.cluster_stats(cell_p)  # collective
     if run.series_rows:
-        on_root(run.comm, _draw_growth, run, out, stats)
+        agreed_write(run.comm, lambda: _draw_growth(run, out, stats), out / "growth.png", "plot")
 
 
 KINDS: dict[str, Kind] = {k.name: k for k in (

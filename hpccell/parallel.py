@@ -1,6 +1,8 @@
-"""MPI helpers: rank-0 side effects that never deadlock, rank-tagged quiet logging."""
+"""MPI helpers: rank-0 side effects that never deadlock, rank-tagged quiet logging, and
+the mark of an exception that every rank raised alike (:func:`agreed`)."""
 from __future__ import annotations
 
+import errno
 import sys
 import time
 
@@ -9,6 +11,24 @@ from mpi4py import MPI
 
 def world():
     return MPI.COMM_WORLD
+
+
+def agreed(exc: BaseException) -> BaseException:
+    """Mark ``exc`` as raised on every rank alike (a collective agreement: an
+    :func:`on_root` broadcast, an allgathered error), and return it. Such an exception
+    may be handled by collective clean-up (closing files, destroying PETSc objects); any
+    other exception of a multi-rank run is one rank's alone, and the CLI's safety net
+    aborts the job instead (the other ranks may be waiting in a collective)."""
+    try:
+        exc.hpccell_agreed = True
+    except AttributeError:  # pragma: no cover - built-in exceptions take attributes
+        pass
+    return exc
+
+
+def is_agreed(exc: BaseException, comm=None) -> bool:
+    """Was ``exc`` raised on every rank alike (always so on one rank)?"""
+    return (comm is not None and comm.size == 1) or bool(getattr(exc, "hpccell_agreed", False))
 
 
 def on_root(comm, fn, *args, **kwargs):
@@ -25,8 +45,37 @@ def on_root(comm, fn, *args, **kwargs):
             exc = e
     exc = comm.bcast(exc, root=0)
     if exc is not None:
-        raise exc
+        raise agreed(exc)
     return comm.bcast(result, root=0)
+
+
+def agreed_write(comm, write, path, kind: str, cleanup=None) -> None:
+    """Collective. ``write()`` on rank 0 (an output file: a series row, a surface step,
+    the summary, a plot); its OSError raised on every rank alike, as
+    ``OSError(errno, strerror, path)`` marked :func:`agreed`, and any other exception of
+    it likewise (rank 0 raising alone left the others waiting in the next collective).
+    ``cleanup()`` runs on rank 0 after a failed write (remove what it left half-written).
+    ``kind`` names the write for the test hook HPCCELL_TEST_DISK_FULL (hpccell.testhooks)."""
+    from hpccell.testhooks import disk_full
+    err = None
+    if comm.rank == 0:
+        try:
+            if disk_full(kind):
+                raise OSError(errno.ENOSPC, "No space left on device (HPCCELL_TEST_DISK_FULL)", str(path))
+            write()
+        except Exception as exc:  # noqa: BLE001 - raised on every rank below
+            err = (exc.errno, exc.strerror or str(exc), str(path)) if isinstance(exc, OSError) else exc
+            if cleanup is not None:
+                try:
+                    cleanup()
+                except OSError:
+                    pass
+    if comm.size > 1:
+        err = comm.bcast(err, root=0)
+    if isinstance(err, tuple):  # rank 0's path names the file
+        raise agreed(OSError(*err))
+    if err is not None:
+        raise agreed(err)
 
 
 class Log:

@@ -488,3 +488,81 @@ def has_package(name: str) -> bool:
         return bool(PETSc.Sys.hasExternalPackage(name))
     except Exception:  # pragma: no cover - very old petsc4py
         return False
+
+
+# -- the options the user gave -------------------------------------------------------------
+#: hpccell's own solver options (hpccell/solver.py) and what each takes: a type, or the
+#: tuple of its words
+OWN_OPTIONS = {"newton_tangent": ("exact", "projected"), "newton_pc_tangent": ("exact", "projected"),
+               "newton_ksp_ew": bool, "newton_ksp_ew_rtol_max": float, "newton_ksp_ew_finish": float,
+               "newton_max_step": float, "newton_max_step_mode": ("scale", "shift", "truncate")}
+
+
+def check_options(prefixes: tuple[str, ...] = ("", "shift_")) -> str | None:
+    """Serial (every rank holds the same options). None when the PETSc options given are
+    usable, else one line naming the first bad one: an unknown type (``-pc_type foo``) or
+    a value of the wrong type (``-ksp_rtol abc``), found by a solver object of each prefix
+    reading the options on PETSC_COMM_SELF before the run writes anything, and hpccell's
+    own ``-newton_*`` options (OWN_OPTIONS). Options for objects that only the run
+    creates (e.g. ``-mg_coarse_*``) are read, and checked, by the run."""
+    given = PETSc.Options().getAll()
+    for prefix in prefixes:
+        obj = PETSc.SNES().create(PETSc.COMM_SELF) if prefix == "" else PETSc.KSP().create(PETSc.COMM_SELF)
+        try:
+            obj.setOptionsPrefix(prefix)
+            obj.setFromOptions()
+        except PETSc.Error as exc:
+            return option_error(str(exc), given, prefix)
+        finally:
+            obj.destroy()
+    opts = PETSc.Options()
+    for name, kind in OWN_OPTIONS.items():
+        if not opts.hasName(name):
+            continue
+        value = given.get(name)
+        try:
+            if isinstance(kind, tuple):
+                if opts.getString(name) not in kind:
+                    return f"PETSc option -{name} {value}: expected {' or '.join(kind)}"
+            elif kind is bool:
+                opts.getBool(name)
+            else:
+                opts.getReal(name)
+        except PETSc.Error:
+            return f"PETSc option -{name} {value}: expected {'a boolean' if kind is bool else 'a number'}"
+    return None
+
+
+def option_error(text: str, given: dict, prefix: str) -> str:
+    """One line from a PETSc error's message lines (``[0] ...``): the innermost message,
+    the option whose value it names (or the prefix's options when none does)."""
+    lines = [ln.split("] ", 1)[1].strip() for ln in text.splitlines() if ln.startswith("[") and "] " in ln]
+    lines = [ln for ln in lines if " at " not in ln or not ln.split(" at ")[0].endswith(")")]
+    why = lines[-1] if lines else text.splitlines()[0]
+    named = [f"-{k} {v}" for k, v in given.items() if v and k.startswith(prefix) and str(v) in why.split()]
+    if not named:
+        named = [f"-{k}" + (f" {v}" if v else "") for k, v in given.items() if k.startswith(prefix)]
+    head = "PETSc option" + ("s " if len(named) != 1 else " ") + ", ".join(named)
+    return f"{head}: {why}" + (f" ({lines[-2].split('. ')[0]})" if len(lines) > 1 else "")
+
+
+def unused_options() -> list[tuple[str, str | None]] | None:
+    """Serial. The options given that nothing read (PetscOptionsLeftGet): misspelt, or
+    for an object this run does not have, as (name without the dash, value or None). None
+    where the library does not offer the call (feature-detected)."""
+    try:
+        lib = _libpetsc()
+        get, restore = lib.PetscOptionsLeftGet, lib.PetscOptionsLeftRestore
+    except (OSError, AttributeError):  # pragma: no cover
+        return None
+    Int = _petsc_int()
+    strings = ctypes.POINTER(ctypes.c_char_p)
+    for fn in (get, restore):
+        fn.argtypes = [ctypes.c_void_p, ctypes.POINTER(Int), ctypes.POINTER(strings), ctypes.POINTER(strings)]
+        fn.restype = ctypes.c_int
+    n, names, values = Int(), strings(), strings()
+    if get(None, ctypes.byref(n), ctypes.byref(names), ctypes.byref(values)):
+        return None
+    left = [(names[i].decode(), values[i].decode() if values[i] else None) for i in range(n.value)]
+    restore(None, ctypes.byref(n), ctypes.byref(names), ctypes.byref(values))
+    return left

@@ -435,6 +435,31 @@ def load_scene_text(text: str, label: str, overrides: list[str] = ()) -> Scene:
     return from_dict(data, label)
 
 
+#: what a restart may change (``hpccell run --restart ... --set``): the run's clock and
+#: step control, its outputs, checkpoints and load balance, and the scene's words. Every
+#: other value defines the cells that already exist (mesh, material, contact scale, the
+#: life cycle's rates, ...) or the state they were solved in, and is refused
+#: (docs/checkpoints.md#restart-policy). PETSc options are not scene values: they apply.
+RESTART_CHANGEABLE = ("time.*", "output.*", "checkpoint.*", "balance.*", "scene.name", "scene.description")
+
+
+def restart_changes(stored: Scene, new: Scene) -> tuple[list[str], list[str]]:
+    """The values in which ``new`` (the scene a restart asks for) differs from ``stored``
+    (the checkpoint's), as "section.key: old -> new", split into (applied, refused) by
+    RESTART_CHANGEABLE."""
+    applied, refused = [], []
+    for sec in _sections():
+        a, b = getattr(stored, sec.name), getattr(new, sec.name)
+        for f in dataclasses.fields(a):
+            old, now = getattr(a, f.name), getattr(b, f.name)
+            if old == now:
+                continue
+            key = f"{sec.name}.{_toml_key(f.name)}"
+            line = f"{key}: {_toml_value(old)} -> {_toml_value(now)}"
+            (applied if key in RESTART_CHANGEABLE or f"{sec.name}.*" in RESTART_CHANGEABLE else refused).append(line)
+    return applied, refused
+
+
 def parse_override(item: str) -> tuple[str, str, Any]:
     """'section.key=value' -> (section, key, value); value is TOML, bare words are strings."""
     if "=" not in item:

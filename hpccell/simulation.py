@@ -23,7 +23,7 @@ from hpccell.analytic import young_poisson
 from hpccell.cells import CellStore
 from hpccell.io.series import CSVSeries
 from hpccell.io.xdmf import SurfaceSeries
-from hpccell.parallel import Log, on_root
+from hpccell.parallel import Log, agreed_write, is_agreed, on_root
 from hpccell.petsc import Layout
 from hpccell.physics.base import TermContext
 from hpccell.physics.dirichlet import Dirichlet
@@ -35,6 +35,7 @@ from hpccell.problem import Problem
 from hpccell.scene import Scene
 from hpccell.solver import NonlinearSolver
 from hpccell.stepper import Clock, LoadingSurfaces, Rebalance, StepLine, StepReport, WriteRows
+from hpccell.testhooks import injected_fault
 
 COMPRESSION_COLUMNS = ("relative_diameter_change", "force_nN", "newton_its")
 STEP_COLUMNS = ("step", "time_h", "relative_diameter_change", "force_nN", "force_bottom_nN",
@@ -43,7 +44,10 @@ STEP_COLUMNS = ("step", "time_h", "relative_diameter_change", "force_nN", "force
 
 
 class StepFailure(RuntimeError):
-    """The step control ran out of cuts: names the step, the time and the reason."""
+    """The step control ran out of cuts: names the step, the time and the reason. Raised
+    on every rank alike (the solver's convergence is collective)."""
+
+    hpccell_agreed = True
 
 
 def failure_reason(res) -> str:
@@ -229,10 +233,15 @@ class QuasiStaticRun:
         try:
             while not self.done:
                 report = self.step()
+                injected_fault(self.comm.rank, report.step)
                 for trigger in self.triggers:
                     trigger(self, report)
-        except BaseException:
-            self.finish(best_effort=True)
+        except BaseException as exc:
+            # collective clean-up only after an error every rank raised alike: one rank's
+            # own error goes straight to the CLI's safety net, which aborts the job (the
+            # other ranks may be waiting in a collective that this rank will not join)
+            if is_agreed(exc, self.comm):
+                self.finish(best_effort=True)
             raise
         self.finish()
         return self.result()
@@ -365,7 +374,8 @@ class QuasiStaticRun:
         if self.out is None:
             return
         s = self.summary()
-        on_root(self.comm, lambda: (self.out / "summary.json").write_text(json.dumps(s, indent=2) + "\n"))
+        path = self.out / "summary.json"
+        agreed_write(self.comm, lambda: path.write_text(json.dumps(s, indent=2) + "\n"), path, "summary")
 
     def destroy(self) -> None:
         self.solver.destroy()

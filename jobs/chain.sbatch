@@ -23,15 +23,22 @@ mkdir -p "$OUT"
 restart=()
 if ls "$OUT"/checkpoints/ckpt_*.h5 >/dev/null 2>&1; then restart=(--restart latest); fi
 echo "[chain] link $LINK of at most $MAX_JOBS: hpccell run $SCENE --out $OUT ${restart[*]}"
-# the batch shell gets SIGUSR1 (B:): pass it on to mpirun, which forwards it to the ranks
+rm -f "$OUT/exit_status"
+export OMPI_MCA_odls_base_sigkill_timeout=${SIGKILL_TIMEOUT:-10}  # docs/checkpoints.md#signals
 # shellcheck disable=SC2086
 mpirun -n "${SLURM_NTASKS:-1}" --oversubscribe --bind-to "$BIND" .venv/bin/hpccell run "$SCENE" --out "$OUT" \
     "${restart[@]}" ${HPCCELL_ARGS:-} &
 pid=$!
-trap 'kill -USR1 $pid 2>/dev/null' USR1
+# SIGUSR1 (--signal=B:USR1) and SIGTERM (scancel, the time limit) reach the batch shell:
+# both go on to mpirun as SIGUSR1, which it forwards to the ranks (SIGTERM it would treat
+# as an abort and return 1); the ranks then write a checkpoint and stop with status 4
+trap 'kill -USR1 $pid 2>/dev/null' USR1 TERM
 wait $pid; rc=$?
 while kill -0 $pid 2>/dev/null; do wait $pid; rc=$?; done  # wait again after a trapped signal
-echo "[chain] link $LINK ended with status $rc"
+# the ranks' own status (mpirun returns 1 when it was signalled itself, e.g. by the time
+# limit's SIGTERM to every process of the job): docs/checkpoints.md#signals
+[ -s "$OUT/exit_status" ] && rc=$(cut -d' ' -f1 "$OUT/exit_status")
+echo "[chain] link $LINK ended with status $rc ($(cat "$OUT/exit_status" 2>/dev/null || echo 'no exit_status'))"
 if [ $rc -eq 4 ] && [ "$LINK" -lt "$MAX_JOBS" ]; then
   # shellcheck disable=SC2086
   sbatch --export=ALL,CHAIN_LINK=$((LINK + 1)) ${CHAIN_SBATCH_ARGS:-} "${CHAIN_SCRIPT:-jobs/chain.sbatch}" || { echo "[chain] resubmission failed"; exit 1; }

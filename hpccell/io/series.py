@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from hpccell.parallel import agreed_write
+
 
 class CSVSeries:
     """Collective construction (rank 0 opens the file); ``append`` is called on all ranks
@@ -27,16 +29,7 @@ class CSVSeries:
 
     def _agreed(self, write) -> None:
         """Collective. ``write`` on rank 0; its OSError raised on every rank alike."""
-        err = None
-        if self.comm.rank == 0:
-            try:
-                write()
-            except OSError as exc:
-                err = (exc.errno, exc.strerror or str(exc))
-        if self.comm.size > 1:
-            err = self.comm.bcast(err, root=0)
-        if err is not None:
-            raise OSError(err[0], err[1], str(self.path))
+        agreed_write(self.comm, write, self.path, "series")
 
     def _cell(self, v) -> str:
         if isinstance(v, bool):

@@ -14,6 +14,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from hpccell.parallel import agreed_write
+
 
 class SurfaceSeries:
     def __init__(self, comm, out_dir: str | Path, name: str = "cells"):
@@ -28,11 +30,21 @@ class SurfaceSeries:
         local surface triangles, node fields (n,) or (n, 3), ``cell_of_tri`` (k,) local
         cell index of each triangle, cell fields (n_cells,)."""
         parts = self.comm.gather((x, tris, node_fields, cell_of_tri, cell_fields), root=0)
-        if self.comm.rank != 0:
-            return
+        stem = f"{self.name}_{len(self.steps):05d}"
+        written = [self.dir / f"{stem}.h5", self.dir / f"{stem}.xmf.tmp", self.dir / f"{self.name}.xmf.tmp"]
+
+        def cleanup():  # a step that failed half-way leaves nothing (the collection stays as it was)
+            for p in written:
+                p.unlink(missing_ok=True)
+        # rank 0 writes; its OSError (a full disk) is raised on every rank alike
+        agreed_write(self.comm, lambda: self._write_step(stem, time, parts), self.dir / f"{stem}.h5", "surfaces",
+                     cleanup)
+
+    def _write_step(self, stem: str, time: float, parts: list) -> None:
+        """Rank 0: the gathered parts as one step's HDF5 and XDMF files, and the collection."""
         X, T = [], []
-        nf = {k: [] for k in node_fields}
-        cf = {k: [] for k in cell_fields}
+        nf = {k: [] for k in parts[0][2]}
+        cf = {k: [] for k in parts[0][4]}
         n_off = 0
         for xp, tp, nfp, ctp, cfp in parts:
             used = np.unique(tp)
@@ -47,8 +59,6 @@ class SurfaceSeries:
             n_off += len(used)
         X = np.concatenate(X) if X else np.empty((0, 3))
         T = np.concatenate(T) if T else np.empty((0, 3), np.int64)
-        k = len(self.steps)
-        stem = f"{self.name}_{k:05d}"
         with h5py.File(self.dir / f"{stem}.h5", "w") as h5:
             h5["geometry"] = X
             h5["topology"] = T.astype(np.int64)
@@ -59,11 +69,11 @@ class SurfaceSeries:
         grid = _grid_xml(stem, time, len(X), len(T),
                          {k: np.concatenate(v) for k, v in nf.items()}, {k: np.concatenate(v) for k, v in cf.items()})
         _atomic_write(self.dir / f"{stem}.xmf", _document(grid))
-        self.steps.append((time, grid))
-        collection = "\n".join(g for _, g in self.steps)
+        collection = "\n".join(g for _, g in self.steps + [(time, grid)])
         _atomic_write(self.dir / f"{self.name}.xmf",
                       _document(f'<Grid Name="{self.name}" GridType="Collection" CollectionType="Temporal">\n'
                                 f"{collection}\n</Grid>"))
+        self.steps.append((time, grid))
 
 
 def _attr(name: str, center: str, stem: str, group: str, arr: np.ndarray) -> str:
