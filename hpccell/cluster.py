@@ -71,17 +71,24 @@ class ClusterRun(QuasiStaticRun):
     scene's constraints apply to every cell's named node sets; subclasses add loads
     (``_constraints``) and measurements."""
 
-    def __init__(self, scene: Scene, comm, cells: list, out_dir: str | Path | None = None, prefix: str = "",
-                 log: Log | None = None, template: meshmod.Mesh | None = None):
+    def __init__(self, scene: Scene, comm, cells: list | None, out_dir: str | Path | None = None, prefix: str = "",
+                 log: Log | None = None, template: meshmod.Mesh | None = None, store: CellStore | None = None,
+                 history: tuple | None = None, extra_resolves: int = 0):
         """``template``: the mesh that sets the mesh size h (κ_p = factor · E / h) and the
-        quality report; default the first cell (a restarted run passes the scene's)."""
+        quality report; default the first cell. ``store`` (instead of ``cells``): the own
+        cells as they are (a restart's, with ``template`` given), and ``history`` their
+        predictor's (last positions, Δt). ``extra_resolves``: re-solves per step a
+        subclass's control may ask for besides the contact's (the servo shell's)."""
         self.scene = sc = scene
         self.comm = comm
         self.out = Path(out_dir) if out_dir is not None else None
         self.log = log or Log(comm, quiet=True)
         self.prefix = prefix
-        cells = sorted(cells, key=lambda c: c[0])
-        self.n_cells_total = int(comm.allreduce(len(cells)))
+        if store is None:
+            cells = sorted(cells, key=lambda c: c[0])
+            store = CellStore.from_meshes([c[0] for c in cells], [c[1] for c in cells], sc.material.lam,
+                                          sc.material.mu)
+        self.n_cells_total = int(comm.allreduce(store.n_cells))
         first = template if template is not None else (cells[0][1] if cells else None)
         h = meshmod.mean_surface_edge(first.nodes, first.tris) if first is not None else 0.0
         self.h = float(comm.allreduce(h, op=MPI.MAX))
@@ -96,7 +103,7 @@ class ClusterRun(QuasiStaticRun):
         self.skin_resolves = 0  # solves repeated because a node left the neighbour-list skin
         self.search_time = 0.0
         # re-solves per step: the contact's, plus a subclass's (the servo shell's)
-        self.max_resolves = sc.contact.max_resolves + getattr(self, "extra_resolves", 0)
+        self.max_resolves = sc.contact.max_resolves + extra_resolves
         self.active_set_resolves = 0
         self.active_set_accepted = 0  # solutions whose changed set moved no force by more than the tolerance
         # of those, the ones accepted only because the sets cycle (or the re-solves ran
@@ -113,8 +120,8 @@ class ClusterRun(QuasiStaticRun):
         self.quality = meshmod.quality(qm.nodes, qm.tets)
         self.exchange = None
         self.solver = None
-        self._build(CellStore.from_meshes([c[0] for c in cells], [c[1] for c in cells], sc.material.lam,
-                                          sc.material.mu))
+        self._last = (None, history[1]) if history is not None else None
+        self._build(store, history[0] if history is not None else None)
 
     # -- set-up on the current ownership ------------------------------------------------
     def _build(self, store: CellStore, x_last: np.ndarray | None = None) -> None:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import csv
 import signal
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -29,13 +30,14 @@ from hpccell import __version__
 from hpccell import checkpoint as ckpt
 from hpccell import lifecycle as lc
 from hpccell import mesh as meshmod
-from hpccell.cluster import ClusterRun, _store_from_packs, initial_parts, pack_history, place_cells
+from hpccell.cluster import ClusterRun, _store_from_packs, pack_history, place_cells
 from hpccell.confinement import MAX_SHELL_CORRECTIONS, ServoShell, shell_pressure
 from hpccell.parallel import Log, agreed_write, on_root
 from hpccell.petsc import event
 from hpccell.progress import growth_eta
 from hpccell.physics.base import TermContext
 from hpccell.physics.growth import growth_factor
+from hpccell.runstate import GrowthState, Resume
 from hpccell.scene import Scene
 from hpccell.simulation import StepFailure, failure_reason
 from hpccell.stepper import (AdaptiveControl, CheckpointAndStop, Clock, Rebalance, StepLine, StepReport,
@@ -47,69 +49,59 @@ SERIES_COLUMNS = ("time", "n_cells", "n_divisions", "n_deaths", "n_quiescent", "
 
 class GrowingClusterRun(ClusterRun):
     def __init__(self, scene: Scene, comm, out_dir: str | Path | None = None, prefix: str = "",
-                 log: Log | None = None, restart: str | Path | None = None):
-        """``restart``: a checkpoint to continue from (its cells are distributed by the
-        owners it recorded when the rank count is the same, else by METIS)."""
+                 log: Log | None = None, resume: Resume | None = None):
+        """Collective. A fresh run of the scene from its initial cells; ``resume`` (see
+        :meth:`from_checkpoint`): continue a checkpoint's cells and state instead."""
         sc = scene
         self.rates = lc.Rates.from_scene(sc.lifecycle)
-        n0 = sc.cluster.initial_cells
-        R = sc.radius
         template = sc.cell_mesh()
-        reach = sc.interaction_reach
-        self._resume = None
-        packs = None
-        shell_state = None
-        self.extra_resolves = MAX_SHELL_CORRECTIONS if sc.confinement.pressure > 0 else 0
-        if restart is None:
-            centres = np.column_stack([np.arange(n0) * 2.0 * R, np.zeros(n0), np.zeros(n0)])
-            cells = place_cells(comm, template, centres, reach)
-        else:
-            meta = ckpt.read_meta(restart, comm)
-            ids = np.asarray(meta["cell_id"], np.int64)
-            owners = np.asarray(meta.get("owners", []), np.int64)
-            if meta["n_ranks_written"] == comm.size and len(owners) == len(ids):
-                parts = owners  # the same ranks as the run that wrote it: bit for bit
-            elif comm.size > 1:
-                parts = initial_parts(comm, np.asarray(meta["centroid"]), np.asarray(meta["radius"]),
-                                      3 * np.asarray(meta["n_nodes"], np.int64), reach)
-            else:
-                parts = np.zeros(len(ids), np.int64)
-            packs = ckpt.read_cells(restart, comm, ids[parts == comm.rank].tolist())
-            cells = [(p["id"], meshmod.Mesh(p["X"], p["tets"], p["tris"], p["sets"])) for p in packs]
-            self._resume = meta
-            self._resume["path"] = str(restart)
-            shell_state = meta.get("shell")
+        self._resume = resume
+        state = resume.state if resume is not None else None
         # the external pressure's servo-controlled shell (confinement.pressure), with its
         # own checkpointed state; None without one
-        self.servo = ServoShell(sc.confinement, comm, sc.contact.max_step, shell_state) \
+        self.servo = ServoShell(sc.confinement, comm, sc.contact.max_step, state.shell if state else None) \
             if sc.confinement.pressure > 0 else None
-        super().__init__(scene, comm, cells, out_dir=out_dir, prefix=prefix, log=log, template=template)
+        extra = MAX_SHELL_CORRECTIONS if self.servo is not None else 0
+        if resume is None:
+            n0, R = sc.cluster.initial_cells, sc.radius
+            centres = np.column_stack([np.arange(n0) * 2.0 * R, np.zeros(n0), np.zeros(n0)])
+            super().__init__(scene, comm, place_cells(comm, template, centres, sc.interaction_reach),
+                             out_dir=out_dir, prefix=prefix, log=log, template=template, extra_resolves=extra)
+        else:
+            xl, fresh = pack_history(resume.packs, state.dt_last is not None)
+            super().__init__(scene, comm, None, out_dir=out_dir, prefix=prefix, log=log, template=template,
+                             store=_store_from_packs(resume.packs, sc),
+                             history=(xl, state.dt_last) if state.dt_last is not None else None,
+                             extra_resolves=extra)
+            self._fresh = fresh
         # the fraction of an ellipsoid's volume its mesh holds: daughters are sized by it,
         # so that a division conserves the mesh volume
         self.fill = meshmod.mesh_volume(template.nodes, template.tets) / (4.0 / 3.0 * np.pi * np.prod(sc.semi_axes()))
-        self.events: list[tuple] = []  # (step, time, kind, cell id, daughters)
-        self.series_rows: list[tuple] = []
         self.step_stats: list[tuple] = []  # per attempted step, this sitting (not checkpointed)
-        if packs is None:
+        if state is None:
             # initial cells start at staggered ages (a deterministic spread over a cycle)
             # so that the first divisions are not synchronous
+            n0 = sc.cluster.initial_cells
             self.store.age[:] = [self._initial_age(int(i)) for i in self.store.ids]
             self.next_id = n0
             self.lineage = {i: [i, -1, 0.0, ""] for i in range(n0)}  # id -> [id, parent, birth, death]
             self.n_divisions = self.n_deaths = 0
+            self.events: list[tuple] = []  # (step, time, kind, cell id, daughters)
+            self.series_rows: list[tuple] = []
         else:
-            m = self._resume
-            self.next_id = int(m["next_id"])
-            self.lineage = {int(r[0]): [int(r[0]), int(r[1]), float(r[2]), r[3]] for r in m["lineage"]}
-            self.n_divisions, self.n_deaths = int(m["n_divisions"]), int(m["n_deaths"])
-            self.events = [tuple(e) for e in m["events"]]
-            self.series_rows = [tuple(r) for r in m["series_rows"]]
-            self.migrations = int(m.get("migrations", 0))
-            has_last = m["dt_last"] is not None
-            self._last = (None, m["dt_last"]) if has_last else None
-            xl, fresh = pack_history(packs, has_last)
-            self._build(_store_from_packs(packs, sc), xl)
-            self._fresh = fresh
+            self.next_id, self.lineage = state.next_id, state.lineage
+            self.n_divisions, self.n_deaths = state.n_divisions, state.n_deaths
+            self.events, self.series_rows = state.events, state.series_rows
+            self.migrations = state.migrations
+
+    @classmethod
+    def from_checkpoint(cls, scene: Scene, comm, path: str | Path, out_dir: str | Path | None = None,
+                        prefix: str = "", log: Log | None = None) -> GrowingClusterRun:
+        """Collective. The run continuing the checkpoint at ``path``: its cells on the
+        ranks that owned them when the rank count is the same (bit for bit), else
+        repartitioned by METIS; its clock, population and outputs' state."""
+        return cls(scene, comm, out_dir=out_dir, prefix=prefix, log=log,
+                   resume=Resume.read(path, comm, scene.interaction_reach))
 
     def _extra_terms(self, store) -> list:
         """The confining shell on every own surface node: rigid (``confinement.shell_radius``
@@ -308,9 +300,10 @@ class GrowingClusterRun(ClusterRun):
         sc = self.scene
         T = sc.time
         resume = self._resume
+        state = resume.state if resume is not None else None
         self.writers = writers
         self.stop_cells = stop_cells
-        self.series, self.surfaces = self._open_writers(writers, resume)
+        self.series, self.surfaces = self._open_writers(writers, state)
         doubling = self._doubling_time()
         self._rate = np.log(2.0) / doubling if doubling else 0.0
         self.log(f"{sc.scene.name}: {self.n_cells_total} cell(s) of {self.quality}; division hazard above "
@@ -318,13 +311,10 @@ class GrowingClusterRun(ClusterRun):
                  + (f"implied doubling time {doubling:.1f} h; " if doubling is not None
                     else "no divisions (division_rate = 0); ")
                  + f"{self.comm.size} rank(s); to t = {T.end:g} h"
-                 + (f"; restarted from {resume['path']} (t = {resume['time']:g} h, step {resume['step']}, written "
-                    f"on {resume['n_ranks_written']} rank(s))" if resume else ""))
-        self._wall0 = time.perf_counter() - (resume["wall_s"] if resume else 0.0)
-        if resume:
-            self.clock = Clock(float(resume["time"]), float(resume["dt"]), int(resume["step"]), int(resume["tick"]))
-        else:
-            self.clock = Clock(0.0, T.dt, 0, 0)
+                 + (f"; restarted from {resume.path} (t = {state.clock.t:g} h, step {state.clock.step}, written "
+                    f"on {resume.n_ranks_written} rank(s))" if resume else ""))
+        self._wall0 = time.perf_counter() - (state.wall_s if state else 0.0)
+        self.clock = replace(state.clock) if state else Clock(0.0, T.dt, 0, 0)
         self.control = AdaptiveControl(T)
         self.stopped_by = None
         self.reached_cells = False
@@ -456,10 +446,11 @@ class GrowingClusterRun(ClusterRun):
             self.log(f"hpccell: also not written at the stop: {exc}")
 
     # -- checkpoints ------------------------------------------------------------------------
-    def _open_writers(self, writers: bool, resume):
-        """The series and ParaView writers; after a restart they carry on from the rows and
-        ParaView steps the checkpoint recorded (later rows of an interrupted run go)."""
-        if resume is None:
+    def _open_writers(self, writers: bool, state):
+        """The series and ParaView writers; after a restart (``state``, the checkpoint's)
+        they carry on from the rows and ParaView steps it recorded (later rows of an
+        interrupted run go)."""
+        if state is None:
             return self.open_writers(writers, "series.csv", SERIES_COLUMNS)
         if not writers or self.out is None:
             return None, None
@@ -472,7 +463,7 @@ class GrowingClusterRun(ClusterRun):
         if self.scene.output.every > 0:
             on_root(self.comm, lambda: (self.out / "paraview").mkdir(exist_ok=True))
             surfaces = SurfaceSeries(self.comm, self.out / "paraview", "cells")
-            surfaces.steps = [(float(a), str(b)) for a, b in resume.get("surfaces", [])]
+            surfaces.steps = list(state.surfaces)
         return series, surfaces
 
     def request_stop(self, reason: str) -> None:
@@ -518,15 +509,13 @@ class GrowingClusterRun(ClusterRun):
         owned = self.comm.allgather(self.store.ids.tolist())
         owners = {i: r for r, ids in enumerate(owned) for i in ids}
         k = clock.step
-        meta = {"time": clock.t, "dt": clock.dt, "step": k, "tick": clock.tick, "seed": self.rates.seed,
-                "next_id": self.next_id,
-                "n_divisions": self.n_divisions, "n_deaths": self.n_deaths, "events": [list(e) for e in self.events],
-                "lineage": [self.lineage[i] for i in sorted(self.lineage)],
-                "series_rows": [list(r) for r in self.series_rows], "wall_s": wall, "dt_last": dt_last,
-                "owners": [owners[i] for i in sorted(owners)], "migrations": self.migrations,
-                "surfaces": [list(s) for s in surfaces.steps] if surfaces is not None else [],
-                "shell": self.servo.state() if self.servo is not None else None,
-                "scene": sc.to_toml(), "code_version": __version__}
+        meta = GrowthState(
+            clock=clock, seed=self.rates.seed, next_id=self.next_id, n_divisions=self.n_divisions,
+            n_deaths=self.n_deaths, events=self.events, lineage=self.lineage, series_rows=self.series_rows,
+            wall_s=wall, dt_last=dt_last, owners=[owners[i] for i in sorted(owners)], migrations=self.migrations,
+            surfaces=surfaces.steps if surfaces is not None else [],
+            shell=self.servo.state() if self.servo is not None else None, scene=sc.to_toml(),
+            code_version=__version__).to_meta()
         ev = event("Checkpoint")
         ev.begin()
         try:

@@ -52,7 +52,9 @@ def _lattice(scene, comm, out, log, restart):
 
 def _cluster(scene, comm, out, log, restart):
     from hpccell.growing import GrowingClusterRun
-    return GrowingClusterRun(scene, comm, out, log=log, restart=restart)
+    if restart is not None:
+        return GrowingClusterRun.from_checkpoint(scene, comm, restart, out_dir=out, log=log)
+    return GrowingClusterRun(scene, comm, out, log=log)
 
 
 def _draw_compression(run, out: Path) -> None:

@@ -24,8 +24,9 @@ from hpccell.scene import SceneError, load_scene
 def _run(overrides, out=None, restart=None):
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    run = GrowingClusterRun(load_scene("cluster_pressure", ["output.every=0"] + overrides), MPI.COMM_SELF,
-                            out_dir=out, restart=restart)
+    sc = load_scene("cluster_pressure", ["output.every=0"] + overrides)
+    run = GrowingClusterRun(sc, MPI.COMM_SELF, out_dir=out) if restart is None else \
+        GrowingClusterRun.from_checkpoint(sc, MPI.COMM_SELF, restart, out_dir=out)
     run.run(writers=out is not None)
     return run
 
