@@ -14,7 +14,6 @@ moved farther, or whose contact set changed, is solved again with fresh candidat
 """
 from __future__ import annotations
 
-import hashlib
 import time
 from pathlib import Path
 
@@ -23,16 +22,17 @@ from mpi4py import MPI
 
 from decomposition import cell_graph, partition
 from hpccell import mesh as meshmod
+from hpccell.activeset import FrozenSets
 from hpccell.analytic import young_poisson
 from hpccell.cells import CellStore
-from hpccell.halo import GhostExchange, HaloCells, exchange_spheres, owner_pattern_extra, request_halo
-from hpccell.neighbours import (BoundingSpheres, bounding_spheres, candidate_pairs,
-                                cluster_point_triangle_candidates, cluster_triangle_pair_candidates)
+from hpccell.halo import ExtendedCells, GhostExchange, HaloCells, exchange_spheres, owner_pattern_extra, request_halo
+from hpccell.interactions import build_interactions
+from hpccell.neighbours import BoundingSpheres, bounding_spheres, candidate_pairs
 from hpccell.parallel import Log
 from hpccell.petsc import Layout, event
 from hpccell.physics.adhesion import Adhesion
 from hpccell.physics.base import TermContext
-from hpccell.physics.contact import ContactBatch, NodeSurfaceContact, SmoothContact, edge_topology
+from hpccell.physics.contact import ContactBatch, NodeSurfaceContact
 from hpccell.physics.dirichlet import Dirichlet
 from hpccell.physics.drag import Drag
 from hpccell.physics.elastic import NeoHookeanGrowth
@@ -104,13 +104,8 @@ class ClusterRun(QuasiStaticRun):
         self.search_time = 0.0
         # re-solves per step: the contact's, plus a subclass's (the servo shell's)
         self.max_resolves = sc.contact.max_resolves + extra_resolves
-        self.active_set_resolves = 0
-        self.active_set_accepted = 0  # solutions whose changed set moved no force by more than the tolerance
-        # of those, the ones accepted only because the sets cycle (or the re-solves ran
-        # out) within contact.cycle_rtol: not equilibria to the set tolerance; the largest
-        # force gap so accepted (nN)
-        self.cycle_accepted = 0
-        self.cycle_gap_max = 0.0
+        # the frozen formulation's contact-set control and its counts (hpccell/activeset.py)
+        self.sets = FrozenSets(self)
         self.list_builds = 0
         self.migrations = 0
         self.cells_moved = 0
@@ -141,6 +136,7 @@ class ClusterRun(QuasiStaticRun):
         self._areas = st.reference_nodal_areas()
         self._topology = {}
         self.halo = HaloCells.empty()
+        self.ext: ExtendedCells | None = None  # the own + halo view, made by each list build
         self._x_built = None
         if self.exchange is not None:
             self.exchange.destroy()
@@ -248,21 +244,14 @@ class ClusterRun(QuasiStaticRun):
             np.empty(0, np.int64)
         self.halo = halo = request_halo(mpi, foreign, np.array([owner[int(j)] for j in foreign], np.int64),
                                         self._surface_of)
-        n_own = st.n_nodes
-        # extended (own + ghost) arrays
-        self.n_ext = n_own + halo.n_nodes
-        self.col_map = np.concatenate([self.layout.start + np.arange(n_own, dtype=np.int64), halo.nodes])
-        self.ext_ids = np.concatenate([st.ids, halo.ids])
-        self.ext_node_ptr = np.concatenate([st.node_ptr, n_own + halo.node_ptr[1:]])
-        self.ext_tri_ptr = np.concatenate([st.tri_ptr, st.tri_ptr[-1] + halo.tri_ptr[1:]])
-        self.ext_tris = np.concatenate([st.tris, halo.tris + n_own]) if len(halo.tris) else st.tris
-        self.ext_areas = np.concatenate([self._areas, halo.areas])
+        self.ext = ExtendedCells.of(st, halo, self.layout.start, self._areas)  # own + ghost
         if self.exchange is not None:
             self.exchange.destroy()
             self.exchange = GhostExchange(self.layout, halo.nodes)
             self.halo_bytes = self.exchange.bytes_forward
         xe = self.ext_positions(x)
-        self._build_terms(xe, mine)
+        built = build_interactions(self.scene, self.ext, xe, mine, self.kappa_p, self._topology, self.smooth)
+        self.contacts, self.contact_term, self.adhesions = built.contacts, built.contact_term, built.adhesions
         # the contact terms evaluated as one (SmoothContact or ContactBatch); the list
         # stays the handles
         if not self.smooth:
@@ -271,131 +260,6 @@ class ClusterRun(QuasiStaticRun):
         self.problem.terms = self.base_terms + batch + self.adhesions
         for t in self.problem.terms:
             self.problem.counts.setdefault(t.name, {"energy": 0, "residual": 0, "tangent": 0})
-
-    def _build_terms(self, xe: np.ndarray, mine: np.ndarray) -> None:
-        sc = self.scene
-        skin = sc.contact.skin
-        self.contacts, self.adhesions = [], []
-        self.contact_term = None
-        if len(mine) == 0:
-            return
-        n_cells = len(self.ext_ids)
-        pos = {int(i): k for k, i in enumerate(self.ext_ids)}
-        # the pairs this rank computes, as lower * n + upper over extended cell indices
-        wanted = np.array([min(pos[int(i)], pos[int(j)]) * n_cells + max(pos[int(i)], pos[int(j)]) for i, j in mine],
-                          dtype=np.int64)
-        # slave-point/triangle candidates over own + halo cells in one pass, kept for the
-        # pairs this rank computes; one contact term per directed pair (slave points of a
-        # against the surface of b)
-        sp = self._slave_points()
-        px = sp["w0"][:, None] * xe[sp["i0"]] + sp["w1"][:, None] * xe[sp["i1"]]
-        cand_pts, cand_tris = cluster_point_triangle_candidates(px, sp["cell"], xe, self.ext_tris, self.ext_tri_ptr,
-                                                                skin)
-        cell_n = sp["cell"][cand_pts]
-        cell_t = np.searchsorted(self.ext_tri_ptr, cand_tris, side="right") - 1
-        lo, hi = np.minimum(cell_n, cell_t), np.maximum(cell_n, cell_t)
-        keep = np.isin(lo * n_cells + hi, wanted)
-        cand_pts, cand_tris, cell_n, cell_t = cand_pts[keep], cand_tris[keep], cell_n[keep], cell_t[keep]
-        # order by (global id of a, global id of b): the same term order on any rank count
-        key = self.ext_ids[cell_n] * (int(self.ext_ids.max()) + 1) + self.ext_ids[cell_t]
-        order = np.lexsort((cand_tris, cand_pts, key))
-        key, cand_pts, cand_tris, cell_n, cell_t = key[order], cand_pts[order], cand_tris[order], cell_n[order], \
-            cell_t[order]
-        if self.smooth:
-            self._build_smooth(sp, key, cand_pts, cand_tris, cell_n)
-            starts = np.empty(0, np.int64)  # no per-pair terms
-        else:
-            starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.empty(0, np.int64)
-        for s0, s1 in zip(starts, np.r_[starts[1:], len(key)].astype(np.int64)):
-            b = int(cell_t[s0])
-            pts, ni = np.unique(cand_pts[s0:s1], return_inverse=True)
-            ti = cand_tris[s0:s1] - self.ext_tri_ptr[b]
-            ptr = np.zeros(len(pts) + 1, dtype=np.int64)
-            np.cumsum(np.bincount(ni, minlength=len(pts)), out=ptr[1:])
-            tris_b = self.ext_tris[self.ext_tri_ptr[b]:self.ext_tri_ptr[b + 1]]
-            cid = int(self.ext_ids[b])
-            if cid not in self._topology:  # a cell's surface connectivity never changes
-                self._topology[cid] = edge_topology(tris_b)
-            term = NodeSurfaceContact(np.column_stack([sp["i0"][pts], sp["i1"][pts]]), sp["area"][pts], tris_b, ptr,
-                                      ti, self.kappa_p, topology=self._topology[cid],
-                                      weights=np.column_stack([sp["w0"][pts], sp["w1"][pts]]))
-            # global names of its set entries (cell ids, slave point in its cell,
-            # triangle-in-cell): the same across list rebuilds (see _set_key)
-            a = int(cell_n[s0])
-            term.pair_ids = np.array([self.ext_ids[a], cid], np.int64)
-            term.slave_names = sp["name"][pts]
-            self.contacts.append(term)
-        if self.with_adhesion:
-            # one term over every candidate triangle pair, cell pair after cell pair in
-            # the order of ``mine`` (the same values, added in the same order, as one
-            # term per cell pair, without a Python call per pair)
-            cells = np.array([[pos[int(i)], pos[int(j)]] for i, j in mine], dtype=np.int64)
-            ta, tb = cluster_triangle_pair_candidates(xe, self.ext_tris, self.ext_tri_ptr, cells,
-                                                      sc.adhesion.delta0 + skin)
-            if len(ta):
-                self.adhesions.append(Adhesion(self.ext_tris[ta], self.ext_tris[tb], sc.adhesion.kappa,
-                                               sc.adhesion.delta0, sc.adhesion.smoothing))
-
-    def _build_smooth(self, sp: dict, key, cand_pts, cand_tris, cell_n) -> None:
-        """The smooth contact term of every candidate at once (ordered by directed pair in
-        global ids, then slave point, then triangle: the order of the frozen formulation's
-        terms): the slave points, their candidates as triangles of ``ext_tris`` (every own
-        and ghost surface, with its cached connectivity)."""
-        if not len(key):
-            return
-        new = np.r_[True, (key[1:] != key[:-1]) | (cand_pts[1:] != cand_pts[:-1])]
-        first = np.flatnonzero(new)
-        P = cand_pts[first]
-        cand_ptr = np.r_[first, len(key)].astype(np.int64)
-        edge_of, local = [], []
-        n_edges = n_verts = 0
-        for c in range(len(self.ext_ids)):
-            cid = int(self.ext_ids[c])
-            if cid not in self._topology:  # a cell's surface connectivity never changes
-                self._topology[cid] = edge_topology(self.ext_tris[self.ext_tri_ptr[c]:self.ext_tri_ptr[c + 1]])
-            ne, eo, verts, lo = self._topology[cid]
-            edge_of.append(eo + n_edges)
-            local.append(lo + n_verts)
-            n_edges += ne
-            n_verts += len(verts)
-        topology = (n_edges, np.concatenate(edge_of), np.arange(n_verts), np.concatenate(local))
-        self.contact_term = SmoothContact(np.column_stack([sp["i0"][P], sp["i1"][P]]),
-                                          np.column_stack([sp["w0"][P], sp["w1"][P]]), sp["area"][P], cand_ptr,
-                                          cand_tris, self.ext_tris, topology, self.kappa_p, slave_cell=cell_n[first])
-
-    def _slave_points(self) -> dict:
-        """The contact slave points of every own and halo cell, in extended numbering:
-        ``contact.quadrature = "nodes"``: the surface nodes with their tributary areas;
-        ``"edges"``: the nodes with a quarter of it and every edge midpoint with
-        (3/4)(A_i/deg_i + A_j/deg_j) (once-refined nodal quadrature; the areas add up to
-        the surface's). Arrays i0, i1, w0, w1 (a node is (i, i) with weights (1, 0)), area,
-        cell, name (number among its cell's surface nodes ≥ 0; −1 − edge number for a
-        midpoint): global names, the same on every rank count."""
-        nodes = np.unique(self.ext_tris.ravel())
-        cell = np.searchsorted(self.ext_node_ptr, nodes, side="right") - 1
-        # a node's name is its number among its cell's surface nodes: the same for an own
-        # cell (whose nodes include the interior ones) and for a ghost (surface only)
-        name = np.arange(len(nodes)) - np.searchsorted(cell, cell)
-        if self.scene.contact.quadrature == "nodes":
-            return dict(i0=nodes, i1=nodes, w0=np.ones(len(nodes)), w1=np.zeros(len(nodes)), area=self.ext_areas[nodes],
-                        cell=cell, name=name)
-        e = np.sort(self.ext_tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        edges = np.unique(e, axis=0)  # sorted by first node: grouped by cell
-        deg = np.bincount(edges.ravel(), minlength=self.n_ext)
-        ecell = np.searchsorted(self.ext_node_ptr, edges[:, 0], side="right") - 1
-        first = np.searchsorted(ecell, np.arange(len(self.ext_ids)))
-        ename = -1 - (np.arange(len(edges)) - first[ecell])
-        a = self.ext_areas
-        e_area = 0.75 * (a[edges[:, 0]] / deg[edges[:, 0]] + a[edges[:, 1]] / deg[edges[:, 1]])
-        # per cell: its nodes, then its edge midpoints
-        cells = np.concatenate([cell, ecell])
-        kind = np.concatenate([np.zeros(len(nodes), np.int64), np.ones(len(edges), np.int64)])
-        order = np.lexsort((np.arange(len(cells)), kind, cells))
-        return dict(i0=np.concatenate([nodes, edges[:, 0]])[order], i1=np.concatenate([nodes, edges[:, 1]])[order],
-                    w0=np.concatenate([np.ones(len(nodes)), np.full(len(edges), 0.5)])[order],
-                    w1=np.concatenate([np.zeros(len(nodes)), np.full(len(edges), 0.5)])[order],
-                    area=np.concatenate([0.25 * a[nodes], e_area])[order], cell=cells[order],
-                    name=np.concatenate([name, ename])[order])
 
     def _rebuild_pattern(self) -> None:
         """Collective. The pattern over own + ghost nodes, with the couplings other ranks
@@ -406,12 +270,12 @@ class ClusterRun(QuasiStaticRun):
         pairs = np.concatenate(pairs) if pairs else np.empty((0, 2), np.int64)
         extra = None
         if self.comm.size > 1:
-            g = np.arange(n_own, self.n_ext)
+            g = np.arange(n_own, self.ext.n_nodes)
             rows = np.concatenate([pairs[:, 0], pairs[:, 1], g])
             cols = np.concatenate([pairs[:, 1], pairs[:, 0], g])
             ghost = rows >= n_own
             if ghost.any():  # the distinct (row, column) pairs, as one integer key each
-                gr, gc = self.col_map[rows[ghost]], self.col_map[cols[ghost]]
+                gr, gc = self.ext.col_map[rows[ghost]], self.ext.col_map[cols[ghost]]
                 width = int(gc.max()) + 1
                 key = np.unique(gr * width + gc)
                 gp = np.column_stack([key // width, key % width])
@@ -419,7 +283,7 @@ class ClusterRun(QuasiStaticRun):
                 gp = np.empty((0, 2), np.int64)
             extra = owner_pattern_extra(self.layout.mpi, self.layout, gp)
         pb.n_own = n_own
-        pb.rebuild_pattern(n_nodes=self.n_ext, col_map=self.col_map, extra=extra)
+        pb.rebuild_pattern(n_nodes=self.ext.n_nodes, col_map=self.ext.col_map, extra=extra)
         if self.exchange is not None:  # which ghost DOFs their owners prescribe
             mask = np.zeros((n_own, 3))
             mask.reshape(-1)[pb.fixed_dofs] = 1.0
@@ -434,129 +298,53 @@ class ClusterRun(QuasiStaticRun):
         searches around the guess, which the solution is nearer to than x (the growing
         cluster's nodes move farther than skin/2 in a step); the frozen formulation
         freezes the set at x."""
-        self._sets_seen = set()
-        self._contact_checks = 0  # solutions checked this step
+        self.sets.new_step()
         if self.smooth:
             self._refresh(guess)
             return
         self._refresh(x)
-        xe = self.ext_positions(x)
-        for t in self.contacts:
-            t.freeze(xe, self.freeze_margin)
-
-    def _set_key(self, xe: np.ndarray) -> bytes:
-        """Collective. A digest of the contact set found at xe over all ranks, in global
-        names (cell ids, node and triangle numbers within their cells, feature), so that
-        a set seen before in a step is recognised after list rebuilds too; every rank's
-        digest in rank order (a rank whose own part did not change must not report a
-        repeat)."""
-        h = hashlib.sha1()
-        for t in self.contacts:
-            an, at, af = t._find(xe)[:3]
-            if len(an):
-                h.update(t.pair_ids.tobytes())
-                h.update(np.ascontiguousarray(t.slave_names[an]).tobytes())
-                h.update(np.ascontiguousarray(at).tobytes())
-                h.update(np.ascontiguousarray(af).tobytes())
-        return hashlib.sha1(b"".join(self.layout.mpi.allgather(h.digest()))).digest()
+        self.sets.freeze(self.ext_positions(x))
 
     def _after_solve(self, x_new: np.ndarray) -> bool:
-        """A converged solve counts when its nodes stayed within the skin and its active
-        contact set is the one it was solved with; otherwise refresh at x_new and re-solve.
-        A set seen before in this step (the re-solves cycle, e.g. a node flipping between
-        two features of a coarse surface: no set is consistent at this resolution) is
-        accepted when the forces of the fresh and the frozen set differ by at most
-        ``contact.cycle_rtol`` of the largest, also when a node left the skin (the next
-        step's search then starts from the accepted positions); so is the solution of the
-        step's last allowed re-solve (``max_resolves``) within the same bound: the set
-        does not settle at this resolution, and cutting the step would not change that."""
-        mpi = self.layout.mpi
-        c = self.scene.contact
-        if self.smooth:  # the closest points are fresh: only a node beyond the skin asks for more
-            moved = mpi.allreduce(int(self._needs_rebuild(x_new)) if self.n_cells_total > 1 else 0, op=MPI.MAX)
+        """A converged solve counts when its nodes stayed within the skin (the smooth
+        formulation: the closest points are fresh) and, for the frozen formulation, its
+        active contact set is the one it was solved with or differs within the
+        tolerances (:meth:`hpccell.activeset.FrozenSets.accept`); otherwise the lists are
+        refreshed at x_new and the solve repeated."""
+        if self.smooth:  # only a node beyond the skin asks for more
+            moved = self.layout.mpi.allreduce(int(self._needs_rebuild(x_new)) if self.n_cells_total > 1 else 0,
+                                              op=MPI.MAX)
             if moved:
                 self.skin_resolves += 1
                 self._refresh(x_new, force=True)
             return not moved
-        # the step's contact re-solves are spent: no set settles at this resolution
-        last = self._contact_checks >= c.max_resolves
-        self._contact_checks += 1
-        if mpi.allreduce(int(self._needs_rebuild(x_new)) if self.n_cells_total > 1 else 0, op=MPI.MAX):
-            xe = self.ext_positions(x_new)
-            if mpi.allreduce(int(any([t.active_set_changed(xe) for t in self.contacts])), op=MPI.MAX):
-                key = self._set_key(xe)
-                if key in self._sets_seen or last:
-                    gap, f_max = self.active_set_residual(xe)
-                    if gap <= c.cycle_rtol * f_max:
-                        self._count_accepted(gap, cycling=True)
-                        return True
-                self._sets_seen.add(key)
-            elif last:  # the same set, only a node beyond the skin: the next step searches
-                return True
-            self._refresh(x_new, force=True)
-            xe = self.ext_positions(x_new)
-            for t in self.contacts:
-                t.freeze(xe, self.freeze_margin)
-            return False
-        xe = self.ext_positions(x_new)
-        changed = any([t.active_set_changed(xe) for t in self.contacts])
-        if mpi.allreduce(int(changed), op=MPI.MAX):
-            gap, f_max = self.active_set_residual(xe)
-            key = self._set_key(xe)
-            cycling = key in self._sets_seen or last
-            self._sets_seen.add(key)
-            within = gap <= max(c.set_tolerance, c.set_rtol * f_max)
-            if within or (cycling and gap <= c.cycle_rtol * f_max):
-                self._count_accepted(gap, cycling=not within)
-                return True
-            self.active_set_resolves += 1
-            for t in self.contacts:
-                t.freeze(xe, self.freeze_margin)
-            return False
-        return True
+        return self.sets.accept(x_new)
 
-    def _count_accepted(self, gap: float, cycling: bool) -> None:
-        self.active_set_accepted += 1
-        if cycling:
-            self.cycle_accepted += 1
-            self.cycle_gap_max = max(self.cycle_gap_max, gap)
+    # counts of the frozen formulation's set control (the run's summaries report them)
+    @property
+    def active_set_resolves(self) -> int:
+        return self.sets.resolves
 
-    def active_set_residual(self, xe: np.ndarray) -> tuple[float, float]:
-        """Collective. (largest nodal force by which the contact forces on the active set
-        found afresh at xe differ from those of the frozen set the solve used, i.e. the
-        residual of the unfrozen problem at a solution of the frozen one; largest nodal
-        contact force on the fresh set), both in nN."""
-        r = np.zeros_like(xe)
-        r_new = np.zeros_like(xe)
-        for t in self.contacts:
-            t.add_residual(xe, r)  # frozen set
-            t.frozen = False
-            try:
-                t.add_residual(xe, r_new)
-            finally:
-                t.frozen = True
-        n_own = self.store.n_nodes
-        out = []
-        for v in (r - r_new, r_new):
-            if self.exchange is not None:
-                own = np.empty(3 * n_own)
-                self.exchange.reverse(v, own)
-                own = own.reshape(-1, 3)
-            else:
-                own = v[:n_own].copy()
-            own.reshape(-1)[self.problem.fixed_dofs] = 0.0
-            out.append(float(np.linalg.norm(own, axis=1).max()) if own.size else 0.0)
-        mpi = self.layout.mpi
-        return float(mpi.allreduce(out[0], op=MPI.MAX)), float(mpi.allreduce(out[1], op=MPI.MAX))
+    @property
+    def active_set_accepted(self) -> int:
+        return self.sets.accepted
+
+    @property
+    def cycle_accepted(self) -> int:
+        return self.sets.cycle_accepted
+
+    @property
+    def cycle_gap_max(self) -> float:
+        return self.sets.cycle_gap_max
 
     # -- measurements ---------------------------------------------------------------------
     def cell_rows(self, cell_id: int) -> np.ndarray:
         """Local (own or ghost) node rows of a cell on this rank (ghost: surface only)."""
-        k = np.flatnonzero(self.ext_ids == cell_id) if hasattr(self, "ext_ids") else np.flatnonzero(
-            self.store.ids == cell_id)
+        view = self.ext if self.ext is not None else self.store
+        k = np.flatnonzero(view.ids == cell_id)
         if len(k) == 0:
             return np.empty(0, np.int64)
-        ptr = self.ext_node_ptr if hasattr(self, "ext_ids") else self.store.node_ptr
+        ptr = view.node_ptr
         return np.arange(ptr[k[0]], ptr[k[0] + 1])
 
     def interaction_forces(self, cell_id: int) -> tuple[np.ndarray, np.ndarray]:

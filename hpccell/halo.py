@@ -115,6 +115,33 @@ class HaloCells:
         return len(self.nodes)
 
 
+@dataclass(frozen=True)
+class ExtendedCells:
+    """The own cells followed by the halo's, in one numbering (the "extended" arrays the
+    interaction terms and the pattern work on): node k < n_own is own node k, node
+    n_own + j is ghost node j; cell c < n_own_cells is own cell c."""
+    n_nodes: int  #: own + ghost nodes
+    col_map: np.ndarray  #: global node id of every extended node
+    ids: np.ndarray  #: cell ids, own then halo
+    node_ptr: np.ndarray  #: each cell's nodes (a ghost cell: its surface nodes only)
+    tri_ptr: np.ndarray
+    tris: np.ndarray  #: surface triangles over extended nodes
+    areas: np.ndarray  #: reference tributary area of every extended node
+
+    @classmethod
+    def of(cls, store, halo: HaloCells, node_start: int, areas: np.ndarray) -> "ExtendedCells":
+        """The view of ``store``'s own cells (global nodes from ``node_start``, nodal
+        areas ``areas``) and ``halo``'s."""
+        n_own = store.n_nodes
+        return cls(n_own + halo.n_nodes,
+                   np.concatenate([node_start + np.arange(n_own, dtype=np.int64), halo.nodes]),
+                   np.concatenate([store.ids, halo.ids]),
+                   np.concatenate([store.node_ptr, n_own + halo.node_ptr[1:]]),
+                   np.concatenate([store.tri_ptr, store.tri_ptr[-1] + halo.tri_ptr[1:]]),
+                   np.concatenate([store.tris, halo.tris + n_own]) if len(halo.tris) else store.tris,
+                   np.concatenate([areas, halo.areas]))
+
+
 def request_halo(mpi, wanted_ids: np.ndarray, wanted_owners: np.ndarray, surface_of) -> HaloCells:
     """Collective. Fetch the surfaces of the foreign cells ``wanted_ids`` (owned by
     ``wanted_owners``) from their owners; ``surface_of(id)`` answers for an own cell with

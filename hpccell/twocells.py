@@ -113,7 +113,7 @@ class TwoCellRun(ClusterRun):
             pen = t.penetration(xe)
             if pen.size:
                 pmax = float(self.kappa_p * pen.max())
-                two = self.ext_ids[t.slave_cell] == 1  # points of cell 2 against cell 1
+                two = self.ext.ids[t.slave_cell] == 1  # points of cell 2 against cell 1
                 area = float(t.areas[two & (pen > 0)].sum())
         elif self.contacts:
             rows2 = set(self.cell_rows(1).tolist())

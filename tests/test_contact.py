@@ -249,7 +249,8 @@ def test_cluster_slave_points_cover_the_surface(quadrature):
     try:
         recs = run.run(writers=False)
         assert len(recs) == 4 and recs[0].contact > 0
-        sp = run._slave_points()
+        from hpccell.interactions import slave_points
+        sp = slave_points(run.ext, quadrature)
         st = run.store
         for c in range(st.n_cells):
             sel = sp["cell"] == c
