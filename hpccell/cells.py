@@ -58,6 +58,33 @@ class CellStore:
                    lam=np.broadcast_to(np.asarray(lam, float), (nc,)).copy(),
                    mu=np.broadcast_to(np.asarray(mu, float), (nc,)).copy(), node_sets=sets)
 
+    @classmethod
+    def from_packs(cls, packs: list[dict]) -> "CellStore":
+        """The store of packed cells (:meth:`pack`'s dicts, in their order): the whole
+        state of each, as a migration, a division or a checkpoint carries it."""
+        meshes = [Mesh(p["X"], p["tets"], p["tris"], p["sets"]) for p in packs]
+        st = cls.from_meshes([p["id"] for p in packs], meshes, [p["lam"] for p in packs], [p["mu"] for p in packs])
+        if packs:
+            st.x[:] = np.concatenate([p["x"] for p in packs])
+            st.age[:] = [p["age"] for p in packs]
+            st.g[:] = [p["g"] for p in packs]
+            st.phase[:] = [p["phase"] for p in packs]
+        return st
+
+    def pack(self, c: int, x_last: np.ndarray | None = None) -> dict:
+        """Own cell c's whole state as a dict of its own arrays (cell-local node numbers):
+        reference and current nodes, the predictor's last positions (from the store-wide
+        ``x_last``, or None), tets, surface, node sets, age, g, phase, material."""
+        n0, n1 = self.node_ptr[c], self.node_ptr[c + 1]
+        sl = slice(n0, n1)
+        sets = {k: v[(v >= n0) & (v < n1)] - n0 for k, v in self.node_sets.items()}
+        return {"id": int(self.ids[c]), "X": self.X[sl].copy(), "x": self.x[sl].copy(),
+                "x_last": None if x_last is None else x_last[sl].copy(),
+                "tets": self.tets[self.tet_ptr[c]:self.tet_ptr[c + 1]] - n0,
+                "tris": self.tris[self.tri_ptr[c]:self.tri_ptr[c + 1]] - n0,
+                "sets": sets, "age": float(self.age[c]), "g": float(self.g[c]), "phase": int(self.phase[c]),
+                "lam": float(self.lam[c]), "mu": float(self.mu[c])}
+
     @property
     def n_cells(self) -> int:
         return len(self.ids)
@@ -77,3 +104,16 @@ class CellStore:
 
     def reference_nodal_volumes(self) -> np.ndarray:
         return nodal_volumes(self.X, self.tets, self.n_nodes)
+
+
+def pack_history(packs: list[dict], has_history: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The predictor's last positions of packed cells in their order (a pack without
+    ``x_last``, a daughter that has none yet, at rest: its positions) and which cells
+    those are (None when none is), for a run that has a history (``has_history``);
+    (None, None) otherwise."""
+    if not has_history:
+        return None, None
+    xl = np.concatenate([p["x"] if p["x_last"] is None else p["x_last"] for p in packs]) if packs else \
+        np.empty((0, 3))
+    fresh = np.array([p["x_last"] is None for p in packs], dtype=bool)
+    return xl, (fresh if fresh.any() else None)

@@ -24,6 +24,7 @@ from decomposition import cell_graph, partition
 from hpccell import mesh as meshmod
 from hpccell.activeset import FrozenSets
 from hpccell.analytic import young_poisson
+from hpccell.balance import Balancer
 from hpccell.cells import CellStore
 from hpccell.halo import ExtendedCells, GhostExchange, HaloCells, exchange_spheres, owner_pattern_extra, request_halo
 from hpccell.interactions import build_interactions
@@ -106,6 +107,7 @@ class ClusterRun(QuasiStaticRun):
         self.max_resolves = sc.contact.max_resolves + extra_resolves
         # the frozen formulation's contact-set control and its counts (hpccell/activeset.py)
         self.sets = FrozenSets(self)
+        self.balancer = Balancer(self)  # repartition and migration of the cells
         self.list_builds = 0
         self.migrations = 0
         self.cells_moved = 0
@@ -376,125 +378,13 @@ class ClusterRun(QuasiStaticRun):
         return out
 
     # -- load balance --------------------------------------------------------------------
-    def cell_weights(self) -> np.ndarray:
-        """DOFs of each own cell (the graph's vertex weights)."""
-        return 3 * np.diff(self.store.node_ptr)
-
-    def load_imbalance(self) -> float:
-        """Collective. max rank DOFs / mean rank DOFs."""
-        w = np.array(self.layout.mpi.allgather(int(self.cell_weights().sum())), float)
-        return float(w.max() / w.mean()) if w.mean() > 0 else 1.0
-
-    def repartition(self, force: bool = False) -> int:
-        """Collective. METIS on the current cell graph; migrate the cells whose part
-        changed (relabelled to keep moves few). Returns the number of cells moved."""
-        mpi = self.layout.mpi
-        st = self.store
-        x = st.x
-        spheres = bounding_spheres(x, st.tris, st.tri_ptr) if st.n_cells else BoundingSpheres(np.empty((0, 3)),
-                                                                                            np.empty(0))
-        table = exchange_spheres(mpi, st.ids, spheres, self.reach)
-        pairs = table.pairs(self.reach)
-        owner = dict(zip(table.ids.tolist(), table.owners.tolist()))
-        own_pairs = pairs[[owner[int(i)] == mpi.rank for i in pairs[:, 0]]] if len(pairs) else pairs
-        everything = mpi.gather((st.ids, self.cell_weights(), own_pairs), root=0)
-        new_parts = None
-        if mpi.rank == 0:
-            ids = np.concatenate([e[0] for e in everything])
-            w = np.concatenate([e[1] for e in everything])
-            old = np.concatenate([np.full(len(e[0]), q, np.int64) for q, e in enumerate(everything)])
-            pr = np.concatenate([e[2] for e in everything]) if everything else np.empty((0, 2), np.int64)
-            order = np.argsort(ids)
-            ids, w, old = ids[order], w[order], old[order]
-            idx = np.searchsorted(ids, pr) if len(pr) else np.empty((0, 2), np.int64)
-            graph = cell_graph(len(ids), idx.reshape(-1, 2), vertex_weights=w.astype(np.int64))
-            from decomposition import repartition as metis_repartition
-            new, _ = metis_repartition(graph, old, mpi.size, threshold=1.0 if force else None)
-            new_parts = dict(zip(ids.tolist(), np.asarray(new).tolist()))
-        new_parts = mpi.bcast(new_parts, root=0)
-        dest = np.array([new_parts[int(i)] for i in st.ids], np.int64)
-        return self.migrate(dest)
-
-    def migrate(self, dest: np.ndarray) -> int:
-        """Collective. Send own cell c to rank ``dest[c]`` with its whole state (reference
-        and current nodes, predictor history, tets, surface, node sets, age, g, phase,
-        material); rebuild layout, terms and solver. Returns the cells moved (all ranks)."""
-        mpi = self.layout.mpi
-        st = self.store
-        dest = np.asarray(dest, np.int64)
-        moved = int(mpi.allreduce(int((dest != mpi.rank).sum())))
-        if moved == 0:
-            return 0
-        ev = event("Migration")
-        ev.begin()
-        x_last = self._last[0] if self._last is not None else None
-        packs = [[] for _ in range(mpi.size)]
-        keep = []
-        fresh = self._fresh
-        for c in range(st.n_cells):
-            pack = self._pack(c, x_last)
-            if fresh is not None and fresh[c]:
-                pack["x_last"] = None  # a daughter without a history yet (Simulation._fresh)
-            (keep if dest[c] == mpi.rank else packs[dest[c]]).append(pack)
-        got = mpi.alltoall(packs)
-        cells = keep + [p for q in got for p in q]
-        cells.sort(key=lambda p: p["id"])
-        store = _store_from_packs(cells, self.scene)
-        xl, self._fresh = pack_history(cells, self._last is not None)
-        self._build(store, xl)
-        self.migrations += 1
-        self.cells_moved += moved
-        ev.end()
-        return moved
-
-    def _pack(self, c: int, x_last: np.ndarray | None) -> dict:
-        st = self.store
-        n0, n1 = st.node_ptr[c], st.node_ptr[c + 1]
-        sl = slice(n0, n1)
-        sets = {k: v[(v >= n0) & (v < n1)] - n0 for k, v in st.node_sets.items()}
-        return {"id": int(st.ids[c]), "X": st.X[sl].copy(), "x": st.x[sl].copy(),
-                "x_last": None if x_last is None else x_last[sl].copy(),
-                "tets": st.tets[st.tet_ptr[c]:st.tet_ptr[c + 1]] - n0,
-                "tris": st.tris[st.tri_ptr[c]:st.tri_ptr[c + 1]] - n0,
-                "sets": sets, "age": float(st.age[c]), "g": float(st.g[c]), "phase": int(st.phase[c]),
-                "lam": float(st.lam[c]), "mu": float(st.mu[c])}
-
-    # -- the run ------------------------------------------------------------------------
+    # -- load balance: self.balancer (hpccell/balance.py) ---------------------------------
     def maybe_rebalance(self, k: int) -> None:
         """Collective. Repartition after step k when the scene asks for it."""
-        b = self.scene.balance
-        if self.comm.size == 1:
-            return
-        if (b.every > 0 and k % b.every == 0) or self.load_imbalance() > b.threshold:
-            self.repartition(force=b.every > 0 and k % b.every == 0)
+        self.balancer.maybe(k)
 
+    # -- the run ------------------------------------------------------------------------
     def destroy(self) -> None:
         if self.exchange is not None:
             self.exchange.destroy()
         super().destroy()
-
-
-def pack_history(cells: list[dict], has_history: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """The predictor's last positions of packed cells in their order (a pack without
-    ``x_last``, a daughter that has none yet, at rest: its positions) and which cells
-    those are (None when none is), for a run that has a history (``has_history``);
-    (None, None) otherwise."""
-    if not has_history:
-        return None, None
-    xl = np.concatenate([p["x"] if p["x_last"] is None else p["x_last"] for p in cells]) if cells else \
-        np.empty((0, 3))
-    fresh = np.array([p["x_last"] is None for p in cells], dtype=bool)
-    return xl, (fresh if fresh.any() else None)
-
-
-def _store_from_packs(cells: list[dict], scene: Scene) -> CellStore:
-    meshes = [meshmod.Mesh(p["X"], p["tets"], p["tris"], p["sets"]) for p in cells]
-    st = CellStore.from_meshes([p["id"] for p in cells], meshes, scene.material.lam, scene.material.mu)
-    if cells:
-        st.x[:] = np.concatenate([p["x"] for p in cells])
-        st.age[:] = [p["age"] for p in cells]
-        st.g[:] = [p["g"] for p in cells]
-        st.phase[:] = [p["phase"] for p in cells]
-        st.lam[:] = [p["lam"] for p in cells]
-        st.mu[:] = [p["mu"] for p in cells]
-    return st

@@ -19,7 +19,6 @@ per-cell id, age, pressure, phase and owner rank, ``summary.json``.
 from __future__ import annotations
 
 import csv
-import signal
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -30,18 +29,20 @@ from hpccell import __version__
 from hpccell import checkpoint as ckpt
 from hpccell import lifecycle as lc
 from hpccell import mesh as meshmod
-from hpccell.cluster import ClusterRun, _store_from_packs, pack_history, place_cells
+from hpccell.cells import CellStore, pack_history
+from hpccell.cluster import ClusterRun, place_cells
 from hpccell.confinement import MAX_SHELL_CORRECTIONS, ServoShell, shell_pressure
 from hpccell.parallel import Log, agreed_write, on_root
 from hpccell.petsc import event
 from hpccell.progress import growth_eta
 from hpccell.physics.base import TermContext
 from hpccell.physics.growth import growth_factor
+from hpccell.population import Population, daughter_packs
 from hpccell.runstate import GrowthState, Resume
 from hpccell.scene import Scene
 from hpccell.simulation import StepFailure, failure_reason
 from hpccell.stepper import (AdaptiveControl, CheckpointAndStop, Clock, Rebalance, StepLine, StepReport,
-                             SurfacesEvery)
+                             StopRequests, SurfacesEvery)
 
 SERIES_COLUMNS = ("time", "n_cells", "n_divisions", "n_deaths", "n_quiescent", "radius_um", "mean_pressure_kPa",
                   "max_pressure_kPa", "newton_its", "wall_s")
@@ -70,7 +71,7 @@ class GrowingClusterRun(ClusterRun):
         else:
             xl, fresh = pack_history(resume.packs, state.dt_last is not None)
             super().__init__(scene, comm, None, out_dir=out_dir, prefix=prefix, log=log, template=template,
-                             store=_store_from_packs(resume.packs, sc),
+                             store=CellStore.from_packs(resume.packs),
                              history=(xl, state.dt_last) if state.dt_last is not None else None,
                              extra_resolves=extra)
             self._fresh = fresh
@@ -78,20 +79,16 @@ class GrowingClusterRun(ClusterRun):
         # so that a division conserves the mesh volume
         self.fill = meshmod.mesh_volume(template.nodes, template.tets) / (4.0 / 3.0 * np.pi * np.prod(sc.semi_axes()))
         self.step_stats: list[tuple] = []  # per attempted step, this sitting (not checkpointed)
+        self.stops = StopRequests()  # signals and stop requests
         if state is None:
             # initial cells start at staggered ages (a deterministic spread over a cycle)
             # so that the first divisions are not synchronous
-            n0 = sc.cluster.initial_cells
             self.store.age[:] = [self._initial_age(int(i)) for i in self.store.ids]
-            self.next_id = n0
-            self.lineage = {i: [i, -1, 0.0, ""] for i in range(n0)}  # id -> [id, parent, birth, death]
-            self.n_divisions = self.n_deaths = 0
-            self.events: list[tuple] = []  # (step, time, kind, cell id, daughters)
+            self.pop = Population.founders(sc.cluster.initial_cells)  # ids, lineage, counts, events
             self.series_rows: list[tuple] = []
         else:
-            self.next_id, self.lineage = state.next_id, state.lineage
-            self.n_divisions, self.n_deaths = state.n_divisions, state.n_deaths
-            self.events, self.series_rows = state.events, state.series_rows
+            self.pop = Population.from_state(state)
+            self.series_rows = state.series_rows
             self.migrations = state.migrations
 
     @classmethod
@@ -209,19 +206,7 @@ class GrowingClusterRun(ClusterRun):
         all_gone = set(i for _, _, c in everything for i in c)
         if not all_div and not all_die and not all_gone:
             return 0
-        daughters, self.next_id = lc.assign_ids(self.next_id, all_div)
-        for m in all_div:
-            for c in daughters[m]:
-                self.lineage[c] = [c, m, t, ""]
-            self.events.append((k, t, "division", m, daughters[m]))
-        for i in all_die:
-            self.lineage[i][3] = t
-            self.events.append((k, t, "death", i, ()))
-        if L.apoptosis_duration > 0:
-            for i in sorted(all_gone):
-                self.events.append((k, t, "removal", i, ()))
-        self.n_divisions += len(all_div)
-        self.n_deaths += len(all_die)
+        daughters = self.pop.record(k, t, all_div, all_die, all_gone, L.apoptosis_duration > 0)
         if not all_div and not all_gone:  # deaths into apoptosis only: the cells stay
             return len(all_die)
         packs = []
@@ -232,25 +217,17 @@ class GrowingClusterRun(ClusterRun):
             if cid in all_gone:
                 continue
             if cid in daughters:
-                n0, n1 = st.node_ptr[c], st.node_ptr[c + 1]
-                tets = st.tets[st.tet_ptr[c]:st.tet_ptr[c + 1]] - n0
-                xm = st.x[n0:n1]
-                halves, _ = lc.daughter_ellipsoids(xm, tets, self.fill, key=(self.rates.seed, cid, k),
-                                                    tol=L.axis_tolerance)
-                for did, (axes, centre, rot) in zip(daughters[cid], halves):
-                    m = sc.cell_mesh(axes, centre=centre, rotation=rot)
-                    packs.append({"id": did, "X": m.nodes, "x": m.nodes.copy(), "x_last": None, "tets": m.tets,
-                                  "tris": m.tris, "sets": m.node_sets, "age": 0.0, "g": 1.0,
-                                  "phase": lc.GROWING, "lam": float(st.lam[c]), "mu": float(st.mu[c])})
+                packs += daughter_packs(sc, st, c, daughters[cid], self.fill, (self.rates.seed, cid, k),
+                                        L.axis_tolerance)
                 continue
-            packs.append(self._pack(c, x_last))
+            packs.append(st.pack(c, x_last))
         packs.sort(key=lambda p: p["id"])
         # the predictor's history survives for the cells that stay; a daughter starts at
         # rest (its positions as the last ones) and its first guess is grown instead
         # (_grow_guess). Dropping every cell's history at a division left the whole
         # cluster without a predictor at nearly every step of a large one
         xl, fresh = pack_history(packs, self._last is not None)
-        self._build(_store_from_packs(packs, sc), xl)
+        self._build(CellStore.from_packs(packs), xl)
         self._fresh = fresh
         self.n_cells_total = int(self.comm.allreduce(self.store.n_cells))
         return len(all_div) + len(all_die)
@@ -292,7 +269,7 @@ class GrowingClusterRun(ClusterRun):
     # SIGINT / SIGUSR1, after which the run returns with self.stopped_by set to the
     # signal's name. It returns the events.
     def result(self) -> list[tuple]:
-        return self.events
+        return self.pop.events
 
     def start(self, writers: bool = True, stop_cells: int | None = None) -> None:
         """Collective. Open the outputs, install the signal handlers, log the run's header
@@ -318,8 +295,7 @@ class GrowingClusterRun(ClusterRun):
         self.control = AdaptiveControl(T)
         self.stopped_by = None
         self.reached_cells = False
-        self._signal = None
-        self._old_handlers = self._install_signal_handlers()
+        self.stops.install()
         self.triggers = [SurfacesEvery(), StepLine(), Rebalance(), CheckpointAndStop()]
 
     def wall(self) -> float:
@@ -380,7 +356,7 @@ class GrowingClusterRun(ClusterRun):
             self._events(clock.tick, t, interval, cell_p)
         clock.t, clock.step = t, k
         # the step's Newton iterations, its rejected attempts' included (what it cost)
-        row = (t, self.n_cells_total, self.n_divisions, self.n_deaths, n_q, radius, mean_p, max_p, spent,
+        row = (t, self.n_cells_total, self.pop.n_divisions, self.pop.n_deaths, n_q, radius, mean_p, max_p, spent,
                self.wall())
         self.series_rows.append(row)
         if self.series is not None:
@@ -404,7 +380,7 @@ class GrowingClusterRun(ClusterRun):
         _, cell_p = self.pressures()
         ids = self.comm.allgather(list(zip(cell_p.tolist(), self.store.ids.tolist())))
         worst = sorted((p for q in ids for p in q), reverse=True)[:3]
-        born = sorted(i for i, r in self.lineage.items() if r[1] >= 0 and abs(r[2] - t) < 1e-9)
+        born = sorted(i for i, r in self.pop.lineage.items() if r[1] >= 0 and abs(r[2] - t) < 1e-9)
         msg = (f"step {k + 1} (t = {t:.6g} h): the solver failed ({failure_reason(res)}) "
                f"at Δt = {step:.3g} h < 2 time.dt_min; highest pressures: "
                + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst)
@@ -432,7 +408,7 @@ class GrowingClusterRun(ClusterRun):
         """Collective. Close the outputs (series, lineage, confinement rows) and restore
         the signal handlers. ``best_effort`` (on the way out of an error): a write that
         fails too is logged, not raised."""
-        self._restore_signal_handlers(self._old_handlers)
+        self.stops.restore()
         try:
             if self.series is not None:
                 self.series.close()
@@ -468,25 +444,8 @@ class GrowingClusterRun(ClusterRun):
 
     def request_stop(self, reason: str) -> None:
         """Ask the run to stop after the step under way, with a checkpoint, as a signal
-        does (safe from another thread, e.g. a benchmark's wall-clock timer); the ranks
-        agree on it at the end of the step."""
-        self._signal = reason
-
-    def _install_signal_handlers(self):
-        def handler(signum, frame):
-            self._signal = signal.Signals(signum).name
-        old = {}
-        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
-            try:
-                old[sig] = signal.signal(sig, handler)
-            except ValueError:  # not the main thread: no handlers (checkpoints by steps/time only)
-                pass
-        return old
-
-    @staticmethod
-    def _restore_signal_handlers(old) -> None:
-        for sig, h in old.items():
-            signal.signal(sig, h)
+        does (StopRequests.request)."""
+        self.stops.request(reason)
 
     def write_checkpoint(self, clock: Clock, wall: float, surfaces=None) -> Path | None:
         """Collective. A checkpoint of the state after the clock's step in OUT/checkpoints/
@@ -499,19 +458,19 @@ class GrowingClusterRun(ClusterRun):
         x_last = self._last[0] if self._last is not None else None
         packs = []
         for c in range(st.n_cells):
-            p = self._pack(c, x_last)
+            p = st.pack(c, x_last)
             if self._fresh is not None and self._fresh[c]:
                 p["x_last"] = None  # a daughter without a history: a restart grows its guess too
-            p["parent"], p["birth_time"] = self.lineage[p["id"]][1], self.lineage[p["id"]][2]
+            p["parent"], p["birth_time"] = self.pop.lineage[p["id"]][1], self.pop.lineage[p["id"]][2]
             packs.append(p)
         dt_last = self._last[1] if self._last is not None else None
-        self._build(_store_from_packs(packs, sc), None if x_last is None else x_last.copy())
+        self._build(CellStore.from_packs(packs), None if x_last is None else x_last.copy())
         owned = self.comm.allgather(self.store.ids.tolist())
         owners = {i: r for r, ids in enumerate(owned) for i in ids}
         k = clock.step
         meta = GrowthState(
-            clock=clock, seed=self.rates.seed, next_id=self.next_id, n_divisions=self.n_divisions,
-            n_deaths=self.n_deaths, events=self.events, lineage=self.lineage, series_rows=self.series_rows,
+            clock=clock, seed=self.rates.seed, next_id=self.pop.next_id, n_divisions=self.pop.n_divisions,
+            n_deaths=self.pop.n_deaths, events=self.pop.events, lineage=self.pop.lineage, series_rows=self.series_rows,
             wall_s=wall, dt_last=dt_last, owners=[owners[i] for i in sorted(owners)], migrations=self.migrations,
             surfaces=surfaces.steps if surfaces is not None else [],
             shell=self.servo.state() if self.servo is not None else None, scene=sc.to_toml(),
@@ -543,14 +502,14 @@ class GrowingClusterRun(ClusterRun):
             with path.open("w", newline="") as f:
                 w = csv.writer(f)
                 w.writerow(("id", "parent", "birth_time", "death_time"))
-                for i in sorted(self.lineage):
-                    w.writerow(self.lineage[i])
+                for i in sorted(self.pop.lineage):
+                    w.writerow(self.pop.lineage[i])
         agreed_write(self.comm, write, path, "series")
 
     def summary(self) -> dict:
         rows = self.series_rows
         return {"scene": self.scene.scene.name, "ranks": self.comm.size, "cells": self.n_cells_total,
-                "divisions": self.n_divisions, "deaths": self.n_deaths, "steps": len(rows),
+                "divisions": self.pop.n_divisions, "deaths": self.pop.n_deaths, "steps": len(rows),
                 "newton_its": int(sum(r[8] for r in rows)), "time_h": rows[-1][0] if rows else 0.0,
                 "implied_doubling_time_h": self._doubling_time(),
                 "wall_s": rows[-1][-1] if rows else 0.0, "migrations": self.migrations,

@@ -85,7 +85,7 @@ class LatticeRun(ClusterRun):
         stats = self.comm.bcast((float(allp.mean()), float(allp.max())) if self.comm.rank == 0 else None)
         halo = self.comm.allreduce(self.halo_bytes, op=MPI.MAX) / 1e3
         return LatticeRecord(k, t, self.n_cells_total, stats[0], stats[1], its, cuts,
-                             self.active_set_resolves - before, self.load_imbalance(), halo, wall)
+                             self.active_set_resolves - before, self.balancer.imbalance(), halo, wall)
 
     def step_line(self, rec: LatticeRecord) -> str:
         return (f"step {rec.step:4d}/{self.scene.loading.steps}  t = {rec.time:6.2f} h  p mean "

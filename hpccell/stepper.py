@@ -16,6 +16,7 @@ LoadingSurfaces, StepLine (and Rebalance for the lattice).
 """
 from __future__ import annotations
 
+import signal
 import time
 from dataclasses import dataclass
 
@@ -79,6 +80,38 @@ class AdaptiveControl:
             clock.dt *= self.spec.grow
 
 
+class StopRequests:
+    """SIGTERM, SIGINT and SIGUSR1 (the handlers only note the signal's name) and stop
+    requests from code (:meth:`request`, safe from another thread, e.g. a benchmark's
+    wall-clock timer): ``pending`` is the first one's reason or None. The run stops after
+    the step under way, with a checkpoint, once the ranks agree on it
+    (:class:`CheckpointAndStop`). :meth:`install` while a run runs, :meth:`restore`
+    after it."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1)
+
+    def __init__(self):
+        self.pending: str | None = None
+        self._old: dict = {}
+
+    def request(self, reason: str) -> None:
+        self.pending = reason
+
+    def install(self) -> None:
+        def handler(signum, frame):
+            self.pending = signal.Signals(signum).name
+        for sig in self.SIGNALS:
+            try:
+                self._old[sig] = signal.signal(sig, handler)
+            except ValueError:  # not the main thread: no handlers (checkpoints by steps/time only)
+                pass
+
+    def restore(self) -> None:
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
+        self._old = {}
+
+
 # -- triggers ------------------------------------------------------------------------------
 class SurfacesEvery:
     """The ParaView surfaces every ``output.every`` steps (when the run writes them)."""
@@ -133,7 +166,8 @@ class CheckpointAndStop:
         comm = run.comm
         reached = run.stop_cells is not None and run.n_cells_total >= run.stop_cells
         done = run.at_end() or reached
-        sig = comm.allreduce(run._signal or "", op=MPI.MAX) if comm.size > 1 else (run._signal or "")
+        own = run.stops.pending or ""
+        sig = comm.allreduce(own, op=MPI.MAX) if comm.size > 1 else own
         by_time = C.minutes > 0 and comm.bcast(time.perf_counter() - self.last >= 60.0 * C.minutes)
         if (C.every > 0 and report.step % C.every == 0) or by_time or sig or (done and (C.every or C.minutes)):
             path = run.write_checkpoint(run.clock, run.wall(), run.surfaces)

@@ -74,7 +74,7 @@ def _lattice(comm, overrides=(), migrate_after=None):
                     dest = np.full(run.store.n_cells, comm.rank)
                     if run.store.n_cells:
                         dest[0] = (comm.rank + 1) % comm.size
-                    moved = run.migrate(dest)
+                    moved = run.balancer.migrate(dest)
                     assert moved == comm.allreduce(1 if len(dest) else 0)
             return np.array(recs), _positions(run), run.migrations
         return np.array([r.newton_its for r in recs]), _positions(run), run.migrations
@@ -121,7 +121,7 @@ def _growing(comm, overrides=GROWING, mechanics=False):
     run = GrowingClusterRun(load_scene("cluster", overrides), comm)
     try:
         events = run.run(writers=False)
-        out = [events, [r[1] for r in run.series_rows], sorted(run.lineage.values())]
+        out = [events, [r[1] for r in run.series_rows], sorted(run.pop.lineage.values())]
         if mechanics:  # the series, every node's position and every cell's pressure, by cell id
             _, cell_p = run.pressures()
             p = {i: v for d in comm.allgather(dict(zip(run.store.ids.tolist(), cell_p.tolist()))) for i, v in d.items()}

@@ -81,13 +81,13 @@ def test_apoptotic_bodies_shrink_then_go():
         "output.every=0"]), MPI.COMM_SELF)
     try:
         run.run(writers=False)
-        deaths = {i: t for (_, t, kind, i, _) in run.events if kind == "death"}
-        removals = {i: t for (_, t, kind, i, _) in run.events if kind == "removal"}
+        deaths = {i: t for (_, t, kind, i, _) in run.pop.events if kind == "death"}
+        removals = {i: t for (_, t, kind, i, _) in run.pop.events if kind == "removal"}
         assert deaths and removals  # the seed's history has both
         for i, t in removals.items():
             assert t == pytest.approx(deaths[i] + D)
         st = run.store
-        assert run.n_cells_total == 4 - len(removals) and run.n_deaths == len(deaths)
+        assert run.n_cells_total == 4 - len(removals) and run.pop.n_deaths == len(deaths)
         dying = np.flatnonzero(st.phase == lc.DEAD)
         assert len(dying) == len(deaths) - len(removals) > 0
         V0 = np.bincount(st.cell_of_tet(), weights=meshmod.tet_volumes(st.X, st.tets))
@@ -200,7 +200,7 @@ def test_step_driven_by_hand_gives_the_states_of_run():
             reports.append(run.step())
         run.finish()
         assert [r.row[:9] for r in reports] == [r[:9] for r in ref[0]]  # all but the wall time
-        assert run.events == ref[1] and len(ref[1]) > 0  # it divided
+        assert run.pop.events == ref[1] and len(ref[1]) > 0  # it divided
         assert np.array_equal(run.store.x, ref[2])
         assert [r.step for r in reports] == list(range(1, len(reports) + 1))
         assert reports[-1].t == 12.0

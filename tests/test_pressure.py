@@ -61,7 +61,7 @@ def test_restart_under_pressure_is_bit_for_bit(tmp_path):
     full = _run(common, out=tmp_path / "full")
     try:
         x_full, rows_full = full.store.x.copy(), list(full.servo.rows)
-        events_full = list(full.events)
+        events_full = list(full.pop.events)
         R_full = full.servo.radius
     finally:
         full.destroy()
@@ -74,7 +74,7 @@ def test_restart_under_pressure_is_bit_for_bit(tmp_path):
         assert np.array_equal(again.store.x, x_full)
         def norm(events):  # daughters come back from the checkpoint as lists
             return [[list(v) if isinstance(v, (list, tuple)) else v for v in e] for e in events]
-        assert norm(again.events) == norm(events_full)
+        assert norm(again.pop.events) == norm(events_full)
         assert [list(r) for r in again.servo.rows] == [list(r) for r in rows_full]
     finally:
         again.destroy()
