@@ -18,34 +18,28 @@ per-cell id, age, pressure, phase and owner rank, ``summary.json``.
 """
 from __future__ import annotations
 
-import csv
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from hpccell import __version__
-from hpccell import checkpoint as ckpt
 from hpccell import lifecycle as lc
 from hpccell import mesh as meshmod
 from hpccell.cells import CellStore, pack_history
 from hpccell.cluster import ClusterRun, place_cells
 from hpccell.confinement import MAX_SHELL_CORRECTIONS, ServoShell, shell_pressure
-from hpccell.parallel import Log, agreed_write, on_root
-from hpccell.petsc import event
+from hpccell.parallel import Log
 from hpccell.progress import growth_eta
 from hpccell.physics.base import TermContext
 from hpccell.physics.growth import growth_factor
+from hpccell.growth_outputs import GrowthOutputs
 from hpccell.population import Population, daughter_packs
-from hpccell.runstate import GrowthState, Resume
+from hpccell.runstate import Resume
 from hpccell.scene import Scene
 from hpccell.simulation import StepFailure, failure_reason
 from hpccell.stepper import (AdaptiveControl, CheckpointAndStop, Clock, Rebalance, StepLine, StepReport,
                              StopRequests, SurfacesEvery)
-
-SERIES_COLUMNS = ("time", "n_cells", "n_divisions", "n_deaths", "n_quiescent", "radius_um", "mean_pressure_kPa",
-                  "max_pressure_kPa", "newton_its", "wall_s")
 
 
 class GrowingClusterRun(ClusterRun):
@@ -80,6 +74,7 @@ class GrowingClusterRun(ClusterRun):
         self.fill = meshmod.mesh_volume(template.nodes, template.tets) / (4.0 / 3.0 * np.pi * np.prod(sc.semi_axes()))
         self.step_stats: list[tuple] = []  # per attempted step, this sitting (not checkpointed)
         self.stops = StopRequests()  # signals and stop requests
+        self.outputs = GrowthOutputs(self)  # series, ParaView, lineage, confinement rows, checkpoints, summary
         if state is None:
             # initial cells start at staggered ages (a deterministic spread over a cycle)
             # so that the first divisions are not synchronous
@@ -280,7 +275,7 @@ class GrowingClusterRun(ClusterRun):
         state = resume.state if resume is not None else None
         self.writers = writers
         self.stop_cells = stop_cells
-        self.series, self.surfaces = self._open_writers(writers, state)
+        self.series, self.surfaces = self.outputs.open(writers, state)
         doubling = self._doubling_time()
         self._rate = np.log(2.0) / doubling if doubling else 0.0
         self.log(f"{sc.scene.name}: {self.n_cells_total} cell(s) of {self.quality}; division hazard above "
@@ -409,38 +404,7 @@ class GrowingClusterRun(ClusterRun):
         the signal handlers. ``best_effort`` (on the way out of an error): a write that
         fails too is logged, not raised."""
         self.stops.restore()
-        try:
-            if self.series is not None:
-                self.series.close()
-            if self.writers and self.out is not None:
-                self.write_lineage()
-                if self.servo is not None:
-                    self.write_shell_rows()
-        except OSError as exc:
-            if not best_effort:
-                raise
-            self.log(f"hpccell: also not written at the stop: {exc}")
-
-    # -- checkpoints ------------------------------------------------------------------------
-    def _open_writers(self, writers: bool, state):
-        """The series and ParaView writers; after a restart (``state``, the checkpoint's)
-        they carry on from the rows and ParaView steps it recorded (later rows of an
-        interrupted run go)."""
-        if state is None:
-            return self.open_writers(writers, "series.csv", SERIES_COLUMNS)
-        if not writers or self.out is None:
-            return None, None
-        from hpccell.io.series import CSVSeries
-        from hpccell.io.xdmf import SurfaceSeries
-        series = CSVSeries(self.comm, self.out / "series.csv", SERIES_COLUMNS)
-        for row in self.series_rows:
-            series.append(row)
-        surfaces = None
-        if self.scene.output.every > 0:
-            on_root(self.comm, lambda: (self.out / "paraview").mkdir(exist_ok=True))
-            surfaces = SurfaceSeries(self.comm, self.out / "paraview", "cells")
-            surfaces.steps = list(state.surfaces)
-        return series, surfaces
+        self.outputs.close(best_effort)
 
     def request_stop(self, reason: str) -> None:
         """Ask the run to stop after the step under way, with a checkpoint, as a signal
@@ -448,80 +412,8 @@ class GrowingClusterRun(ClusterRun):
         self.stops.request(reason)
 
     def write_checkpoint(self, clock: Clock, wall: float, surfaces=None) -> Path | None:
-        """Collective. A checkpoint of the state after the clock's step in OUT/checkpoints/
-        (None without an output folder). The cells are rebuilt from exactly what is written
-        (layout, candidate lists, solver), so a run restarted from it on the same ranks
-        continues bit for bit like this one."""
-        if self.out is None:
-            return None
-        st, sc = self.store, self.scene
-        x_last = self._last[0] if self._last is not None else None
-        packs = []
-        for c in range(st.n_cells):
-            p = st.pack(c, x_last)
-            if self._fresh is not None and self._fresh[c]:
-                p["x_last"] = None  # a daughter without a history: a restart grows its guess too
-            p["parent"], p["birth_time"] = self.pop.lineage[p["id"]][1], self.pop.lineage[p["id"]][2]
-            packs.append(p)
-        dt_last = self._last[1] if self._last is not None else None
-        self._build(CellStore.from_packs(packs), None if x_last is None else x_last.copy())
-        owned = self.comm.allgather(self.store.ids.tolist())
-        owners = {i: r for r, ids in enumerate(owned) for i in ids}
-        k = clock.step
-        meta = GrowthState(
-            clock=clock, seed=self.rates.seed, next_id=self.pop.next_id, n_divisions=self.pop.n_divisions,
-            n_deaths=self.pop.n_deaths, events=self.pop.events, lineage=self.pop.lineage, series_rows=self.series_rows,
-            wall_s=wall, dt_last=dt_last, owners=[owners[i] for i in sorted(owners)], migrations=self.migrations,
-            surfaces=surfaces.steps if surfaces is not None else [],
-            shell=self.servo.state() if self.servo is not None else None, scene=sc.to_toml(),
-            code_version=__version__).to_meta()
-        ev = event("Checkpoint")
-        ev.begin()
-        try:
-            return ckpt.write(self.out / "checkpoints", self.comm, k, meta, packs, keep=sc.checkpoint.keep)
-        finally:
-            ev.end()
-
-    def write_shell_rows(self) -> None:
-        """Collective. OUT/confinement.csv: the external pressure's target, what the shell
-        held, its radius and the corrections it took, per accepted step."""
-        path = self.out / "confinement.csv"
-
-        def write():
-            with path.open("w", newline="") as f:
-                w = csv.writer(f)
-                w.writerow(("time", "target_kPa", "shell_kPa", "radius_um", "corrections"))
-                w.writerows(self.servo.rows)
-        agreed_write(self.comm, write, path, "series")
-
-    def write_lineage(self) -> None:
-        """Collective. OUT/lineage.csv: every cell's parent, birth and death."""
-        path = self.out / "lineage.csv"
-
-        def write():
-            with path.open("w", newline="") as f:
-                w = csv.writer(f)
-                w.writerow(("id", "parent", "birth_time", "death_time"))
-                for i in sorted(self.pop.lineage):
-                    w.writerow(self.pop.lineage[i])
-        agreed_write(self.comm, write, path, "series")
+        """Collective. A checkpoint of the state after the clock's step (GrowthOutputs.checkpoint)."""
+        return self.outputs.checkpoint(clock, wall, surfaces)
 
     def summary(self) -> dict:
-        rows = self.series_rows
-        return {"scene": self.scene.scene.name, "ranks": self.comm.size, "cells": self.n_cells_total,
-                "divisions": self.pop.n_divisions, "deaths": self.pop.n_deaths, "steps": len(rows),
-                "newton_its": int(sum(r[8] for r in rows)), "time_h": rows[-1][0] if rows else 0.0,
-                "implied_doubling_time_h": self._doubling_time(),
-                "wall_s": rows[-1][-1] if rows else 0.0, "migrations": self.migrations,
-                "contact_formulation": self.scene.contact.formulation,
-                "active_set_resolves": self.active_set_resolves, "skin_resolves": self.skin_resolves,
-                "active_sets_accepted": self.active_set_accepted, "cycling_sets_accepted": self.cycle_accepted,
-                "cycling_gap_max_nN": self.cycle_gap_max,
-                "shell_pressure_kPa": self.shell_pressure(), "stopped_by": getattr(self, "stopped_by", None),
-                "external_pressure_kPa": self.scene.confinement.pressure,
-                "shell_pressure_mean_kPa": self._mean_shell_pressure()}
-
-    def _mean_shell_pressure(self) -> float:
-        """The mean pressure the servo shell held over the steps with a target (kPa)."""
-        held = [r[2] for r in self.servo.rows if r[1] > 0] if self.servo is not None else []
-        return float(np.mean(held)) if held else 0.0
+        return self.outputs.summary()

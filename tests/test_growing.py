@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from hpccell.growing import SERIES_COLUMNS
+from hpccell.growth_outputs import SERIES_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 
