@@ -139,7 +139,7 @@ class GrowthOutputs:
                 "active_set_resolves": run.active_set_resolves, "skin_resolves": run.skin_resolves,
                 "active_sets_accepted": run.active_set_accepted, "cycling_sets_accepted": run.cycle_accepted,
                 "cycling_gap_max_nN": run.cycle_gap_max,
-                "shell_pressure_kPa": run.shell_pressure(), "stopped_by": getattr(self, "stopped_by", None),
+                "shell_pressure_kPa": run.shell_pressure(), "stopped_by": getattr(run, "stopped_by", None),
                 "external_pressure_kPa": run.scene.confinement.pressure,
                 "shell_pressure_mean_kPa": self._mean_shell_pressure()}
 
