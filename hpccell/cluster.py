@@ -149,7 +149,7 @@ class ClusterRun(QuasiStaticRun):
         # Newton steps longer than contact.max_step are shortened (a Levenberg-Marquardt
         # shift, see NonlinearSolver._precheck): free cells roll and slide along weakly
         # dragged modes, and unbounded steps there cost cuts and make the path depend on
-        # round-off (docs/parallel.md); -newton_max_step overrides
+        # round-off (docs/parallel.md)
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=self.prefix, exchange=self.exchange,
                                       max_step=sc.contact.max_step, cells=st.node_ptr)
         self._last = None if x_last is None else (x_last, self._last[1])

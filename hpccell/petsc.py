@@ -495,7 +495,7 @@ def has_package(name: str) -> bool:
 #: tuple of its words
 OWN_OPTIONS = {"newton_tangent": ("exact", "projected"), "newton_pc_tangent": ("exact", "projected"),
                "newton_ksp_ew": bool, "newton_ksp_ew_rtol_max": float, "newton_ksp_ew_finish": float,
-               "newton_max_step": float, "newton_max_step_mode": ("scale", "shift", "truncate")}
+               "newton_max_step_mode": ("scale", "shift", "truncate")}
 
 
 def check_options(prefixes: tuple[str, ...] = ("", "shift_")) -> str | None:

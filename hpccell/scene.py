@@ -151,7 +151,7 @@ class ContactSpec(_PenaltyScale):
                                   "by more than this fraction of the largest one")
     max_step: float = param(0.4, unit="µm", gt=0.0,
                             doc="cluster runs: Newton steps moving a node farther are shortened by a "
-                                "Levenberg-Marquardt shift (docs/solvers.md); -newton_max_step overrides")
+                                "Levenberg-Marquardt shift (docs/solvers.md); the bound's only setting")
 
 
 @dataclass(frozen=True)

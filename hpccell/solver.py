@@ -101,6 +101,14 @@ class NonlinearSolver:
         self.defaults = OptionDefaults()  # the option defaults it put into the database
         self._destroyed = False
         _LIVE.add(self)
+        self._init_cells(cells)
+        self._init_matrices(PETSc.Options(prefix))
+        self._init_snes(PETSc.Options(prefix), near_null_space)
+        self._init_step_bound(max_step)
+
+    def _init_cells(self, cells) -> None:
+        """Collective. The two-level solver's cell layout and coarse space, for a problem
+        of cells whose blocks fit (else the direct solver)."""
         self.cells = None
         self.prolongation = None
         if cells is not None:
@@ -110,17 +118,20 @@ class NonlinearSolver:
                 cells = None  # fine cells: dense blocks would not fit; the direct solver
         if cells is not None:
             self.cells = cellpc.CellLayout(cells)
-            self.prolongation = cellpc.Prolongation(self.cells, layout.petsc_comm)
+            self.prolongation = cellpc.Prolongation(self.cells, self.layout.petsc_comm)
             self.krylov = cellpc.TruncatedCG()
             self.blocks = None
+
+    def _init_matrices(self, opts) -> None:
+        """The Newton matrix (the exact tangent, or its element-wise positive
+        semi-definite projection: -newton_tangent), the preconditioner's (a second one
+        when -newton_pc_tangent differs), the vectors."""
+        problem, layout, prefix, cells = self.problem, self.layout, self.prefix, self.cells
         pat = problem.pattern
         ensure_petsc_arrays(pat, layout.n_local)
         self.vals = np.zeros(pat.nnz)
         self._pattern = pat  # its matrices are written in place (release_writers on reset)
         self.A = layout.create_matrix(pat)
-        opts = PETSc.Options(prefix)
-        # the Newton matrix: the exact tangent, or its element-wise positive semi-definite
-        # projection; the preconditioner's matrix likewise (a second matrix when they differ)
         self.tangent_mode = opts.getString("newton_tangent", "exact")
         self._pc_tangent_set = opts.hasName("newton_pc_tangent")
         self.pc_tangent = opts.getString("newton_pc_tangent", "projected" if cells is not None else "exact")
@@ -135,6 +146,12 @@ class NonlinearSolver:
         self._r_loc = np.empty((problem.n_nodes, 3))
         self._domain_error = False
         self._energy_cache = None
+
+    def _init_snes(self, opts, near_null_space: bool) -> None:
+        """Collective. SNES (newtonls, backtracking on the energy, the descent precheck),
+        its linear solver, Eisenstat-Walker, the preconditioner lag, the options; the
+        shifted solve's own KSP."""
+        layout, prefix = self.layout, self.prefix
         self.snes = PETSc.SNES().create(comm=layout.petsc_comm)
         self.snes.setOptionsPrefix(prefix)
         self.snes.setType("newtonls")
@@ -183,7 +200,13 @@ class NonlinearSolver:
         self._y = self.x.duplicate()
         self.n_shifted = 0
         self._line_energies: list[float] = []
-        self.max_step = PETSc.Options(prefix).getReal("newton_max_step", max_step)
+
+    def _init_step_bound(self, max_step: float) -> None:
+        """The Newton step bound (µm) and what a longer descent step becomes."""
+        prefix = self.prefix
+        # the bound's one channel is the max_step argument (the cluster runs': the scene's
+        # contact.max_step, stored with every checkpoint); it is no PETSc option
+        self.max_step = float(max_step)
         # a descent step longer than max_step: "scale" it down, or "shift" (solve again
         # with the Levenberg-Marquardt shift, one factorisation per try)
         # the two-level solver's default is "scale" (its Newton direction scaled to the
@@ -349,7 +372,7 @@ class NonlinearSolver:
         uphill, or be huge along a nearly singular mode so that even tiny λ overshoot.
         In either case solve (J + τ D) Y = F, D = |diag J|, for τ = 1e-3, 1e-2, ... until
         F·Y > 0 and max |Y| <= max_step (a Levenberg-Marquardt / trust-region shift);
-        ``-{prefix}newton_max_step`` (µm, default: no bound) sets the bound. Collective.
+        The bound is the constructor's ``max_step`` (µm, default: no bound). Collective.
         """
         self._line_energies = []  # the line search that follows evaluates E(X), then trials
         F = self.r

@@ -31,7 +31,7 @@ def option():
     ("ksp_rtol", "abc", "PETSc option -ksp_rtol abc: Input string abc has no numeric value (Argument out of range)"),
     ("shift_ksp_type", "nope", "PETSc option -shift_ksp_type nope: Unable to find requested KSP type nope "
                                "(Unknown type)"),
-    ("newton_max_step", "far", "PETSc option -newton_max_step far: expected a number"),
+    ("newton_ksp_ew_finish", "far", "PETSc option -newton_ksp_ew_finish far: expected a number"),
     ("newton_max_step_mode", "wide", "PETSc option -newton_max_step_mode wide: expected scale or shift or truncate"),
 ])
 def test_a_bad_option_is_named_in_one_line(option, name, value, expected):
@@ -41,7 +41,7 @@ def test_a_bad_option_is_named_in_one_line(option, name, value, expected):
 
 def test_good_options_pass_and_a_misspelt_one_is_left_unused(option):
     option("ksp_rtol", "1e-6")
-    option("newton_max_step", "0.3")
+    option("newton_ksp_ew_finish", "0.3")
     option("ksp_rtoll", "1e-3")
     assert check_options() is None
     left = unused_options()
