@@ -475,70 +475,23 @@ def write(directory, comm, step: int, meta: dict, packs: list[dict], keep: int |
     if keep is not None and int(keep) < 1:
         raise ValueError(f"keep must be >= 1 or None, got {keep}")
     directory = Path(directory)
-    size = 1 if comm is None else comm.size
-    rank = 0 if comm is None else comm.rank
-    err, mine = None, []
-    try:
-        mine = [normalise_pack(p) for p in packs]
-    except (ValueError, TypeError, KeyError) as exc:
-        err = f"{type(exc).__name__}: {exc}"
-    _raise_any(comm, err, ValueError)
-
-    def prepare():
-        directory.mkdir(parents=True, exist_ok=True)
-        enc = _encode_meta(meta, step)
-        from hpccell import __version__
-        code = enc["code_version"][1] if "code_version" in enc else __version__
-        return enc, code, datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-
-    enc, code, created = _on_root(comm, prepare)
-    _check_space(comm, directory, checkpoint_path(directory, step), mine, enc)
-    par = parallel_io(comm)
-    lay, rng = _layout(comm, mine, size if par else 1)
-    n = lay["n"]
-    # the index CRC needs every cell's index entries, in id order: gather them to the root
-    mine_ix = (np.array([p["id"] for p in rng], np.int64), lay["node_ends"], lay["tet_ends"], lay["tri_ends"],
-               lay["centroid"], lay["radius"], lay["crc"])
-    allix = [mine_ix] if size == 1 else comm.gather(mine_ix, root=0)
-    icrc = None
-    if rank == 0:
-        cols = [np.concatenate([q[j] for q in allix]) for j in range(7)]
-        for j in (1, 2, 3):
-            cols[j] = np.concatenate([[0], cols[j]])
-        icrc = _index_crc(*cols)
-    if size > 1:
-        icrc = comm.bcast(icrc, root=0)
-    header = {"format": FORMAT, "schema_version": SCHEMA_VERSION, "n_ranks_written": size, "code_version": code,
-              "created_utc": created, "step": step, "n_cells": n, "meta_crc32": np.uint32(_meta_crc(enc, step, n)),
-              "index_crc32": np.uint32(icrc)}
+    mine = _checked_packs(comm, packs)
+    enc, code, created = _on_root(comm, _prepare, directory, meta, step)
     final = checkpoint_path(directory, step)
+    _check_space(comm, directory, final, mine, enc)
+    par = parallel_io(comm)
+    lay, rng = _layout(comm, mine, (1 if comm is None else comm.size) if par else 1)
+    header = _header(comm, lay, rng, enc, step, code, created)
     tmp = directory / f".{final.name}.tmp"
     if par:
-        failed = None
-        try:
-            with h5py.File(tmp, "w", driver="mpio", comm=comm) as f:
-                _write_body(f, lay, rng, enc, header, _collective_dxpl(), rank == 0)
-                f.flush()
-                f.attrs["complete"] = np.int8(1)
-        except (OSError, RuntimeError) as exc:  # the MPI-IO write failed (on every rank, it is collective)
-            failed = exc
-        if comm.allreduce(failed is not None, op=_MPI_LOR):
-            raise _write_failure(comm, directory, final, tmp, failed)
-        comm.Barrier()
+        _write_parallel(comm, tmp, lay, rng, enc, header, directory, final)
 
     def finish():
         if not par:
-            with h5py.File(tmp, "w") as f:
-                _write_body(f, lay, rng, enc, header, None, True)
-                f.flush()
-                f.attrs["complete"] = np.int8(1)
+            _write_file(tmp, lay, rng, enc, header, None, True)
         _fsync(tmp)
         os.replace(tmp, final)
-        dfd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+        _fsync(directory)  # the rename itself
         _rotate(directory, final, keep)
         return final
 
@@ -546,6 +499,70 @@ def write(directory, comm, step: int, meta: dict, packs: list[dict], keep: int |
         return _on_root(comm, finish)
     except OSError as exc:  # raised on every rank alike (on_root broadcasts it)
         raise _write_failure(comm, directory, final, tmp, exc) from None
+
+
+def _checked_packs(comm, packs: list[dict]) -> list[dict]:
+    """Collective. The packs in the schema's form; ValueError on every rank when some
+    rank's cannot be."""
+    err, mine = None, []
+    try:
+        mine = [normalise_pack(p) for p in packs]
+    except (ValueError, TypeError, KeyError) as exc:
+        err = f"{type(exc).__name__}: {exc}"
+    _raise_any(comm, err, ValueError)
+    return mine
+
+
+def _prepare(directory: Path, meta: dict, step: int) -> tuple:
+    """Rank 0: the directory made; the encoded metadata, the code version, the time."""
+    directory.mkdir(parents=True, exist_ok=True)
+    enc = _encode_meta(meta, step)
+    from hpccell import __version__
+    code = enc["code_version"][1] if "code_version" in enc else __version__
+    return enc, code, datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _header(comm, lay: dict, rng: list[dict], enc: dict, step: int, code: str, created: str) -> dict:
+    """Collective. The file's header attributes, with the metadata's CRC and the index's
+    (which needs every cell's index entries in id order: gathered to rank 0)."""
+    size = 1 if comm is None else comm.size
+    n = lay["n"]
+    mine_ix = (np.array([p["id"] for p in rng], np.int64), lay["node_ends"], lay["tet_ends"], lay["tri_ends"],
+               lay["centroid"], lay["radius"], lay["crc"])
+    allix = [mine_ix] if size == 1 else comm.gather(mine_ix, root=0)
+    icrc = None
+    if comm is None or comm.rank == 0:
+        cols = [np.concatenate([q[j] for q in allix]) for j in range(7)]
+        for j in (1, 2, 3):
+            cols[j] = np.concatenate([[0], cols[j]])
+        icrc = _index_crc(*cols)
+    if size > 1:
+        icrc = comm.bcast(icrc, root=0)
+    return {"format": FORMAT, "schema_version": SCHEMA_VERSION, "n_ranks_written": size, "code_version": code,
+            "created_utc": created, "step": step, "n_cells": n, "meta_crc32": np.uint32(_meta_crc(enc, step, n)),
+            "index_crc32": np.uint32(icrc)}
+
+
+def _write_file(tmp: Path, lay, rng, enc, header, dxpl, root: bool, comm=None) -> None:
+    """Write the body, then flag the file complete (its last write); mpio when comm is given."""
+    kw = {"driver": "mpio", "comm": comm} if comm is not None else {}
+    with h5py.File(tmp, "w", **kw) as f:
+        _write_body(f, lay, rng, enc, header, dxpl, root)
+        f.flush()
+        f.attrs["complete"] = np.int8(1)
+
+
+def _write_parallel(comm, tmp: Path, lay, rng, enc, header, directory: Path, final: Path) -> None:
+    """Collective. Every rank writes its range (collective MPI-IO); a failure on any rank
+    is raised on all (the temporary file removed)."""
+    failed = None
+    try:
+        _write_file(tmp, lay, rng, enc, header, _collective_dxpl(), comm.rank == 0, comm)
+    except (OSError, RuntimeError) as exc:  # the MPI-IO write failed (on every rank, it is collective)
+        failed = exc
+    if comm.allreduce(failed is not None, op=_MPI_LOR):
+        raise _write_failure(comm, directory, final, tmp, failed)
+    comm.Barrier()
 
 
 #: a checkpoint's HDF5 overhead beyond its arrays and metadata (headers, attributes, B-trees)

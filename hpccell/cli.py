@@ -186,69 +186,87 @@ def _checkpoint_tool(args) -> int:
         return EXIT_INPUT
 
 
+class _Refused(Exception):
+    """A restart that cannot go on: the message says why (status 2)."""
+
+
 def _restart(args, comm, log) -> int:
     """``run --restart PATH|latest``: the checkpoint's scene (or SCENE's, with --set
-    overrides either way), its cells on this many ranks, the output series continued."""
+    overrides either way, within the restart policy), its cells on this many ranks, the
+    output series continued."""
     from hpccell import checkpoint as ckpt
-    from hpccell.parallel import on_root
-    from hpccell.kinds import KINDS, kind_of
-    from hpccell.scene import RESTART_CHANGEABLE, SceneError, load_scene, load_scene_text, restart_changes
-
-    def fail(msg):
-        if comm.rank == 0:
-            print(f"hpccell: error: {msg}", file=sys.stderr)
-        return EXIT_INPUT
-
-    def not_restartable(scene):
-        restartable = ", ".join(k.name for k in KINDS.values() if k.restartable)
-        return fail(f"--restart: scene kind {scene.scene.kind!r} writes no checkpoints (only: {restartable})")
-
-    if args.scene:  # a kind without checkpoints: say so before looking for one
+    try:
+        if args.scene:  # a kind without checkpoints: say so before looking for one
+            _restartable(_load(comm, args.scene, args.overrides))
+        path = _restart_checkpoint(args, comm)
         try:
-            given = on_root(comm, load_scene, args.scene, args.overrides)
-        except SceneError as exc:
-            return fail(str(exc))
-        if not kind_of(given).restartable:
-            return not_restartable(given)
-    path = args.restart
-    if path == "latest":
-        if args.out is None and args.scene is None:
-            return fail("--restart latest needs --out DIR (the run's output folder) or SCENE")
-        folder = Path(args.out) if args.out else None
-        if folder is None:
-            try:
-                folder = Path("out") / on_root(comm, load_scene, args.scene, []).scene.name
-            except SceneError as exc:
-                return fail(str(exc))
-        path = ckpt.latest(folder / "checkpoints", comm)
-        if path is None:
-            return fail(f"--restart latest: no valid checkpoint in {folder / 'checkpoints'}/")
-    try:
-        meta = ckpt.read_meta(path, comm)
-    except (ckpt.CheckpointError, OSError) as exc:  # its message names the file
-        return fail(f"--restart: {exc}" if str(exc).startswith(str(path)) else f"--restart {path}: {exc}")
-    try:
-        scene = on_root(comm, load_scene, args.scene, args.overrides) if args.scene else \
-            on_root(comm, load_scene_text, meta["scene"], f"the scene stored in {path}", args.overrides)
-    except SceneError as exc:
-        return fail(str(exc))
-    if not kind_of(scene).restartable:
-        return not_restartable(scene)
-    try:  # the restart policy: what may change for cells that already exist
-        stored = on_root(comm, load_scene_text, meta["scene"], f"the scene stored in {path}")
-    except SceneError as exc:
-        return fail(str(exc))
-    applied, refused = restart_changes(stored, scene)
-    if refused:
-        return fail(f"--restart {path}: {refused[0].split(':')[0]} cannot change for the cells that already exist "
-                    f"({'; '.join(refused)}); a restart may change only {', '.join(RESTART_CHANGEABLE)} "
-                    f"(docs/checkpoints.md#restart-policy)")
-    for line in applied:
-        log(f"restart: {line} (applied)")
+            meta = ckpt.read_meta(path, comm)
+        except (ckpt.CheckpointError, OSError) as exc:  # its message names the file
+            raise _Refused(f"--restart: {exc}" if str(exc).startswith(str(path)) else f"--restart {path}: {exc}")
+        scene = _restart_scene(args, comm, log, path, meta)
+    except _Refused as exc:
+        if comm.rank == 0:
+            print(f"hpccell: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
     if args.out is None:
         args.out = str(Path(path).resolve().parent.parent)
     args.restart_path = path
     return _run(scene, args, comm, log)
+
+
+def _load(comm, name, overrides, text_of: str | None = None):
+    """Collective. A scene (by name or file, or from TOML text named ``text_of``); _Refused
+    for a bad one."""
+    from hpccell.parallel import on_root
+    from hpccell.scene import SceneError, load_scene, load_scene_text
+    try:
+        if text_of is not None:
+            return on_root(comm, load_scene_text, name, text_of, overrides)
+        return on_root(comm, load_scene, name, overrides)
+    except SceneError as exc:
+        raise _Refused(str(exc)) from None
+
+
+def _restartable(scene):
+    from hpccell.kinds import KINDS, kind_of
+    if not kind_of(scene).restartable:
+        restartable = ", ".join(k.name for k in KINDS.values() if k.restartable)
+        raise _Refused(f"--restart: scene kind {scene.scene.kind!r} writes no checkpoints (only: {restartable})")
+    return scene
+
+
+def _restart_checkpoint(args, comm):
+    """Collective. The checkpoint --restart names: the path, or the newest valid one of
+    the output folder (``latest``)."""
+    from hpccell import checkpoint as ckpt
+    if args.restart != "latest":
+        return args.restart
+    if args.out is None and args.scene is None:
+        raise _Refused("--restart latest needs --out DIR (the run's output folder) or SCENE")
+    folder = Path(args.out) if args.out else Path("out") / _load(comm, args.scene, []).scene.name
+    path = ckpt.latest(folder / "checkpoints", comm)
+    if path is None:
+        raise _Refused(f"--restart latest: no valid checkpoint in {folder / 'checkpoints'}/")
+    return path
+
+
+def _restart_scene(args, comm, log, path, meta):
+    """Collective. The scene the restart runs (SCENE's, or the stored one, with the --set
+    overrides), checked against the stored one by the restart policy; a note per value
+    it changes."""
+    from hpccell.scene import RESTART_CHANGEABLE, restart_changes
+    where = f"the scene stored in {path}"
+    scene = _load(comm, args.scene, args.overrides) if args.scene else \
+        _load(comm, meta["scene"], args.overrides, where)
+    _restartable(scene)
+    applied, refused = restart_changes(_load(comm, meta["scene"], [], where), scene)
+    if refused:
+        raise _Refused(f"--restart {path}: {refused[0].split(':')[0]} cannot change for the cells that already exist "
+                       f"({'; '.join(refused)}); a restart may change only {', '.join(RESTART_CHANGEABLE)} "
+                       f"(docs/checkpoints.md#restart-policy)")
+    for line in applied:
+        log(f"restart: {line} (applied)")
+    return scene
 
 
 def _run(scene, args, comm, log) -> int:
