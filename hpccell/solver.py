@@ -20,6 +20,7 @@ import numpy as np
 from mpi4py import MPI
 
 
+from hpccell.descent import DescentGuard
 from hpccell.petsc import (PETSc, Layout, ensure_petsc_arrays, OptionDefaults, event, get_lag_preconditioner,
                            has_package, release_writers, set_function_domain_error, set_lag_preconditioner)
 from hpccell.problem import Problem
@@ -104,7 +105,19 @@ class NonlinearSolver:
         self._init_cells(cells)
         self._init_matrices(PETSc.Options(prefix))
         self._init_snes(PETSc.Options(prefix), near_null_space)
-        self._init_step_bound(max_step)
+        # the line search's precheck: a descent direction of bounded length (hpccell/descent.py)
+        self.guard = DescentGuard(self, max_step)
+        if self.cells is not None:
+            self.krylov.radius = self.guard.max_step if self.guard.step_mode == "truncate" else np.inf
+
+    @property
+    def n_shifted(self) -> int:
+        """Newton directions replaced by a shifted solve so far."""
+        return self.guard.n_shifted
+
+    @property
+    def max_step(self) -> float:
+        return self.guard.max_step
 
     def _init_cells(self, cells) -> None:
         """Collective. The two-level solver's cell layout and coarse space, for a problem
@@ -183,7 +196,7 @@ class NonlinearSolver:
             set_lag_preconditioner(self.snes, PC_LAG)
         self.pc_setups = 0
         self._near_null = near_null_space
-        self.snes.setLineSearchPreCheck(self._precheck)
+        self.snes.setLineSearchPreCheck(self._precheck)  # DescentGuard.precheck, made in __init__
         self.snes.setFromOptions()
         if self.Pm is not None and not self._pc_tangent_set and self.snes.getKSP().getType() != PETSc.KSP.Type.PYTHON:
             # another linear solver chosen by option (e.g. the direct one): it solves with
@@ -191,35 +204,7 @@ class NonlinearSolver:
             self.Pm.destroy()
             self.Pm, self.pvals, self.pc_tangent = None, None, self.tangent_mode
             self.snes.setJacobian(self._jacobian, self.A, self.A)
-        # the shifted solve of non-descent directions (see _precheck): its own KSP
-        self._shift_ksp = PETSc.KSP().create(comm=layout.petsc_comm)
-        self._shift_ksp.setOptionsPrefix(prefix + "shift_")
-        self._set_default_linear_solver(self._shift_ksp)
-        self._shift_ksp.setFromOptions()
-        self._shifted = None
-        self._y = self.x.duplicate()
-        self.n_shifted = 0
         self._line_energies: list[float] = []
-
-    def _init_step_bound(self, max_step: float) -> None:
-        """The Newton step bound (µm) and what a longer descent step becomes."""
-        prefix = self.prefix
-        # the bound's one channel is the max_step argument (the cluster runs': the scene's
-        # contact.max_step, stored with every checkpoint); it is no PETSc option
-        self.max_step = float(max_step)
-        # a descent step longer than max_step: "scale" it down, or "shift" (solve again
-        # with the Levenberg-Marquardt shift, one factorisation per try)
-        # the two-level solver's default is "scale" (its Newton direction scaled to the
-        # bound), or "truncate" (truncated CG stops on the bound); "shift" refactorises
-        krylov = self.cells is not None and self.snes.getKSP().getType() == PETSc.KSP.Type.PYTHON
-        self.step_mode = PETSc.Options(prefix).getString("newton_max_step_mode", "scale" if krylov else "shift")
-        modes = ("scale", "shift", "truncate") if krylov else ("scale", "shift")
-        if self.step_mode not in modes:
-            raise ValueError(f"-{prefix}newton_max_step_mode: expected {' or '.join(modes)}, got {self.step_mode!r}")
-        self.n_scaled = 0
-        self._last_tau = 1e-3
-        if self.cells is not None:
-            self.krylov.radius = self.max_step if self.step_mode == "truncate" else np.inf
 
     def _configure_ksp(self, ksp: PETSc.KSP) -> None:
         """The default linear solver on ksp: the two-level cell-block preconditioner with
@@ -364,63 +349,8 @@ class NonlinearSolver:
         snes.getKSP().setTolerances(rtol=eta)
 
     def _precheck(self, X, Y, *args) -> bool:
-        """Make the Newton direction a descent direction of the energy, of bounded length.
-
-        SNES passes Y = J⁻¹F (F = ∇E at X) and steps to X − λY. Away from equilibrium the
-        tangent of a pre-stressed body is indefinite along weakly dragged rigid motions
-        (rotation, rolling, sliding between frictionless neighbours); Y can then point
-        uphill, or be huge along a nearly singular mode so that even tiny λ overshoot.
-        In either case solve (J + τ D) Y = F, D = |diag J|, for τ = 1e-3, 1e-2, ... until
-        F·Y > 0 and max |Y| <= max_step (a Levenberg-Marquardt / trust-region shift);
-        The bound is the constructor's ``max_step`` (µm, default: no bound). Collective.
-        """
         self._line_energies = []  # the line search that follows evaluates E(X), then trials
-        F = self.r
-        exact_rows = self._exact_constrained_rows(Y, F)
-        descent = Y.dot(F) > 0.0
-        longest = Y.norm(PETSc.NormType.NORM_INFINITY)
-        if descent and longest <= self.max_step:
-            return exact_rows
-        if descent and self.step_mode == "scale":  # a descent direction, only too long: shorten it
-            Y.scale(self.max_step / longest)
-            self.n_scaled += 1
-            return True
-        if self._shifted is None:
-            self._shifted = self.A.duplicate(copy=False)
-        d = self.A.getDiagonal()
-        d.abs()
-        # start a decade below the shift that worked last (a trust region remembers its
-        # radius): fewer factorisations when every step of a solve needs one
-        tau = max(1e-3, 0.1 * self._last_tau) if self.n_shifted else 1e-3
-        for _ in range(14):
-            self.A.copy(self._shifted, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-            dd = d.copy()
-            dd.scale(tau)
-            self._shifted.setDiagonal(dd, addv=PETSc.InsertMode.ADD_VALUES)
-            self._shift_ksp.setOperators(self._shifted)
-            self._shift_ksp.solve(F, self._y)
-            if self._y.dot(F) > 0.0 and self._y.norm(PETSc.NormType.NORM_INFINITY) <= self.max_step:
-                self._y.copy(Y)
-                self.n_shifted += 1
-                self._last_tau = tau
-                return True
-            tau *= 10.0
-        return False
-
-    def _exact_constrained_rows(self, Y, F) -> bool:
-        """Collective. The constrained DOFs' rows of J are the identity, so their exact
-        Newton step is F there (x − x̄). An iterative solve leaves round-off of the order
-        of rtol·‖F‖ in them (the coarse space couples every DOF of a cell): put the exact
-        value back. Otherwise the constrained DOFs drift off x̄ by that round-off, and
-        near convergence the work of their reaction forces along the drift outweighs
-        the energy decrease of the free DOFs: the line search stalls at a residual that
-        depends on the rank count. True when any rank has constrained DOFs."""
-        fixed = self.problem.fixed_dofs
-        if self.mpi.allreduce(len(fixed), op=MPI.MAX) == 0:
-            return False
-        if len(fixed):
-            Y.getArray()[fixed] = F.getArray(readonly=True)[fixed]
-        return True
+        return self.guard.precheck(Y)
 
     def reset_pattern(self, exchange=None) -> None:
         """Collective. A new Jacobian matrix for the problem's rebuilt pattern (and the
@@ -453,11 +383,8 @@ class NonlinearSolver:
             ksp.destroy()  # the SNES holds its reference
         else:
             self.snes.getKSP().reset()
-        self._shift_ksp.reset()
+        self.guard.reset()
         old.destroy()
-        if self._shifted is not None:
-            self._shifted.destroy()
-            self._shifted = None
 
     # -- solve --------------------------------------------------------------------------
     def set_near_null_space(self, x_local: np.ndarray) -> None:
@@ -519,7 +446,9 @@ class NonlinearSolver:
         if getattr(self, "prolongation", None) is not None:
             self.prolongation.destroy()
         # (getattr: also a solver whose construction failed half-way)
-        for name in ("snes", "_shift_ksp", "_shifted", "_y", "A", "Pm", "x", "r"):
+        if getattr(self, "guard", None) is not None:
+            self.guard.destroy()
+        for name in ("snes", "A", "Pm", "x", "r"):
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.destroy()
@@ -529,8 +458,7 @@ class NonlinearSolver:
         # on it, about 0.1 MB per cell for every solver a growing cluster built (one per
         # division tick: 2.4 GB per rank at 538 cells). Drop them now.
         for name in ("problem", "layout", "exchange", "cells", "prolongation", "krylov", "blocks", "vals",
-                     "pvals", "_pattern", "_x_loc", "_r_loc", "_energy_cache", "snes", "_shift_ksp",
-                     "_shifted", "_y", "A", "Pm", "x", "r"):
+                     "pvals", "_pattern", "_x_loc", "_r_loc", "_energy_cache", "snes", "guard", "A", "Pm", "x", "r"):
             if name in self.__dict__:
                 setattr(self, name, None)
 
