@@ -322,23 +322,6 @@ class ClusterRun(QuasiStaticRun):
             return not moved
         return self.sets.accept(x_new)
 
-    # counts of the frozen formulation's set control (the run's summaries report them)
-    @property
-    def active_set_resolves(self) -> int:
-        return self.sets.resolves
-
-    @property
-    def active_set_accepted(self) -> int:
-        return self.sets.accepted
-
-    @property
-    def cycle_accepted(self) -> int:
-        return self.sets.cycle_accepted
-
-    @property
-    def cycle_gap_max(self) -> float:
-        return self.sets.cycle_gap_max
-
     # -- measurements ---------------------------------------------------------------------
     def cell_rows(self, cell_id: int) -> np.ndarray:
         """Local (own or ghost) node rows of a cell on this rank (ghost: surface only)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from mpi4py import MPI
 
-from hpccell.petsc import PETSc
+from hpccell.petsc import PETSc, set_direct_solver
 
 
 class DescentGuard:
@@ -31,7 +31,7 @@ class DescentGuard:
         # the shifted solve of non-descent directions: its own KSP
         self.ksp = PETSc.KSP().create(comm=solver.layout.petsc_comm)
         self.ksp.setOptionsPrefix(prefix + "shift_")
-        solver._set_default_linear_solver(self.ksp)
+        set_direct_solver(self.ksp, solver.defaults, solver.mpi.size == 1)
         self.ksp.setFromOptions()
         self.shifted = None  # J + τ D, made at the first shift
         self.y = solver.x.duplicate()

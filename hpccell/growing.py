@@ -30,14 +30,13 @@ from hpccell.cells import CellStore, pack_history
 from hpccell.cluster import ClusterRun, place_cells
 from hpccell.confinement import MAX_SHELL_CORRECTIONS, ServoShell, shell_pressure
 from hpccell.parallel import Log
-from hpccell.progress import growth_eta
 from hpccell.physics.base import TermContext
 from hpccell.physics.growth import growth_factor
 from hpccell.growth_outputs import GrowthOutputs
-from hpccell.population import Population, daughter_packs
+from hpccell.population import Population, cluster_stats, daughter_packs
 from hpccell.runstate import Resume
 from hpccell.scene import Scene
-from hpccell.simulation import StepFailure, failure_reason
+from hpccell.simulation import StepFailure
 from hpccell.stepper import (AdaptiveControl, CheckpointAndStop, Clock, Rebalance, StepLine, StepReport,
                              StopRequests, SurfacesEvery)
 
@@ -228,25 +227,6 @@ class GrowingClusterRun(ClusterRun):
         return len(all_div) + len(all_die)
 
     # -- measurements ---------------------------------------------------------------------
-    def cluster_stats(self, cell_p: np.ndarray):
-        """Collective. (mean, max pressure, cluster radius, quiescent count, all cell
-        pressures and centre distances on rank 0)."""
-        st = self.store
-        cen = np.array([st.x[st.node_ptr[c]:st.node_ptr[c + 1]].mean(axis=0) for c in range(st.n_cells)]) \
-            if st.n_cells else np.empty((0, 3))
-        rad = np.array([np.linalg.norm(st.x[st.node_ptr[c]:st.node_ptr[c + 1]] - cen[c], axis=1).max()
-                        for c in range(st.n_cells)]) if st.n_cells else np.empty(0)
-        parts = self.comm.gather((cen, rad, cell_p, int((st.phase == lc.QUIESCENT).sum())), root=0)
-        out = None
-        if self.comm.rank == 0:
-            C = np.concatenate([p[0] for p in parts])
-            r = np.concatenate([p[1] for p in parts])
-            P = np.concatenate([p[2] for p in parts])
-            mid = C.mean(axis=0)
-            dist = np.linalg.norm(C - mid, axis=1)
-            out = (float(P.mean()), float(P.max()), float((dist + r).max()), sum(p[3] for p in parts), P, dist)
-        return self.comm.bcast(out, root=0)
-
     def surface_cell_fields(self) -> dict:
         """The ParaView output's per-cell age and phase (index into cells.PHASES)."""
         return {"age_h": self.store.age.copy(), "phase": self.store.phase.astype(np.int64)}
@@ -278,13 +258,7 @@ class GrowingClusterRun(ClusterRun):
         self.series, self.surfaces = self.outputs.open(writers, state)
         doubling = self._doubling_time()
         self._rate = np.log(2.0) / doubling if doubling else 0.0
-        self.log(f"{sc.scene.name}: {self.n_cells_total} cell(s) of {self.quality}; division hazard above "
-                 f"a_min = {self.rates.min_age:g} h ({self.rates.cycle}), "
-                 + (f"implied doubling time {doubling:.1f} h; " if doubling is not None
-                    else "no divisions (division_rate = 0); ")
-                 + f"{self.comm.size} rank(s); to t = {T.end:g} h"
-                 + (f"; restarted from {resume.path} (t = {state.clock.t:g} h, step {state.clock.step}, written "
-                    f"on {resume.n_ranks_written} rank(s))" if resume else ""))
+        self.log(self.outputs.header(doubling, resume))
         self._wall0 = time.perf_counter() - (state.wall_s if state else 0.0)
         self.clock = replace(state.clock) if state else Clock(0.0, T.dt, 0, 0)
         self.control = AdaptiveControl(T)
@@ -331,7 +305,7 @@ class GrowingClusterRun(ClusterRun):
             if x_new is not None:
                 break
             if control.exhausted(step):
-                raise self._step_failure(res, step)
+                raise StepFailure(self.outputs.failure(res, step))
             control.rejected(clock, step)
         k += 1
         self._last = (self.store.x.copy(), step)
@@ -341,7 +315,7 @@ class GrowingClusterRun(ClusterRun):
         self.store.g[:] = self._g_trial
         t += step
         _, cell_p = self.pressures()
-        mean_p, max_p, radius, n_q, _, _ = self.cluster_stats(cell_p)
+        mean_p, max_p, radius, n_q, _, _ = cluster_stats(self.comm, self.store, cell_p)
         ticked = abs(t - t_decide) <= 1e-9 * max(1.0, t_decide)
         if ticked:
             # decisions on a fixed clock, keyed by its tick: the event history does not
@@ -365,39 +339,8 @@ class GrowingClusterRun(ClusterRun):
         control.accepted(clock, res.max_solve_its)
         return StepReport(k, t, step, spent, attempts, ticked, row)
 
-    def _step_failure(self, res, step: float) -> StepFailure:
-        """The StepFailure of an attempt that cannot be halved again, after a checkpoint of
-        the last accepted state: names the step, the reason, the highest pressures and the
-        cells just born."""
-        t, k = self.clock.t, self.clock.step
-        # the accepted state's pressures (the failed trial set the growth)
-        self.elastic.set_growth(self.store.per_tet(self.store.g))
-        _, cell_p = self.pressures()
-        ids = self.comm.allgather(list(zip(cell_p.tolist(), self.store.ids.tolist())))
-        worst = sorted((p for q in ids for p in q), reverse=True)[:3]
-        born = sorted(i for i, r in self.pop.lineage.items() if r[1] >= 0 and abs(r[2] - t) < 1e-9)
-        msg = (f"step {k + 1} (t = {t:.6g} h): the solver failed ({failure_reason(res)}) "
-               f"at Δt = {step:.3g} h < 2 time.dt_min; highest pressures: "
-               + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst)
-               + (f"; cells just born (at t = {t:g} h): {', '.join(map(str, born))}" if born else ""))
-        path = self.write_checkpoint(self.clock, self.wall(), self.surfaces)
-        if path is not None:
-            msg += f"; the last accepted state is in {path}"
-        return StepFailure(msg)
-
     def log_step(self, report: StepReport) -> None:
-        """The step line."""
-        T = self.scene.time
-        shell = ""
-        if self._p_shell is not None:
-            shell = f"  shell {self._p_shell:6.3f} kPa"
-            if self.scene.confinement.pressure > 0:
-                shell += f" (target {self.servo.target:.3g})"
-        n_q, wall = report.row[4], report.row[9]
-        eta = growth_eta(self.series_rows, T.end, self._rate)
-        self.log(f"step {report.step:5d}  cells {self.n_cells_total:5d}  t = {report.t:7.2f} h  "
-                 f"Δt = {report.dt:.3g} h  its {report.newton_its:3d}  p max {self._max_p:6.2f} kPa{shell}  "
-                 f"quiescent {n_q:4d}  wall {wall:7.1f} s  ETA {eta:6.0f} s")
+        self.log(self.outputs.step_line(report))
 
     def finish(self, best_effort: bool = False) -> None:
         """Collective. Close the outputs (series, lineage, confinement rows) and restore

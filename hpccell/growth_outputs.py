@@ -13,7 +13,9 @@ from hpccell import checkpoint as ckpt
 from hpccell.cells import CellStore
 from hpccell.parallel import agreed_write, on_root
 from hpccell.petsc import event
+from hpccell.progress import growth_eta
 from hpccell.runstate import GrowthState
+from hpccell.simulation import failure_reason
 from hpccell.stepper import Clock
 
 SERIES_COLUMNS = ("time", "n_cells", "n_divisions", "n_deaths", "n_quiescent", "radius_um", "mean_pressure_kPa",
@@ -25,6 +27,54 @@ class GrowthOutputs:
 
     def __init__(self, run):
         self.run = run
+
+    def header(self, doubling: float | None, resume) -> str:
+        """The run's first line: the cells, the hazards, the ranks, the end, the checkpoint
+        it continues (``resume``, or None)."""
+        run = self.run
+        state = resume.state if resume is not None else None
+        return (f"{run.scene.scene.name}: {run.n_cells_total} cell(s) of {run.quality}; division hazard above "
+                f"a_min = {run.rates.min_age:g} h ({run.rates.cycle}), "
+                + (f"implied doubling time {doubling:.1f} h; " if doubling is not None
+                   else "no divisions (division_rate = 0); ")
+                + f"{run.comm.size} rank(s); to t = {run.scene.time.end:g} h"
+                + (f"; restarted from {resume.path} (t = {state.clock.t:g} h, step {state.clock.step}, written "
+                   f"on {resume.n_ranks_written} rank(s))" if resume else ""))
+
+    def step_line(self, report) -> str:
+        """The progress line of an accepted step (its StepReport)."""
+        run = self.run
+        shell = ""
+        if run._p_shell is not None:
+            shell = f"  shell {run._p_shell:6.3f} kPa"
+            if run.servo is not None:
+                shell += f" (target {run.servo.target:.3g})"
+        n_q, wall = report.row[4], report.row[9]
+        eta = growth_eta(run.series_rows, run.scene.time.end, run._rate)
+        return (f"step {report.step:5d}  cells {run.n_cells_total:5d}  t = {report.t:7.2f} h  "
+                f"Δt = {report.dt:.3g} h  its {report.newton_its:3d}  p max {run._max_p:6.2f} kPa{shell}  "
+                f"quiescent {n_q:4d}  wall {wall:7.1f} s  ETA {eta:6.0f} s")
+
+    def failure(self, res, step: float) -> str:
+        """Collective. The StepFailure's message for an attempt that cannot be halved
+        again, after a checkpoint of the last accepted state: the step, the reason, the
+        highest pressures, the cells just born and the checkpoint."""
+        run = self.run
+        t, k = run.clock.t, run.clock.step
+        # the accepted state's pressures (the failed trial set the growth)
+        run.elastic.set_growth(run.store.per_tet(run.store.g))
+        _, cell_p = run.pressures()
+        ids = run.comm.allgather(list(zip(cell_p.tolist(), run.store.ids.tolist())))
+        worst = sorted((p for q in ids for p in q), reverse=True)[:3]
+        born = sorted(i for i, r in run.pop.lineage.items() if r[1] >= 0 and abs(r[2] - t) < 1e-9)
+        msg = (f"step {k + 1} (t = {t:.6g} h): the solver failed ({failure_reason(res)}) "
+               f"at Δt = {step:.3g} h < 2 time.dt_min; highest pressures: "
+               + ", ".join(f"cell {i} {p:.3g} kPa" for p, i in worst)
+               + (f"; cells just born (at t = {t:g} h): {', '.join(map(str, born))}" if born else ""))
+        path = self.checkpoint(run.clock, run.wall(), run.surfaces)
+        if path is not None:
+            msg += f"; the last accepted state is in {path}"
+        return msg
 
     def open(self, writers: bool, state):
         """The series and ParaView writers; after a restart (``state``, the checkpoint's)
@@ -136,9 +186,9 @@ class GrowthOutputs:
                 "implied_doubling_time_h": run._doubling_time(),
                 "wall_s": rows[-1][-1] if rows else 0.0, "migrations": run.migrations,
                 "contact_formulation": run.scene.contact.formulation,
-                "active_set_resolves": run.active_set_resolves, "skin_resolves": run.skin_resolves,
-                "active_sets_accepted": run.active_set_accepted, "cycling_sets_accepted": run.cycle_accepted,
-                "cycling_gap_max_nN": run.cycle_gap_max,
+                "active_set_resolves": run.sets.resolves, "skin_resolves": run.skin_resolves,
+                "active_sets_accepted": run.sets.accepted, "cycling_sets_accepted": run.sets.cycle_accepted,
+                "cycling_gap_max_nN": run.sets.cycle_gap_max,
                 "shell_pressure_kPa": run.shell_pressure(), "stopped_by": getattr(run, "stopped_by", None),
                 "external_pressure_kPa": run.scene.confinement.pressure,
                 "shell_pressure_mean_kPa": self._mean_shell_pressure()}

@@ -95,7 +95,8 @@ def _plot_loading(run, out: Path) -> None:
 
 def _plot_cluster(run, out: Path) -> None:
     _, cell_p = run.pressures()
-    stats = run.cluster_stats(cell_p)  # collective
+    from hpccell.population import cluster_stats
+    stats = cluster_stats(run.comm, run.store, cell_p)  # collective
     if run.series_rows:
         agreed_write(run.comm, lambda: _draw_growth(run, out, stats), out / "growth.png", "plot")
 

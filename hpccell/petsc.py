@@ -490,6 +490,42 @@ def has_package(name: str) -> bool:
         return False
 
 
+def set_direct_solver(ksp: PETSc.KSP, defaults: OptionDefaults, serial: bool) -> None:
+    """MUMPS' symmetric LDLᵀ factorisation where PETSc has MUMPS: the fastest in
+    docs/solvers.md's table (26-31 % below MUMPS LU). The tangent is the symmetric
+    Hessian of the energy; MUMPS' pivoting LDLᵀ also handles it when indefinite.
+
+    Without MUMPS: PETSc's own LU in serial (``serial``), SuperLU_DIST in parallel, else
+    block Jacobi with LU blocks (feature detection, not version checks). ``defaults``: the
+    solver's OptionDefaults, which hold the MUMPS settings under the KSP's prefix for the
+    solver's lifetime.
+    """
+    ksp.setType("preonly")
+    pc = ksp.getPC()
+    if has_package("mumps"):
+        pc.setType("cholesky")
+        pc.setFactorSolverType("mumps")
+        # defaults under the KSP's prefix, for this solver's lifetime (OptionDefaults):
+        # * MUMPS also when an option changes only the PC type (-pc_type lu): PETSc
+        #   would otherwise fall back to its own, much slower factorisation
+        # * null-pivot detection (ICNTL 24): the tangent of loosely held cells (just
+        #   after a division) can be singular to round-off; without it parallel LDLᵀ
+        #   stops with DIVERGED_LINEAR_SOLVE (a 16-cell cluster on 2 ranks at 46.5 h)
+        # * 200 % more working space than MUMPS' estimate (ICNTL 14): the pivoting LDLᵀ
+        #   of an indefinite tangent delays pivots beyond it, and the factorisation then
+        #   stops (a 51-cell cluster on 2 ranks at t = 64.5 h; with 200 it goes on)
+        defaults.set(ksp.getOptionsPrefix() or "", {"pc_factor_mat_solver_type": "mumps",
+                                                         "mat_mumps_icntl_24": 1, "mat_mumps_icntl_14": 200})
+    elif serial:
+        pc.setType("lu")
+    elif has_package("superlu_dist"):
+        pc.setType("lu")
+        pc.setFactorSolverType("superlu_dist")
+    else:  # pragma: no cover - PETSc without parallel direct solvers
+        ksp.setType("gmres")
+        pc.setType("bjacobi")
+
+
 # -- the options the user gave -------------------------------------------------------------
 #: hpccell's own solver options (hpccell/solver.py) and what each takes: a type, or the
 #: tuple of its words

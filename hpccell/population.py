@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from hpccell import lifecycle as lc
 
 
@@ -68,3 +70,24 @@ def daughter_packs(scene, store, c: int, ids: tuple, fill: float, key: tuple, to
                       "sets": m.node_sets, "age": 0.0, "g": 1.0, "phase": lc.GROWING,
                       "lam": float(store.lam[c]), "mu": float(store.mu[c])})
     return packs
+
+
+def cluster_stats(comm, store, cell_p: np.ndarray):
+    """Collective. (mean, max pressure, cluster radius, quiescent count, all cell
+    pressures and centre distances on rank 0) of the cells of every rank's ``store``
+    with their mean pressures ``cell_p``."""
+    st = store
+    cen = np.array([st.x[st.node_ptr[c]:st.node_ptr[c + 1]].mean(axis=0) for c in range(st.n_cells)]) \
+        if st.n_cells else np.empty((0, 3))
+    rad = np.array([np.linalg.norm(st.x[st.node_ptr[c]:st.node_ptr[c + 1]] - cen[c], axis=1).max()
+                    for c in range(st.n_cells)]) if st.n_cells else np.empty(0)
+    parts = comm.gather((cen, rad, cell_p, int((st.phase == lc.QUIESCENT).sum())), root=0)
+    out = None
+    if comm.rank == 0:
+        C = np.concatenate([p[0] for p in parts])
+        r = np.concatenate([p[1] for p in parts])
+        P = np.concatenate([p[2] for p in parts])
+        mid = C.mean(axis=0)
+        dist = np.linalg.norm(C - mid, axis=1)
+        out = (float(P.mean()), float(P.max()), float((dist + r).max()), sum(p[3] for p in parts), P, dist)
+    return comm.bcast(out, root=0)

@@ -22,7 +22,7 @@ from mpi4py import MPI
 
 from hpccell.descent import DescentGuard
 from hpccell.petsc import (PETSc, Layout, ensure_petsc_arrays, OptionDefaults, event, get_lag_preconditioner,
-                           has_package, release_writers, set_function_domain_error, set_lag_preconditioner)
+                           release_writers, set_direct_solver, set_function_domain_error, set_lag_preconditioner)
 from hpccell.problem import Problem
 
 _MPI_MAX = MPI.MAX
@@ -210,7 +210,7 @@ class NonlinearSolver:
         """The default linear solver on ksp: the two-level cell-block preconditioner with
         truncated CG for a problem of cells, else the direct solver (options may change
         either before setFromOptions)."""
-        self._set_default_linear_solver(ksp)
+        set_direct_solver(ksp, self.defaults, self.mpi.size == 1)
         if self.cells is not None:
             from hpccell import cellpc
             self.blocks = cellpc.configure_two_level(ksp, self.cells, self.prolongation, self.krylov, self.defaults)
@@ -223,40 +223,6 @@ class NonlinearSolver:
             return {}
         return {"krylov_exits": dict(self.krylov.exits),
                 "blocks_clamped": 0 if self.blocks is None else self.blocks.clamped}
-
-    # -- defaults -------------------------------------------------------------------
-    def _set_default_linear_solver(self, ksp: PETSc.KSP) -> None:
-        """MUMPS' symmetric LDLᵀ factorisation where PETSc has MUMPS: the fastest in
-        docs/solvers.md's table (26-31 % below MUMPS LU). The tangent is the symmetric
-        Hessian of the energy; MUMPS' pivoting LDLᵀ also handles it when indefinite.
-
-        Without MUMPS: PETSc's own LU in serial, SuperLU_DIST in parallel, else
-        block Jacobi with LU blocks (feature detection, not version checks).
-        """
-        ksp.setType("preonly")
-        pc = ksp.getPC()
-        if has_package("mumps"):
-            pc.setType("cholesky")
-            pc.setFactorSolverType("mumps")
-            # defaults under the KSP's prefix, for this solver's lifetime (OptionDefaults):
-            # * MUMPS also when an option changes only the PC type (-pc_type lu): PETSc
-            #   would otherwise fall back to its own, much slower factorisation
-            # * null-pivot detection (ICNTL 24): the tangent of loosely held cells (just
-            #   after a division) can be singular to round-off; without it parallel LDLᵀ
-            #   stops with DIVERGED_LINEAR_SOLVE (a 16-cell cluster on 2 ranks at 46.5 h)
-            # * 200 % more working space than MUMPS' estimate (ICNTL 14): the pivoting LDLᵀ
-            #   of an indefinite tangent delays pivots beyond it, and the factorisation then
-            #   stops (a 51-cell cluster on 2 ranks at t = 64.5 h; with 200 it goes on)
-            self.defaults.set(ksp.getOptionsPrefix() or "", {"pc_factor_mat_solver_type": "mumps",
-                                                             "mat_mumps_icntl_24": 1, "mat_mumps_icntl_14": 200})
-        elif self.mpi.size == 1:
-            pc.setType("lu")
-        elif has_package("superlu_dist"):
-            pc.setType("lu")
-            pc.setFactorSolverType("superlu_dist")
-        else:  # pragma: no cover - PETSc without parallel direct solvers
-            ksp.setType("gmres")
-            pc.setType("bjacobi")
 
     # -- callbacks (collective) -------------------------------------------------------
     def _local(self, X: PETSc.Vec) -> np.ndarray:

@@ -158,5 +158,5 @@ class TwoCellRun(ClusterRun):
                 "step_cuts": int(sum(r.cuts for r in self.records)),
                 "neighbour_list_builds": self.list_builds,
                 "pattern_builds": self.problem.pattern_builds, "search_s": self.search_time,
-                "active_set_resolves": self.active_set_resolves,
+                "active_set_resolves": self.sets.resolves,
                 "wall_s": self.records[-1].wall if self.records else 0.0}

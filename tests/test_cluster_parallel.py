@@ -101,11 +101,11 @@ def test_cell_migrating_mid_run_changes_nothing():
 def test_repartition_restores_balance_after_a_pile_up():
     run = LatticeRun(load_scene("lattice", ["lattice.n=2", "loading.steps=1", "output.every=0"]), WORLD)
     try:
-        run.migrate(np.zeros(run.store.n_cells, np.int64))  # everything onto rank 0
+        run.balancer.migrate(np.zeros(run.store.n_cells, np.int64))  # everything onto rank 0
         assert WORLD.allgather(run.store.n_cells)[1:] == [0] * (WORLD.size - 1)
-        assert run.load_imbalance() == pytest.approx(WORLD.size)
-        moved = run.repartition()
-        assert moved > 0 and run.load_imbalance() < 1.6
+        assert run.balancer.imbalance() == pytest.approx(WORLD.size)
+        moved = run.balancer.repartition()
+        assert moved > 0 and run.balancer.imbalance() < 1.6
         run.run(writers=False)  # and the run goes on on the new partition
         assert run.records and run.records[-1].newton_its > 0
     finally:
@@ -126,7 +126,7 @@ def _growing(comm, overrides=GROWING, mechanics=False):
             _, cell_p = run.pressures()
             p = {i: v for d in comm.allgather(dict(zip(run.store.ids.tolist(), cell_p.tolist()))) for i, v in d.items()}
             out += [np.array([r[:-1] for r in run.series_rows]), _positions(run), np.array([p[i] for i in sorted(p)]),
-                    (run.active_set_accepted, run.cycle_accepted)]
+                    (run.sets.accepted, run.sets.cycle_accepted)]
         return out
     finally:
         run.destroy()
@@ -181,8 +181,8 @@ def _pressed(comm, formulation="smooth"):
     run = GrowingClusterRun(sc, comm)
     try:
         events = run.run(writers=False)
-        return [list(e[:4]) for e in events], [r[:3] for r in run.servo.rows], (run.active_set_accepted,
-                                                                                run.cycle_accepted)
+        return [list(e[:4]) for e in events], [r[:3] for r in run.servo.rows], (run.sets.accepted,
+                                                                                run.sets.cycle_accepted)
     finally:
         run.destroy()
 

@@ -13,16 +13,22 @@ sys.path.insert(0, str(ROOT / "scripts"))
 from _benchlib import mpirun_cmd, mpirun_env  # noqa: E402
 
 
+def _two_ranks_to_10h(out, **hook):
+    """The cluster scene on 2 ranks to 10 h, checkpoints every 2 steps, with the test hook
+    ``hook`` (NAME=VALUE) passed to the ranks; (the completed process, its seconds)."""
+    (name, value), = hook.items()
+    env = dict(mpirun_env(), PYTHONPATH=str(ROOT), **{name: value})
+    t0 = time.time()
+    r = subprocess.run(mpirun_cmd(2) + ["-x", name, "-x", "PYTHONPATH", sys.executable, "-m", "hpccell.cli", "run",
+                                        "cluster", "--out", str(out), "--set", "time.end=10", "--set",
+                                        "checkpoint.every=2", "--set", "output.every=0", "--quiet"],
+                       capture_output=True, text=True, timeout=240, env=env)
+    return r, time.time() - t0
+
+
 def test_a_full_disk_at_a_two_rank_checkpoint_ends_the_job_with_one_line(tmp_path):
     out = tmp_path / "run"
-    env = dict(mpirun_env(), PYTHONPATH=str(ROOT), HPCCELL_TEST_DISK_FULL="checkpoint:2")
-    t0 = time.time()
-    r = subprocess.run(mpirun_cmd(2) + ["-x", "HPCCELL_TEST_DISK_FULL", "-x", "PYTHONPATH", sys.executable,
-                                        "-m", "hpccell.cli", "run", "cluster", "--out", str(out), "--set",
-                                        "time.end=10", "--set", "checkpoint.every=2", "--set", "output.every=0",
-                                        "--quiet"],
-                       capture_output=True, text=True, timeout=240, env=env)
-    took = time.time() - t0
+    r, took = _two_ranks_to_10h(out, HPCCELL_TEST_DISK_FULL="checkpoint:2")
     assert r.returncode == 5, r.stderr[-3000:]
     assert "Traceback" not in r.stderr and "PETSC ERROR" not in r.stderr
     lines = [x for x in r.stderr.splitlines() if x.startswith("hpccell: error:")]
@@ -75,14 +81,7 @@ def test_an_exception_on_one_rank_aborts_the_job_with_one_line(tmp_path):
     with status 6 (MPI_Abort's code, which mpirun returns), one line naming the rank, the
     error, the traceback file and the last valid checkpoint, and that checkpoint restarts."""
     out = tmp_path / "run"
-    env = dict(mpirun_env(), PYTHONPATH=str(ROOT), HPCCELL_TEST_RAISE="1:5")
-    t0 = time.time()
-    r = subprocess.run(mpirun_cmd(2) + ["-x", "HPCCELL_TEST_RAISE", "-x", "PYTHONPATH", sys.executable,
-                                        "-m", "hpccell.cli", "run", "cluster", "--out", str(out), "--set",
-                                        "time.end=10", "--set", "checkpoint.every=2", "--set", "output.every=0",
-                                        "--quiet"],
-                       capture_output=True, text=True, timeout=240, env=env)
-    took = time.time() - t0
+    r, took = _two_ranks_to_10h(out, HPCCELL_TEST_RAISE="1:5")
     assert r.returncode == 6, r.stderr[-3000:]
     assert "Traceback" not in r.stderr
     lines = [x for x in r.stderr.splitlines() if x.startswith("hpccell: error:")]

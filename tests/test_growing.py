@@ -122,7 +122,7 @@ def test_smooth_contact_grows_a_cluster_without_active_set_resolves():
             run.run(writers=False)
             st = run.store
             centres = {int(i): st.x[st.node_ptr[c]:st.node_ptr[c + 1]].mean(axis=0) for c, i in enumerate(st.ids)}
-            out[form] = (run.active_set_resolves, run.active_set_accepted + run.cycle_accepted, centres,
+            out[form] = (run.sets.resolves, run.sets.accepted + run.sets.cycle_accepted, centres,
                          sum(r[8] for r in run.series_rows))
         finally:
             run.destroy()
