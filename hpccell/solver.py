@@ -83,6 +83,42 @@ def _destroy_live() -> None:
         PETSc.garbage_cleanup()
 
 
+class EisenstatWalker:
+    """Inexact Newton for the two-level solver: the linear tolerance of each Newton
+    iteration follows the residual (``-newton_ksp_ew``, on by default; its bounds
+    ``-newton_ksp_ew_rtol_max``, ``-newton_ksp_ew_finish``). PETSc's own -snes_ksp_ew is
+    attached at SNES set-up to a KSP that a pattern rebuild replaces, hence this one."""
+
+    def __init__(self, rtol_max: float, finish: float):
+        self.rtol_max, self.finish = float(rtol_max), float(finish)
+        self.last = (np.nan, np.nan)  # (‖F‖, η) of the last Newton iteration
+
+    def set_tolerance(self, snes) -> None:
+        """Eisenstat-Walker's choice 2 (PETSc's defaults): η₀ = 0.3, then
+        η_k = (‖F_k‖/‖F_k−1‖)^α, α = (1 + √5)/2, kept ≥ η_k−1^α when that exceeds 0.1,
+        at most ``rtol_max`` and at least cellpc.LINEAR_RTOL, which it is once
+        ‖F‖ ≤ ``finish`` times the absolute tolerance; set on the SNES's KSP. The norms
+        are global reductions, so every rank sets the same tolerance."""
+        from hpccell.cellpc import LINEAR_RTOL
+        fnorm = float(snes.getFunctionNorm())
+        its = snes.getIterationNumber()
+        prev_f, prev_eta = self.last
+        alpha = 0.5 * (1.0 + np.sqrt(5.0))
+        if its == 0 or not np.isfinite(prev_f) or prev_f <= 0.0:
+            eta = self.rtol_max
+        else:
+            eta = (fnorm / prev_f) ** alpha
+            guard = prev_eta ** alpha
+            if guard > 0.1:
+                eta = max(eta, guard)
+            eta = min(eta, self.rtol_max)
+        eta = max(eta, LINEAR_RTOL)
+        if fnorm <= self.finish * snes.getTolerances()[1]:
+            eta = LINEAR_RTOL
+        self.last = (fnorm, eta)
+        snes.getKSP().setTolerances(rtol=eta)
+
+
 class NonlinearSolver:
     """Owns the SNES, its KSP/PC and the Jacobian; ``problem`` supplies local physics.
 
@@ -185,10 +221,9 @@ class NonlinearSolver:
         # KSP that a pattern rebuild replaces), and the last steps, below EW_FINISH times
         # the absolute tolerance, are exact ones at cellpc.LINEAR_RTOL, so that rank
         # counts end on the same converged state to round-off
-        self.ew = self.cells is not None and opts.getBool("newton_ksp_ew", True)
-        self._ew_last = (np.nan, np.nan)
-        self.ew_max = opts.getReal("newton_ksp_ew_rtol_max", EW_RTOL_MAX)
-        self.ew_finish = opts.getReal("newton_ksp_ew_finish", EW_FINISH)
+        self.ew = EisenstatWalker(opts.getReal("newton_ksp_ew_rtol_max", EW_RTOL_MAX),
+                                  opts.getReal("newton_ksp_ew_finish", EW_FINISH)) \
+            if self.cells is not None and opts.getBool("newton_ksp_ew", True) else None
         # the preconditioner rebuilt at every PC_LAG-th Newton iteration of a solve
         # (PETSc's -snes_lag_preconditioner, which overrides it; _jacobian then keeps the
         # two-level solver's coarse space with the set-up it belongs to)
@@ -285,34 +320,8 @@ class NonlinearSolver:
                 self.cells.x = x_own
                 self.prolongation.update(x_own)
                 self.pc_setups += 1
-        if self.ew:
-            self._set_ew_tolerance(snes)
-
-    def _set_ew_tolerance(self, snes) -> None:
-        """Eisenstat-Walker's choice 2 (PETSc's defaults): η₀ = 0.3, then
-        η_k = (‖F_k‖/‖F_k−1‖)^α, α = (1 + √5)/2, kept ≥ η_k−1^α when that exceeds 0.1,
-        at most ``-newton_ksp_ew_rtol_max`` (EW_RTOL_MAX) and at least
-        cellpc.LINEAR_RTOL, which it is once ‖F‖ ≤ ``-newton_ksp_ew_finish`` (EW_FINISH)
-        times the absolute tolerance. The norms are global reductions, so every rank sets
-        the same tolerance."""
-        from hpccell.cellpc import LINEAR_RTOL
-        fnorm = float(snes.getFunctionNorm())
-        its = snes.getIterationNumber()
-        prev_f, prev_eta = self._ew_last
-        alpha = 0.5 * (1.0 + np.sqrt(5.0))
-        if its == 0 or not np.isfinite(prev_f) or prev_f <= 0.0:
-            eta = self.ew_max
-        else:
-            eta = (fnorm / prev_f) ** alpha
-            guard = prev_eta ** alpha
-            if guard > 0.1:
-                eta = max(eta, guard)
-            eta = min(eta, self.ew_max)
-        eta = max(eta, LINEAR_RTOL)
-        if fnorm <= self.ew_finish * snes.getTolerances()[1]:
-            eta = LINEAR_RTOL
-        self._ew_last = (fnorm, eta)
-        snes.getKSP().setTolerances(rtol=eta)
+        if self.ew is not None:
+            self.ew.set_tolerance(snes)
 
     def _precheck(self, X, Y, *args) -> bool:
         self._line_energies = []  # the line search that follows evaluates E(X), then trials
