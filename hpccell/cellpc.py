@@ -369,12 +369,7 @@ class TruncatedCG:
         mpi = b.getComm().tompi4py()
         x.set(0.0)
         b.copy(r)
-        if reuse_z0:  # M⁻¹b, kept by the attempt before
-            z0.copy(z)
-        else:
-            pc.apply(r, z)
-            if keep_z0:
-                z.copy(z0)
+        _preconditioned(pc, r, z, z0, keep_z0, reuse_z0)
         z.copy(p)
         rz = r.dot(z)
         rnorm = r.norm()
@@ -403,15 +398,12 @@ class TruncatedCG:
                 exit = "negative_curvature"
                 break
             alpha = rz / pq
-            if np.isfinite(R):
-                xa, pa = x.getArray(readonly=True), p.getArray(readonly=True)
-                top = np.abs(xa + alpha * pa).max() if len(xa) else 0.0
-                if mpi.allreduce(top, op=MPI.MAX) > R:
-                    x.axpy(_to_box(xa, pa, R, alpha, mpi), p)
-                    reason = PETSc.KSP.ConvergedReason.CONVERGED_CG_CONSTRAINED
-                    exit = "bound"
-                    k += 1
-                    break
+            if np.isfinite(R) and _leaves_box(x, p, alpha, R, mpi):
+                x.axpy(_to_box(x.getArray(readonly=True), p.getArray(readonly=True), R, alpha, mpi), p)
+                reason = PETSc.KSP.ConvergedReason.CONVERGED_CG_CONSTRAINED
+                exit = "bound"
+                k += 1
+                break
             x.axpy(alpha, p)
             r.axpy(-alpha, q)
             k += 1
@@ -432,6 +424,24 @@ class TruncatedCG:
         self.exits[exit] += 1
         self.iterations += k
         return exit
+
+
+def _preconditioned(pc, r, z, z0, keep_z0: bool, reuse_z0: bool) -> None:
+    """z = M⁻¹r: kept from the attempt before (``reuse_z0``, in z0), or applied (and kept
+    in z0 with ``keep_z0``)."""
+    if reuse_z0:
+        z0.copy(z)
+        return
+    pc.apply(r, z)
+    if keep_z0:
+        z.copy(z0)
+
+
+def _leaves_box(x, p, alpha: float, R: float, mpi) -> bool:
+    """Collective. Would x + αp leave the box ‖·‖∞ ≤ R on any rank?"""
+    xa, pa = x.getArray(readonly=True), p.getArray(readonly=True)
+    top = np.abs(xa + alpha * pa).max() if len(xa) else 0.0
+    return mpi.allreduce(top, op=MPI.MAX) > R
 
 
 def _to_box(xa, pa, R, alpha, mpi) -> float:
