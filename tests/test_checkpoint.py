@@ -1,4 +1,4 @@
-"""Checkpoints (hpccell/checkpoint.py): round trip of packs and run metadata, the atomic
+"""Checkpoints (hpccell/checkpoint/): round trip of packs and run metadata, the atomic
 write and rotation, the validity checks (CRC, truncation, interrupted write, newer schema),
 latest, export and info; under MPI (marked 'parallel', run at 2 and 3 ranks) a
 distributed write read back with another distribution, identical to a serial write."""
@@ -192,12 +192,13 @@ def test_atomic_write_keeps_the_newest(tmp_path):
 def test_crash_during_write_leaves_the_previous(tmp_path, monkeypatch, capsys):
     packs = make_packs(3)
     good = ck.write(tmp_path, None, 1, {"time": 1.0}, packs)
-    real = ck._write_body
+    from hpccell.checkpoint import writer
+    real = writer._write_body
 
     def crash(f, *args):
         real(f, *args)
         raise RuntimeError("node failure")
-    monkeypatch.setattr(ck, "_write_body", crash)
+    monkeypatch.setattr(writer, "_write_body", crash)
     with pytest.raises(RuntimeError, match="node failure"):
         ck.write(tmp_path, None, 2, {"time": 2.0}, packs)
     assert not (tmp_path / "ckpt_00000002.h5").exists()
