@@ -294,7 +294,7 @@ class Prolongation:
         self.P.assemble()
         #: the coarse KSP's Amat under PC_MG_GALERKIN_PMAT (:func:`configure_two_level`):
         #: one per prolongation, shared by the KSPs of its pattern rebuilds and destroyed
-        #: with it (one per KSP, dropped uncollectively, hung PETSc's garbage clean-up at exit)
+        #: with it (docs/incidents.md#coarse-amat)
         self.coarse_amat = PETSc.Mat().createPython((self.P.getSizes()[1],) * 2, context=_NoOperations(), comm=comm)
         self.coarse_amat.setUp()
 

@@ -218,8 +218,7 @@ class GrowingClusterRun(ClusterRun):
         packs.sort(key=lambda p: p["id"])
         # the predictor's history survives for the cells that stay; a daughter starts at
         # rest (its positions as the last ones) and its first guess is grown instead
-        # (_grow_guess). Dropping every cell's history at a division left the whole
-        # cluster without a predictor at nearly every step of a large one
+        # (_grow_guess; docs/incidents.md#predictor-history)
         xl, fresh = pack_history(packs, self._last is not None)
         self._build(CellStore.from_packs(packs), xl)
         self._fresh = fresh

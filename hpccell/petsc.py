@@ -506,14 +506,9 @@ def set_direct_solver(ksp: PETSc.KSP, defaults: OptionDefaults, serial: bool) ->
         pc.setType("cholesky")
         pc.setFactorSolverType("mumps")
         # defaults under the KSP's prefix, for this solver's lifetime (OptionDefaults):
-        # * MUMPS also when an option changes only the PC type (-pc_type lu): PETSc
-        #   would otherwise fall back to its own, much slower factorisation
-        # * null-pivot detection (ICNTL 24): the tangent of loosely held cells (just
-        #   after a division) can be singular to round-off; without it parallel LDLᵀ
-        #   stops with DIVERGED_LINEAR_SOLVE (a 16-cell cluster on 2 ranks at 46.5 h)
-        # * 200 % more working space than MUMPS' estimate (ICNTL 14): the pivoting LDLᵀ
-        #   of an indefinite tangent delays pivots beyond it, and the factorisation then
-        #   stops (a 51-cell cluster on 2 ranks at t = 64.5 h; with 200 it goes on)
+        # MUMPS also when an option changes only the PC type, null-pivot detection
+        # (ICNTL 24) and 200 % more working space (ICNTL 14) for indefinite tangents
+        # (docs/incidents.md#mumps-icntl)
         defaults.set(ksp.getOptionsPrefix() or "", {"pc_factor_mat_solver_type": "mumps",
                                                          "mat_mumps_icntl_24": 1, "mat_mumps_icntl_14": 200})
     elif serial:

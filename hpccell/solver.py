@@ -427,11 +427,8 @@ class NonlinearSolver:
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.destroy()
-        # a destroyed SNES keeps its Python callbacks, bound methods of this solver: a
-        # reference cycle that only Python's cyclic collector breaks, rarely (it counts
-        # objects, not bytes), and the old problem, terms and two-level preconditioner hung
-        # on it, about 0.1 MB per cell for every solver a growing cluster built (one per
-        # division tick: 2.4 GB per rank at 538 cells). Drop them now.
+        # a destroyed SNES keeps its callbacks (bound methods: a reference cycle), so drop
+        # every large attribute now (docs/incidents.md#solver-cycle)
         for name in ("problem", "layout", "exchange", "cells", "prolongation", "krylov", "blocks", "vals",
                      "pvals", "_pattern", "_x_loc", "_r_loc", "_energy_cache", "snes", "guard", "A", "Pm", "x", "r"):
             if name in self.__dict__:
