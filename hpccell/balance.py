@@ -86,11 +86,7 @@ class Balancer:
         x_last = run._last[0] if run._last is not None else None
         packs = [[] for _ in range(mpi.size)]
         keep = []
-        fresh = run._fresh
-        for c in range(st.n_cells):
-            pack = st.pack(c, x_last)
-            if fresh is not None and fresh[c]:
-                pack["x_last"] = None  # a daughter without a history yet (Simulation._fresh)
+        for c, pack in enumerate(st.pack_all(x_last, run._fresh)):
             (keep if dest[c] == mpi.rank else packs[dest[c]]).append(pack)
         got = mpi.alltoall(packs)
         cells = keep + [p for q in got for p in q]

@@ -85,6 +85,17 @@ class CellStore:
                 "sets": sets, "age": float(self.age[c]), "g": float(self.g[c]), "phase": int(self.phase[c]),
                 "lam": float(self.lam[c]), "mu": float(self.mu[c])}
 
+    def pack_all(self, x_last: np.ndarray | None, fresh: np.ndarray | None) -> list[dict]:
+        """Every own cell's :meth:`pack`; a cell marked in ``fresh`` (a daughter without a
+        predictor history yet) is packed without ``x_last``, so that whoever unpacks it
+        grows its first guess too."""
+        packs = [self.pack(c, x_last) for c in range(self.n_cells)]
+        if fresh is not None:
+            for p, f in zip(packs, fresh):
+                if f:
+                    p["x_last"] = None
+        return packs
+
     @property
     def n_cells(self) -> int:
         return len(self.ids)

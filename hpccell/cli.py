@@ -214,15 +214,15 @@ def _restart(args, comm, log) -> int:
     return _run(scene, args, comm, log)
 
 
-def _load(comm, name, overrides, text_of: str | None = None):
-    """Collective. A scene (by name or file, or from TOML text named ``text_of``); _Refused
-    for a bad one."""
+def _load(comm, source: str, overrides, label: str | None = None):
+    """Collective. A scene: ``source`` is a name or file, or TOML text when ``label``
+    (what the text is, for messages) is given; _Refused for a bad one."""
     from hpccell.parallel import on_root
     from hpccell.scene import SceneError, load_scene, load_scene_text
     try:
-        if text_of is not None:
-            return on_root(comm, load_scene_text, name, text_of, overrides)
-        return on_root(comm, load_scene, name, overrides)
+        if label is not None:
+            return on_root(comm, load_scene_text, source, label, overrides)
+        return on_root(comm, load_scene, source, overrides)
     except SceneError as exc:
         raise _Refused(str(exc)) from None
 

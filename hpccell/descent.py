@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from mpi4py import MPI
 
-from hpccell.petsc import PETSc, set_direct_solver
+from hpccell.petsc import OWN_OPTIONS, PETSc, set_direct_solver
 
 
 class DescentGuard:
@@ -39,7 +39,7 @@ class DescentGuard:
         self.max_step = float(max_step)
         krylov = solver.cells is not None and solver.snes.getKSP().getType() == PETSc.KSP.Type.PYTHON
         self.step_mode = PETSc.Options(prefix).getString("newton_max_step_mode", "scale" if krylov else "shift")
-        modes = ("scale", "shift", "truncate") if krylov else ("scale", "shift")
+        modes = OWN_OPTIONS["newton_max_step_mode"] if krylov else ("scale", "shift")  # truncate: CG's own
         if self.step_mode not in modes:
             raise ValueError(f"-{prefix}newton_max_step_mode: expected {' or '.join(modes)}, got {self.step_mode!r}")
         self.n_scaled = 0

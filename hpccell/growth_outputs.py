@@ -11,7 +11,7 @@ import numpy as np
 from hpccell import __version__
 from hpccell import checkpoint as ckpt
 from hpccell.cells import CellStore
-from hpccell.parallel import agreed_write, on_root
+from hpccell.parallel import agreed_write
 from hpccell.petsc import event
 from hpccell.progress import growth_eta
 from hpccell.runstate import GrowthState
@@ -86,16 +86,9 @@ class GrowthOutputs:
         if not writers or run.out is None:
             return None, None
         from hpccell.io.series import CSVSeries
-        from hpccell.io.xdmf import SurfaceSeries
         series = CSVSeries(run.comm, run.out / "series.csv", SERIES_COLUMNS)
-        for row in run.series_rows:
-            series.append(row)
-        surfaces = None
-        if run.scene.output.every > 0:
-            on_root(run.comm, lambda: (run.out / "paraview").mkdir(exist_ok=True))
-            surfaces = SurfaceSeries(run.comm, run.out / "paraview", "cells")
-            surfaces.steps = list(state.surfaces)
-        return series, surfaces
+        series.extend(run.series_rows)
+        return series, (run.open_surfaces(state.surfaces) if run.scene.output.every > 0 else None)
 
     def checkpoint(self, clock: Clock, wall: float, surfaces=None) -> Path | None:
         """Collective. A checkpoint of the state after the clock's step in OUT/checkpoints/
@@ -107,13 +100,9 @@ class GrowthOutputs:
             return None
         st, sc = run.store, run.scene
         x_last = run._last[0] if run._last is not None else None
-        packs = []
-        for c in range(st.n_cells):
-            p = st.pack(c, x_last)
-            if run._fresh is not None and run._fresh[c]:
-                p["x_last"] = None  # a daughter without a history: a restart grows its guess too
+        packs = st.pack_all(x_last, run._fresh)
+        for p in packs:
             p["parent"], p["birth_time"] = run.pop.lineage[p["id"]][1], run.pop.lineage[p["id"]][2]
-            packs.append(p)
         dt_last = run._last[1] if run._last is not None else None
         run._build(CellStore.from_packs(packs), None if x_last is None else x_last.copy())
         owned = run.comm.allgather(run.store.ids.tolist())

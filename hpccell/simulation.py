@@ -347,11 +347,15 @@ class QuasiStaticRun:
         series = [CSVSeries(self.comm, self.out / name, columns) for name, columns in files]
         return series, (self.open_surfaces() if self.scene.output.every > 0 else None)
 
-    def open_surfaces(self) -> SurfaceSeries:
-        """Collective. The ParaView series in OUT/paraview/, with the initial state."""
+    def open_surfaces(self, steps: list | None = None) -> SurfaceSeries:
+        """Collective. The ParaView series in OUT/paraview/: with the initial state, or
+        continuing the collection's ``steps`` (a restart's)."""
         on_root(self.comm, lambda: (self.out / "paraview").mkdir(exist_ok=True))
         surfaces = SurfaceSeries(self.comm, self.out / "paraview", "cells")
-        self.write_surfaces(surfaces, 0.0)
+        if steps is None:
+            self.write_surfaces(surfaces, 0.0)
+        else:
+            surfaces.steps = list(steps)
         return surfaces
 
     def write_surfaces(self, surfaces: SurfaceSeries, t: float) -> None:

@@ -21,8 +21,9 @@ from mpi4py import MPI
 
 
 from hpccell.descent import DescentGuard
-from hpccell.petsc import (PETSc, Layout, ensure_petsc_arrays, OptionDefaults, event, get_lag_preconditioner,
-                           release_writers, set_direct_solver, set_function_domain_error, set_lag_preconditioner)
+from hpccell.petsc import (OWN_OPTIONS, PETSc, Layout, ensure_petsc_arrays, OptionDefaults, event,
+                           get_lag_preconditioner, release_writers, set_direct_solver, set_function_domain_error,
+                           set_lag_preconditioner)
 from hpccell.problem import Problem
 
 _MPI_MAX = MPI.MAX
@@ -151,10 +152,6 @@ class NonlinearSolver:
         """Newton directions replaced by a shifted solve so far."""
         return self.guard.n_shifted
 
-    @property
-    def max_step(self) -> float:
-        return self.guard.max_step
-
     def _init_cells(self, cells) -> None:
         """Collective. The two-level solver's cell layout and coarse space, for a problem
         of cells whose blocks fit (else the direct solver)."""
@@ -185,7 +182,7 @@ class NonlinearSolver:
         self._pc_tangent_set = opts.hasName("newton_pc_tangent")
         self.pc_tangent = opts.getString("newton_pc_tangent", "projected" if cells is not None else "exact")
         for key, v in (("newton_tangent", self.tangent_mode), ("newton_pc_tangent", self.pc_tangent)):
-            if v not in ("exact", "projected"):
+            if v not in OWN_OPTIONS[key]:
                 raise ValueError(f"-{prefix}{key}: expected exact or projected, got {v!r}")
         self.Pm = layout.create_matrix(pat) if self.pc_tangent != self.tangent_mode else None
         self.pvals = np.zeros(pat.nnz) if self.Pm is not None else None

@@ -108,14 +108,11 @@ def rank_pids(proc) -> list[int]:
 def what_is_left(out: Path) -> dict:
     """The newest valid checkpoint of the folder and whether a 1-rank restart from it
     (``--restart latest``, half an hour beyond it) runs to its end."""
-    probe = subprocess.run([sys.executable, "-c",
-                            "import sys; from hpccell import checkpoint as c; p = c.latest(sys.argv[1]); "
-                            "print(p or ''); print(c.read_meta(p)['time'] if p else '')", str(out / "checkpoints")],
-                           capture_output=True, text=True, timeout=120, env=env_with())
-    lines = probe.stdout.strip().splitlines() + ["", ""]
-    path, t = lines[0], lines[1]
-    if not path:
+    from hpccell import checkpoint as ckpt
+    path = ckpt.latest(out / "checkpoints")
+    if path is None:
         return {"checkpoint": None, "restarts": False}
+    t = ckpt.read_meta(path)["time"]
     r = subprocess.run([sys.executable, "-m", "hpccell.cli", "run", "--restart", "latest", "--out", str(out),
                         "--set", f"time.end={float(t) + 0.5}", "--quiet"], capture_output=True, text=True,
                        timeout=240, env=env_with())

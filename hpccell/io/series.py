@@ -43,12 +43,18 @@ class CSVSeries:
         return str(v)
 
     def append(self, row) -> None:
-        if len(row) != len(self.columns):
-            raise ValueError(f"{self.path.name}: row of {len(row)} values for {len(self.columns)} columns")
-        line = ",".join(self._cell(v) for v in row) + "\n"
+        """Collective. One row, written and flushed."""
+        self.extend([row])
+
+    def extend(self, rows) -> None:
+        """Collective. Rows, written and flushed at once (a restart's rows so far)."""
+        for row in rows:
+            if len(row) != len(self.columns):
+                raise ValueError(f"{self.path.name}: row of {len(row)} values for {len(self.columns)} columns")
+        text = "".join(",".join(self._cell(v) for v in row) + "\n" for row in rows)
 
         def write():
-            self.fh.write(line)
+            self.fh.write(text)
             self.fh.flush()
         self._agreed(write)
 
