@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hpccell.neighbours import BoundingSpheres, candidate_pairs
+from hpccell.parallel import alltoall_rows
 from hpccell.petsc import PETSc, event
 
 
@@ -232,7 +233,5 @@ def owner_pattern_extra(mpi, layout, ghost_row_pairs: np.ndarray) -> np.ndarray:
         return np.empty((0, 2), np.int64)
     starts = np.concatenate([[0], np.cumsum(layout.counts)])
     owner = np.searchsorted(starts, ghost_row_pairs[:, 0], side="right") - 1
-    got = mpi.alltoall([ghost_row_pairs[owner == q] for q in range(mpi.size)])
-    got = np.concatenate(got) if got else np.empty((0, 2), np.int64)
-    got = got.reshape(-1, 2).astype(np.int64)
+    got = alltoall_rows(mpi, np.asarray(ghost_row_pairs).reshape(-1, 2), owner)
     return np.column_stack([got[:, 0] - layout.start, got[:, 1]])

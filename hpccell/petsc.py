@@ -15,7 +15,8 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc  # the CLI calls petsc4py.init(argv) before this import
 
-from hpccell.sparsity import scatter_add, split_rows
+from hpccell.parallel import alltoall_rows
+from hpccell.sparsity import own_column_segments, scatter_add, search_sorted_rows, split_rows
 
 MPI_DOUBLE = MPI.DOUBLE
 
@@ -213,17 +214,15 @@ class GhostRowPlan:
         owner = np.searchsorted(starts, rows, side="right") - 1
         self.order = np.argsort(owner, kind="stable")  # ghost values grouped by owner
         self.send_counts = np.bincount(owner, minlength=size).astype(np.int64)
-        got = mpi.alltoall([np.column_stack([rows[owner == q], cols[owner == q]]) for q in range(size)])
-        self.recv_counts = np.array([len(g) for g in got], np.int64)
-        pairs = np.concatenate(got) if got else np.empty((0, 2), np.int64)
+        pairs, self.recv_counts = alltoall_rows(mpi, np.column_stack([rows, cols]), owner, with_counts=True)
         ip = pattern.indptr_petsc.astype(np.int64)
         ix = pattern.indices_petsc.astype(np.int64)
-        # (row, column) keys of the own CSR, sorted (rows ascending, columns within rows)
-        width = 3 * int(layout.n_global) + 1
-        key = np.repeat(np.arange(len(ip) - 1, dtype=np.int64), np.diff(ip)) * width + ix
-        want = (pairs[:, 0] - 3 * layout.start) * width + pairs[:, 1]
-        pos = np.searchsorted(key, want)
-        if len(want) and (pos.max() >= len(key) or not np.array_equal(key[np.minimum(pos, len(key) - 1)], want)):
+        # each coupling's column in its own row (the rows' columns are sorted)
+        r = pairs[:, 0] - 3 * layout.start
+        if len(r) and (r.min() < 0 or r.max() >= len(ip) - 1):
+            raise RuntimeError("a ghost-row coupling is not in its owner's rows")
+        pos = search_sorted_rows(ix, ip[r], ip[r + 1], np.ascontiguousarray(pairs[:, 1]))
+        if len(pos) and pos.min() < 0:
             raise RuntimeError("a ghost-row coupling is not in its owner's pattern")
         self.positions = pos
         self._recv = np.empty(len(pairs))
@@ -261,7 +260,8 @@ class DirectValues:
             counts = [len(cols)]
         else:  # MPIAIJ: the own-column entries in the diagonal part, the rest off it
             c0, c1 = A.getOwnershipRangeColumn()
-            own = (cols >= c0) & (cols < c1)
+            ip = np.asarray(pattern.indptr_petsc, dtype=np.int64)
+            lo, hi, own, contiguous = own_column_segments(ip, cols, c0, c1)
             ad, ao = ctypes.c_void_p(), ctypes.c_void_p()
             colmap = ctypes.c_void_p()
             fn = lib.MatMPIAIJGetSeqAIJ
@@ -274,12 +274,7 @@ class DirectValues:
             counts = [int(own.sum()), int((~own).sum())]
             # the own columns of a sorted row are one segment [lo, hi) of it: one pass
             # over the values fills both parts (split_rows) instead of two compresses
-            ip = np.asarray(pattern.indptr_petsc, dtype=np.int64)
-            row = np.repeat(np.arange(len(ip) - 1), np.diff(ip))
-            lo = np.bincount(row[cols < c0], minlength=len(ip) - 1).astype(np.int64)
-            hi = lo + np.bincount(row[own], minlength=len(ip) - 1).astype(np.int64)
-            seg = np.arange(len(cols)) - ip[row]
-            if np.array_equal((seg >= lo[row]) & (seg < hi[row]), own):
+            if contiguous:
                 self._segments = (ip, lo, hi)
         total = int(A.getInfo(PETSc.Mat.InfoType.LOCAL)["nz_used"])
         if total != len(cols):

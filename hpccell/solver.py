@@ -184,7 +184,7 @@ class NonlinearSolver:
         for key, v in (("newton_tangent", self.tangent_mode), ("newton_pc_tangent", self.pc_tangent)):
             if v not in OWN_OPTIONS[key]:
                 raise ValueError(f"-{prefix}{key}: expected exact or projected, got {v!r}")
-        self.Pm = layout.create_matrix(pat) if self.pc_tangent != self.tangent_mode else None
+        self.Pm = self.A.duplicate(copy=False) if self.pc_tangent != self.tangent_mode else None
         self.pvals = np.zeros(pat.nnz) if self.Pm is not None else None
         self.x = layout.create_vec()
         self.r = layout.create_vec()
@@ -340,7 +340,7 @@ class NonlinearSolver:
         self.A = self.layout.create_matrix(pat)
         old_p = self.Pm
         if old_p is not None:
-            self.Pm = self.layout.create_matrix(pat)
+            self.Pm = self.A.duplicate(copy=False)  # the same structure, a copy of it (not a rebuild)
             self.pvals = np.zeros(pat.nnz)
             old_p.destroy()
         self.snes.setJacobian(self._jacobian, self.A, self.Pm if self.Pm is not None else self.A)

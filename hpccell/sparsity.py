@@ -63,7 +63,7 @@ class Pattern:
         b = np.asarray(b, dtype=np.int64)
         start, stop = self.node_ptr[a], self.node_ptr[a + 1]
         # search global b in node_cols[start:stop]; rows are sorted
-        k = _search_sorted_rows(self.node_cols, start.ravel(), stop.ravel(),
+        k = search_sorted_rows(self.node_cols, start.ravel(), stop.ravel(),
                                 self.col_map[b].ravel()).reshape(a.shape)
         if (k < 0).any():
             raise ValueError("node block outside the sparsity pattern (a term did not declare its pairs)")
@@ -146,7 +146,7 @@ def _scalar_columns(node_ptr, node_cols, indptr):
 
 
 @njit(cache=True)
-def _search_sorted_rows(cols, start, stop, target):
+def search_sorted_rows(cols, start, stop, target):
     out = np.empty(len(target), dtype=np.int64)
     for t in range(len(target)):
         lo, hi = start[t], stop[t]
@@ -192,3 +192,36 @@ def split_rows(vals, indptr, lo, hi, a, b):
         for k in range(s + hi[r], e):
             b[ib] = vals[k]
             ib += 1
+
+
+@njit(cache=True)
+def own_column_segments(indptr, cols, c0, c1):
+    """For each row of a CSR with sorted rows: the entries before the own columns
+    [c0, c1) (``lo``) and up to their end (``hi``), the own-column mask, and whether the
+    own columns of every row are the one segment [lo, hi) (what :func:`split_rows`
+    needs). One pass instead of numpy's temporaries (0.1 s per pattern at 1,000 cells)."""
+    n = len(indptr) - 1
+    lo = np.zeros(n, dtype=np.int64)
+    hi = np.zeros(n, dtype=np.int64)
+    own = np.zeros(len(cols), dtype=np.bool_)
+    contiguous = True
+    for r in range(n):
+        s = indptr[r]
+        nb = 0
+        no = 0
+        last_own = -1
+        for k in range(s, indptr[r + 1]):
+            c = cols[k]
+            if c < c0:
+                nb += 1
+            elif c < c1:
+                own[k] = True
+                no += 1
+                if last_own >= 0 and k != last_own + 1:
+                    contiguous = False
+                last_own = k
+        lo[r] = nb
+        hi[r] = nb + no
+        if no and last_own - s + 1 != nb + no:
+            contiguous = False
+    return lo, hi, own, contiguous

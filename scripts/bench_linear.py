@@ -17,8 +17,13 @@ iterations, step cuts, Krylov iterations per Newton iteration, the Krylov exits
 negative pivots per factorisation (direct), time per Newton iteration (SNESSolve / its)
 and per cell, the linear solver's set-up and solve times (PCSetUp, KSPSolve), assembly,
 and the peak resident memory per rank. A case that passes ``--timeout`` is reported as
-such. Writes JSON and prints a table; ``--plot`` draws ms per cell per Newton iteration
-against N, and ``--from A.json B.json --plot P.png`` redraws it from saved runs.
+such. ``--repeat N`` runs every case N times (rank counts and solvers interleaved) and
+keeps the fastest, with all N times in the JSON; the parallel efficiency is printed from
+both the fastest and the median repeats. ``--ceiling`` also runs, with each P-rank case,
+P independent one-rank copies of it at once: their slowdown against one copy alone is
+the efficiency this machine allows without any communication or redundant work (shared
+memory bandwidth, other work on the host). Writes JSON and prints a table; ``--plot``
+draws ms per cell per Newton iteration against N, and ``--from A.json B.json --plot P.png`` redraws it from saved runs.
 
 Solvers (``--solvers``): ``twolevel`` (the default: the two-level cell-block PC, truncated
 CG, Eisenstat-Walker tolerances), ``fixedtol`` (the same at the fixed relative tolerance
@@ -31,6 +36,7 @@ import json
 import os
 import resource
 import subprocess
+import statistics
 import sys
 import tempfile
 import time
@@ -128,6 +134,12 @@ def main():
     ap.add_argument("--max-cuts", type=int, default=None,
                     help="step cuts allowed (default the scene's); with -snes_max_it N: the cost of N iterations")
     ap.add_argument("--timeout", type=float, default=1800.0, help="per case (s)")
+    ap.add_argument("--ceiling", action="store_true",
+                    help="with every P-rank case, also run P one-rank copies of it at once: the efficiency this "
+                         "machine allows (shared memory bandwidth, other work) without communication")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run each case this many times, the rank counts and solvers interleaved, and keep the "
+                         "fastest (all repeats' times per Newton iteration are kept in the JSON)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--plot", type=Path, default=None,
                     help="PNG of ms per cell per Newton iteration against N, per solver (from --json files given "
@@ -154,38 +166,127 @@ def main():
         if a.plot:
             plot(rows, a.plot)
         return 0
+    samples: dict = {}  # (variant, cells, ranks, solver) -> the repeats' rows
     for variant in a.variants:
         for n in a.cells:
-            for ranks in a.ranks:
-                for solver in a.solvers:
-                    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
-                        out = f.name
-                    cmd = mpirun_cmd(ranks) + [sys.executable, str(Path(__file__).resolve()), "--worker", "--n",
-                                               str(n), "--solver", solver, "--variant", variant, "--out", out,
-                                               "--spacing", str(a.spacing), "--hours", str(a.hours)] \
-                        + (["--max-cuts", str(a.max_cuts)] if a.max_cuts is not None else []) + petsc
-                    t0 = time.perf_counter()
-                    try:
-                        r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout, env=mpirun_env())
-                        ok = r.returncode == 0 and os.path.getsize(out) > 0
-                        row = json.loads(Path(out).read_text()) if ok else {
-                            "cells": n, "ranks": ranks, "variant": variant, "solver": solver,
-                            "error": (r.stderr or r.stdout)[-1500:]}
-                    except subprocess.TimeoutExpired:
-                        row = {"cells": n, "ranks": ranks, "variant": variant, "solver": solver,
-                               "error": f"timeout after {a.timeout:g} s"}
-                    os.unlink(out)
-                    row["process_s"] = time.perf_counter() - t0
-                    rows.append(row)
-                    _print_row(row, header=len(rows) == 1)
-                    if a.json:
-                        a.json.parent.mkdir(parents=True, exist_ok=True)
-                        a.json.write_text(json.dumps({"commit": git_commit(), "spacing": a.spacing, "hours": a.hours,
-                                                      "petsc_options": petsc, "max_cuts": a.max_cuts, "rows": rows},
-                                                     indent=2) + "\n")
+            # the repeats interleave the rank counts and solvers, so that each comparison's
+            # samples are taken close together on a shared machine
+            for rep in range(a.repeat):
+                for ranks in a.ranks:
+                    for solver in a.solvers:
+                        row = _run_case(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env)
+                        if a.repeat > 1:
+                            row["repeat"] = rep
+                        samples.setdefault((variant, n, ranks, solver), []).append(row)
+                        _print_row(row, header=sum(map(len, samples.values())) == 1)
+                        if a.ceiling and ranks > 1:  # P one-rank copies at once: what the machine allows
+                            for c in _run_copies(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env):
+                                samples.setdefault((variant, n, f"1x{ranks}", solver), []).append(c)
+                                _print_row(c)
+                        rows = [_best_of(v) for v in samples.values()]
+                        if a.json:
+                            a.json.parent.mkdir(parents=True, exist_ok=True)
+                            a.json.write_text(json.dumps({"commit": git_commit(), "spacing": a.spacing,
+                                                          "hours": a.hours, "petsc_options": petsc,
+                                                          "max_cuts": a.max_cuts, "repeat": a.repeat,
+                                                          "rows": rows}, indent=2) + "\n")
+    if a.repeat > 1:
+        print(f"\nbest of {a.repeat} (the fastest repeat of each case):")
+        for i, r in enumerate(rows):
+            _print_row(r, header=i == 0)
+    _print_efficiency(rows)
     if a.plot:
         plot(rows, a.plot)
     return 0
+
+
+def _run_case(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env) -> dict:
+    """One case in its own ``mpirun -n ranks`` process; its row (or its error)."""
+    return _run_copies(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env, copies=1)[0]
+
+
+def _run_copies(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env, copies=None) -> list:
+    """``copies`` independent processes of the case at once (``mpirun -n ranks`` each for
+    one copy; ``ranks`` one-rank copies by default, the --ceiling measurement: the same
+    work per core as the ranks-rank run, with no communication and nothing redundant).
+    Their rows (or errors); a copy's row has ``concurrent`` = the number of copies."""
+    many = copies is None
+    copies, P = (ranks, 1) if many else (copies, ranks)
+    outs, procs = [], []
+    t0 = time.perf_counter()
+    for _ in range(copies):
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+            outs.append(f.name)
+        cmd = mpirun_cmd(P) + [sys.executable, str(Path(__file__).resolve()), "--worker", "--n",
+                               str(n), "--solver", solver, "--variant", variant, "--out", outs[-1],
+                               "--spacing", str(a.spacing), "--hours", str(a.hours)] \
+            + (["--max-cuts", str(a.max_cuts)] if a.max_cuts is not None else []) + petsc
+        procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                      env=mpirun_env()))
+    rows = []
+    for proc, out in zip(procs, outs):
+        base = {"cells": n, "ranks": P, "variant": variant, "solver": solver}
+        try:
+            stdout, stderr = proc.communicate(timeout=max(1.0, a.timeout - (time.perf_counter() - t0)))
+            ok = proc.returncode == 0 and os.path.getsize(out) > 0
+            row = json.loads(Path(out).read_text()) if ok else {**base, "error": (stderr or stdout)[-1500:]}
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            row = {**base, "error": f"timeout after {a.timeout:g} s"}
+        os.unlink(out)
+        row["process_s"] = time.perf_counter() - t0
+        if many:
+            row["concurrent"] = copies
+        rows.append(row)
+    return rows
+
+
+def _best_of(rows: list) -> dict:
+    """The repeat with the least time per Newton iteration (the least disturbed by other
+    work on the machine), with every repeat's time per Newton iteration in
+    ``samples_s_per_newton_it``."""
+    ok = [r for r in rows if "error" not in r and r.get("newton_its")]
+    if not ok:
+        return rows[-1]
+    best = dict(min(ok, key=lambda r: r["s_per_newton_it"]))
+    if len(rows) > 1:
+        best["samples_s_per_newton_it"] = [r["s_per_newton_it"] for r in ok]
+    return best
+
+
+def _print_efficiency(rows: list) -> None:
+    """Parallel efficiency T_1 / (P T_P) per Newton iteration, where a case ran on 1 and
+    on P ranks (best of the repeats, and the medians)."""
+    by = {(r["variant"], r["cells"], r["solver"], _ranks_key(r)): r for r in rows if "error" not in r}
+    lines = []
+    for (variant, n, solver, P), r in sorted(by.items(), key=lambda kv: str(kv[0])):
+        one = by.get((variant, n, solver, 1))
+        if not isinstance(P, int) or P == 1 or one is None:
+            continue
+        eff = one["s_per_newton_it"] / (P * r["s_per_newton_it"])
+        med = ""
+        if "samples_s_per_newton_it" in r and "samples_s_per_newton_it" in one:
+            m1 = statistics.median(one["samples_s_per_newton_it"])
+            mP = statistics.median(r["samples_s_per_newton_it"])
+            med = f", of the medians {100 * m1 / (P * mP):.0f} %"
+        lines.append(f"  {variant} {n} cells {solver}: 1 -> {P} ranks {one['s_per_newton_it']:.3f} -> "
+                     f"{r['s_per_newton_it']:.3f} s per Newton iteration, efficiency {100 * eff:.0f} %{med}")
+        copies = by.get((variant, n, solver, f"1x{P}"))
+        if copies is not None:
+            t = copies.get("samples_s_per_newton_it", [copies["s_per_newton_it"]])
+            ceiling = one["s_per_newton_it"] / statistics.median(t)
+            lines.append(f"    the machine's ceiling: {P} one-rank copies at once take {statistics.median(t):.3f} s "
+                         f"per Newton iteration (median of {len(t)}), {100 * ceiling:.0f} % of the speed of one "
+                         f"alone")
+    if lines:
+        print("\nparallel efficiency:")
+        print("\n".join(lines))
+
+
+def _ranks_key(r: dict):
+    """A row's rank count, or "1xP" for one of P concurrent one-rank copies (--ceiling)."""
+    return f"1x{r['concurrent']}" if r.get("concurrent") else r["ranks"]
 
 
 def plot(rows, path: Path) -> None:
@@ -196,7 +297,7 @@ def plot(rows, path: Path) -> None:
     import matplotlib.pyplot as plt
     lines = {}
     for r in rows:
-        if "error" in r or not r.get("newton_its"):
+        if "error" in r or not r.get("newton_its") or r.get("concurrent"):
             continue
         lines.setdefault((r["solver"], r["variant"], r["ranks"]), []).append(
             (r["cells"], r["ms_per_cell_per_newton_it"]))
@@ -237,6 +338,8 @@ def _print_row(r, header=False):
         notes.append(f"neg.curv {e['negative_curvature']} bound {e['bound']} proj {e['projected']}")
     if r["neg_pivots"]:
         notes.append(f"neg. pivots {min(r['neg_pivots'])}-{max(r['neg_pivots'])}")
+    if r.get("concurrent"):
+        notes.insert(0, f"one of {r['concurrent']} one-rank copies at once")
     if r["failure"]:
         notes.append("FAILED: " + r["failure"][:60])
     print(f"{r['variant']:>10} {r['cells']:6d} {r['ranks']:2d} {r['solver']:>9} {r['newton_its']:6d} "
