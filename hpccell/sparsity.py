@@ -77,21 +77,21 @@ class Pattern:
     def element_map(self, elems: np.ndarray) -> np.ndarray:
         """(m, (3k)^2) positions of every entry of each element's (3k x 3k) matrix.
 
-        The element matrix is ordered (3p+i, 3q+j) for element-local nodes p, q.
-        """
-        elems = np.asarray(elems, dtype=np.int64)
+        The element matrix is ordered (3p+i, 3q+j) for element-local nodes p, q. The
+        positions are int32 while the values fit (``index_dtype``): the maps are the
+        largest integer arrays of a step (the elastic term's alone 53 MB in int64 at 558
+        cells on one rank), built in one compiled pass without (m, k²) temporaries."""
+        elems = np.ascontiguousarray(elems, dtype=np.int64)
         m, k = elems.shape
-        a = np.repeat(elems, k, axis=1)  # (m, k*k): p-major
-        b = np.tile(elems, (1, k))
-        base = self.block_positions(a, b)  # (m, k*k)
-        rowlen = 3 * (self.node_ptr[a + 1] - self.node_ptr[a])  # scalar row length of node a
-        out = np.empty((m, k, 3, k, 3), dtype=np.int64)
-        base = base.reshape(m, k, k)
-        rowlen = rowlen.reshape(m, k, k)
-        for i in range(3):
-            for j in range(3):
-                out[:, :, i, :, j] = base + i * rowlen + j
-        return out.reshape(m, (3 * k) ** 2)
+        out = np.empty((m, (3 * k) ** 2), dtype=self.index_dtype)
+        if not _element_map_kernel(elems, self.node_ptr, self.node_cols, self.col_map, self.indptr, out):
+            raise ValueError("node block outside the sparsity pattern (a term did not declare its pairs)")
+        return out
+
+    @property
+    def index_dtype(self):
+        """The integer type of the positions into ``vals``: int32 below 2³¹ entries."""
+        return np.int32 if self.nnz < 2 ** 31 - 1 else np.int64
 
     def diagonal_map(self, nodes: np.ndarray) -> np.ndarray:
         """(n, 9) positions of the diagonal 3x3 block of each node, ordered (i, j)."""
@@ -128,6 +128,37 @@ def _unique_by_row(rows, cols, n_rows):
                 m += 1
         ptr[r + 1] = m
     return ptr, bucket[:m].copy()
+
+
+@njit(cache=True)
+def _element_map_kernel(elems, node_ptr, node_cols, col_map, indptr, out):
+    """Fill ``out`` (m, (3k)²) with the value positions of each element's entries
+    (:meth:`Pattern.element_map`); False if a node block is not in the pattern."""
+    m, k = elems.shape
+    K = 3 * k
+    for e in range(m):
+        for p in range(k):
+            a = elems[e, p]
+            s = node_ptr[a]
+            t = node_ptr[a + 1]
+            rl = 3 * (t - s)
+            r0 = indptr[3 * a]
+            for q in range(k):
+                target = col_map[elems[e, q]]
+                lo, hi = s, t
+                while lo < hi:
+                    mid = (lo + hi) // 2
+                    if node_cols[mid] < target:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                if lo >= t or node_cols[lo] != target:
+                    return False
+                base = r0 + 3 * (lo - s)
+                for i in range(3):
+                    for j in range(3):
+                        out[e, (3 * p + i) * K + 3 * q + j] = base + i * rl + j
+    return True
 
 
 @njit(cache=True)

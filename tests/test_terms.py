@@ -13,7 +13,11 @@ from hpccell.physics.growth import LAWS, growth_factor
 from hpccell.physics.plates import Plates
 from hpccell.sparsity import Pattern
 
-RNG = np.random.default_rng(12345)
+#: the seed of each check's random directions: every check draws its own, so that a
+#: check does not depend on which tests ran before it (a shared generator made the
+#: contact checks fail when test_terms.py ran first)
+SEED = 12345
+RNG = np.random.default_rng(SEED)
 
 
 def _bind(term, n):
@@ -37,8 +41,9 @@ def _check_term(term, x, h=1e-6, n_dirs=3):
     K = _tangent_matrix(term, pat, x)
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()  # Hessian of an energy
     scale = np.abs(x).max()
+    rng = np.random.default_rng(SEED)
     for _ in range(n_dirs):
-        v = RNG.standard_normal(x.shape)
+        v = rng.standard_normal(x.shape)
         v /= np.linalg.norm(v)
         eps = h * scale
         # gradient: energy difference along v
