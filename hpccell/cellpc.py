@@ -50,6 +50,8 @@ _PC_MG_GALERKIN_PMAT = 1
 #: factorised dense (a 43-node cell has 129 DOFs, a 163-node one 489); clusters of finer
 #: cells keep the direct solver
 MAX_BLOCK = TWO_LEVEL_MAX_DOFS
+#: cell blocks gathered (double precision) and factorised per batch in the set-up
+GATHER_CHUNK = 64
 #: the default linear tolerance and iteration cap (-ksp_rtol, -ksp_max_it override)
 LINEAR_RTOL = 1e-8
 LINEAR_MAX_IT = 2000
@@ -190,10 +192,18 @@ class CellBlocks:
             self.clamped = 0
             for m, idx in cells.groups:
                 starts = np.ascontiguousarray(cells.dof_ptr[idx])
-                blocks = self._buffer(m, len(idx))
-                if not _gather_blocks(indptr, indices, data, starts, m, blocks):
-                    raise FloatingPointError("a cell block is not finite")
-                self.factors.append((starts, self._factor(blocks)))
+                k = len(idx)
+                factors = self._buffer(m, k, np.float32)
+                # gathered and factorised GATHER_CHUNK blocks at a time: the double-precision
+                # blocks never exist all at once (0.5 GB at 4,096 cells), only the factors
+                scratch = self._buffer(m, min(k, GATHER_CHUNK))
+                for c0 in range(0, k, GATHER_CHUNK):
+                    c1 = min(k, c0 + GATHER_CHUNK)
+                    blocks = scratch[:c1 - c0]
+                    if not _gather_blocks(indptr, indices, data, starts[c0:c1], m, blocks):
+                        raise FloatingPointError("a cell block is not finite")
+                    self._factor(blocks, factors[c0:c1])
+                self.factors.append((starts, factors))
         except Exception as exc:  # noqa: BLE001 - reported on every rank below
             error = f"{type(exc).__name__}: {exc}"
         errors = comm.tompi4py().allgather(error)
@@ -204,20 +214,20 @@ class CellBlocks:
 
     def _buffer(self, m: int, k: int, dtype=np.float64) -> np.ndarray:
         """A buffer (k, m, m) of one size group, kept between set-ups (at 4,096 cells the
-        gather buffer is 0.5 GB: allocating it anew cost as much as gathering)."""
+        factors are 0.25 GB: allocating them anew cost as much as gathering)."""
         key = (m, np.dtype(dtype).char)
         buf = self._buffers.get(key)
         if buf is None or buf.shape[0] != k:
             buf = self._buffers[key] = np.empty((k, m, m), dtype=dtype)
         return buf
 
-    def _factor(self, blocks: np.ndarray) -> np.ndarray:
-        """Cholesky factors of the blocks, stored in single precision and applied in
-        double: the exact inverse of L₃₂L₃₂ᵀ, an SPD matrix within 1e-7 of the block, at
-        half the memory traffic of the (memory-bound) substitutions. A block that is not
-        positive definite is clamped (|eigenvalue|, at least 1e-8 of the largest)."""
-        k, m, _ = blocks.shape
-        out = self._buffer(m, k, np.float32)
+    def _factor(self, blocks: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Cholesky factors of the blocks into ``out``, stored in single precision and
+        applied in double: the exact inverse of L₃₂L₃₂ᵀ, an SPD matrix within 1e-7 of the
+        block, at half the memory traffic of the (memory-bound) substitutions. A block
+        that is not positive definite is clamped (|eigenvalue|, at least 1e-8 of the
+        largest)."""
+        k = blocks.shape[0]
         ok = np.empty(k, dtype=np.bool_)
         _cholesky_f32(blocks, out, ok)
         for c in np.flatnonzero(~ok):

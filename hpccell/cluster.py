@@ -268,22 +268,13 @@ class ClusterRun(QuasiStaticRun):
         add into own rows; the ghost DOFs their owners prescribe; a new Jacobian."""
         pb = self.problem
         n_own = self.store.n_nodes
-        pairs = [t.node_pairs() for t in pb.terms]
-        pairs = np.concatenate(pairs) if pairs else np.empty((0, 2), np.int64)
+        # the old pattern's value arrays are refilled at the next Jacobian only, which
+        # the new pattern's replace: freed now, they do not overlap the new ones (a
+        # rebuild is the peak of a step's memory)
+        self.solver.release_values()
         extra = None
         if self.comm.size > 1:
-            g = np.arange(n_own, self.ext.n_nodes)
-            rows = np.concatenate([pairs[:, 0], pairs[:, 1], g])
-            cols = np.concatenate([pairs[:, 1], pairs[:, 0], g])
-            ghost = rows >= n_own
-            if ghost.any():  # the distinct (row, column) pairs, as one integer key each
-                gr, gc = self.ext.col_map[rows[ghost]], self.ext.col_map[cols[ghost]]
-                width = int(gc.max()) + 1
-                key = np.unique(gr * width + gc)
-                gp = np.column_stack([key // width, key % width])
-            else:
-                gp = np.empty((0, 2), np.int64)
-            extra = owner_pattern_extra(self.layout.mpi, self.layout, gp)
+            extra = owner_pattern_extra(self.layout.mpi, self.layout, self._ghost_row_pairs())
         pb.n_own = n_own
         pb.rebuild_pattern(n_nodes=self.ext.n_nodes, col_map=self.ext.col_map, extra=extra)
         if self.exchange is not None:  # which ghost DOFs their owners prescribe
@@ -293,6 +284,25 @@ class ClusterRun(QuasiStaticRun):
             ghost_dofs = np.flatnonzero(me[n_own:].reshape(-1) > 0.5) + 3 * n_own
             pb.set_ghost_fixed(ghost_dofs)
         self.solver.reset_pattern(self.exchange)
+
+    def _ghost_row_pairs(self) -> np.ndarray:
+        """The distinct (global row node, global column node) couplings of this rank's
+        terms in the rows of its ghost nodes (what their owners must hold), as one integer
+        key each while sorting. A function of its own: its temporaries (every term's node
+        pairs, twice) are gone before the new pattern is built."""
+        n_own = self.store.n_nodes
+        pairs = [t.node_pairs() for t in self.problem.terms]
+        pairs = np.concatenate(pairs) if pairs else np.empty((0, 2), np.int64)
+        g = np.arange(n_own, self.ext.n_nodes)
+        rows = np.concatenate([pairs[:, 0], pairs[:, 1], g])
+        cols = np.concatenate([pairs[:, 1], pairs[:, 0], g])
+        ghost = rows >= n_own
+        if not ghost.any():
+            return np.empty((0, 2), np.int64)
+        gr, gc = self.ext.col_map[rows[ghost]], self.ext.col_map[cols[ghost]]
+        width = int(gc.max()) + 1
+        key = np.unique(gr * width + gc)
+        return np.column_stack([key // width, key % width])
 
     def _before_solve(self, x: np.ndarray, guess: np.ndarray) -> None:
         """Collective. The neighbour lists and the contact set for a solve from ``guess``

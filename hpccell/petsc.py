@@ -295,15 +295,17 @@ class DirectValues:
         computed once; with :meth:`values_of_diagonal`, what
         :class:`hpccell.cellpc.CellBlocks` gathers its blocks from."""
         if getattr(self, "_diag_structure", None) is None:
-            ip = np.asarray(pattern.indptr_petsc, dtype=np.int64)
-            cols = np.asarray(pattern.indices_petsc, dtype=np.int64)
+            # PETSc's integers as they are (no int64 copy of the whole pattern: 18 MB at
+            # 244 cells on one rank, held as long as the pattern)
+            ip = np.asarray(pattern.indptr_petsc)
+            cols = np.asarray(pattern.indices_petsc)
             if self.masks[0] is None:
                 self._diag_structure = (ip, cols)
             else:
                 own = self.masks[0]
                 c0 = self.A.getOwnershipRangeColumn()[0]
                 kept = np.concatenate([[0], np.cumsum(own)])
-                self._diag_structure = (kept[ip], cols[own] - c0)
+                self._diag_structure = (kept[ip], (cols[own] - c0).astype(cols.dtype, copy=False))
         return self._diag_structure
 
     def values_of_diagonal(self) -> np.ndarray:

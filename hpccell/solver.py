@@ -324,6 +324,11 @@ class NonlinearSolver:
         self._line_energies = []  # the line search that follows evaluates E(X), then trials
         return self.guard.precheck(Y)
 
+    def release_values(self) -> None:
+        """Drop the tangents' value arrays before a pattern rebuild (:meth:`reset_pattern`
+        allocates them for the new pattern); no Jacobian may be evaluated in between."""
+        self.vals = self.pvals = None
+
     def reset_pattern(self, exchange=None) -> None:
         """Collective. A new Jacobian matrix for the problem's rebuilt pattern (and the
         ghost exchange that goes with its ghost nodes, when they changed)."""
