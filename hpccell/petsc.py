@@ -253,7 +253,7 @@ class DirectValues:
         self.lib = lib
         self.A = A
         self._segments = None  # MPIAIJ: per own row, the own columns' segment
-        cols = np.asarray(pattern.indices_petsc, dtype=np.int64)
+        cols = np.asarray(pattern.indices_petsc)
         if A.getType() == PETSc.Mat.Type.SEQAIJ:
             self.parts = [A.handle]
             self.masks = [None]
@@ -418,7 +418,7 @@ def ensure_petsc_arrays(pattern, n_own: int | None = None) -> None:
     n = pattern.n_nodes if n_own is None else n_own
     indptr, indices = pattern.rows_of(n)
     pattern.indptr_petsc = indptr.astype(IntType)
-    pattern.indices_petsc = indices.astype(IntType)
+    pattern.indices_petsc = indices.astype(IntType, copy=False)  # a view where the types agree
     if n < pattern.n_nodes:
         rows = np.repeat(np.arange(3 * n, 3 * pattern.n_nodes), np.diff(pattern.indptr[3 * n:]))
         dof = 3 * pattern.col_map[rows // 3] + rows % 3

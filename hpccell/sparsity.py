@@ -52,7 +52,11 @@ class Pattern:
         row_len = np.repeat(3 * deg, 3)
         self.indptr = np.zeros(3 * n_nodes + 1, dtype=np.int64)
         np.cumsum(row_len, out=self.indptr[1:])
-        self.indices = _scalar_columns(self.node_ptr, self.node_cols, self.indptr)
+        # global DOF columns: int32 while they fit (PETSc's own integers on most builds,
+        # then shared with the matrix's CSR instead of copied, petsc.ensure_petsc_arrays)
+        top = 3 * (int(self.node_cols.max()) + 1) if len(self.node_cols) else 0
+        self.indices = np.empty(self.indptr[-1], dtype=np.int32 if top < 2 ** 31 - 1 else np.int64)
+        _scalar_columns(self.node_ptr, self.node_cols, self.indptr, self.indices)
         self.nnz = int(self.indptr[-1])
         self.col_offset = col_offset
 
@@ -162,9 +166,8 @@ def _element_map_kernel(elems, node_ptr, node_cols, col_map, indptr, out):
 
 
 @njit(cache=True)
-def _scalar_columns(node_ptr, node_cols, indptr):
+def _scalar_columns(node_ptr, node_cols, indptr, out):
     n = len(node_ptr) - 1
-    out = np.empty(indptr[-1], dtype=np.int64)
     for a in range(n):
         deg = node_ptr[a + 1] - node_ptr[a]
         for i in range(3):
@@ -173,7 +176,6 @@ def _scalar_columns(node_ptr, node_cols, indptr):
                 b = node_cols[node_ptr[a] + k]
                 for j in range(3):
                     out[p + 3 * k + j] = 3 * b + j
-    return out
 
 
 @njit(cache=True)
