@@ -6,6 +6,7 @@ import errno
 import sys
 import time
 
+import numpy as np
 from mpi4py import MPI
 
 
@@ -84,7 +85,6 @@ def alltoall_rows(mpi, rows, dest, with_counts: bool = False):
     order there: what concatenating ``mpi.alltoall([rows[dest == q] for q in ranks])``
     gives, in one Alltoall of counts and one Alltoallv of the values instead of pickled
     arrays (and, ``with_counts``, the number of rows from each rank)."""
-    import numpy as np
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     k = rows.shape[1]
     order = np.argsort(dest, kind="stable")

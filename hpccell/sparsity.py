@@ -148,17 +148,10 @@ def _element_map_kernel(elems, node_ptr, node_cols, col_map, indptr, out):
             rl = 3 * (t - s)
             r0 = indptr[3 * a]
             for q in range(k):
-                target = col_map[elems[e, q]]
-                lo, hi = s, t
-                while lo < hi:
-                    mid = (lo + hi) // 2
-                    if node_cols[mid] < target:
-                        lo = mid + 1
-                    else:
-                        hi = mid
-                if lo >= t or node_cols[lo] != target:
+                at = _find_sorted(node_cols, s, t, col_map[elems[e, q]])
+                if at < 0:
                     return False
-                base = r0 + 3 * (lo - s)
+                base = r0 + 3 * (at - s)
                 for i in range(3):
                     for j in range(3):
                         out[e, (3 * p + i) * K + 3 * q + j] = base + i * rl + j
@@ -178,21 +171,25 @@ def _scalar_columns(node_ptr, node_cols, indptr, out):
                     out[p + 3 * k + j] = 3 * b + j
 
 
+@njit(cache=True, inline="always")
+def _find_sorted(cols, lo, hi, target):
+    """The position of ``target`` in the sorted ``cols[lo:hi]``, or −1."""
+    end = hi
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if cols[mid] < target:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo if lo < end and cols[lo] == target else -1
+
+
 @njit(cache=True)
 def search_sorted_rows(cols, start, stop, target):
+    """For each t, the position of target[t] in the sorted cols[start[t]:stop[t]], or −1."""
     out = np.empty(len(target), dtype=np.int64)
     for t in range(len(target)):
-        lo, hi = start[t], stop[t]
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if cols[mid] < target[t]:
-                lo = mid + 1
-            else:
-                hi = mid
-        if lo >= stop[t] or cols[lo] != target[t]:
-            out[t] = -1
-        else:
-            out[t] = lo
+        out[t] = _find_sorted(cols, start[t], stop[t], target[t])
     return out
 
 
