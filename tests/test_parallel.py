@@ -95,3 +95,22 @@ def test_two_cells_under_mpi_match_one_rank():
     assert ser[:, 0].max() > 1.0
     assert np.allclose(curves["par"][:, :2], ser[:, :2], rtol=1e-7, atol=1e-9)
     assert np.array_equal(curves["par"][:, 2], ser[:, 2])
+
+
+def test_alltoall_rows_is_the_pickled_alltoall():
+    """parallel.alltoall_rows gives what concatenating mpi.alltoall of each destination's
+    rows gives (by source rank, each source's rows in their order), with its counts,
+    also where a rank sends nothing or to nobody."""
+    from hpccell.parallel import alltoall_rows
+    world = MPI.COMM_WORLD
+    rng = np.random.default_rng(100 + world.rank)
+    n = 0 if world.rank == 1 else 7 + 5 * world.rank  # rank 1 sends nothing
+    rows = rng.integers(-50, 10 ** 12, size=(n, 3))
+    dest = rng.integers(0, world.size, size=n)
+    if world.rank == 0:
+        dest[:] = np.where(dest == world.size - 1, 0, dest)  # rank 0 sends nothing to the last rank
+    got, counts = alltoall_rows(world, rows, dest, with_counts=True)
+    want = world.alltoall([rows[dest == q] for q in range(world.size)])
+    assert np.array_equal(got, np.concatenate(want).reshape(-1, 3))
+    assert counts.tolist() == [len(w) for w in want]
+    assert got.dtype == np.int64

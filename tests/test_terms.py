@@ -163,3 +163,25 @@ def test_shell_gradient_tangent_and_pressure():
     _check_term(sh, x, h=1e-7)
     assert sh.pressure(x) == pytest.approx(sh.force(x) / (4 * np.pi * 36.0))
     assert Shell(surf, areas, (0, 0, 0), 100.0, 50.0).energy(x) == 0.0  # a wide shell: no contact
+
+
+def test_own_column_segments_match_numpy():
+    """sparsity.own_column_segments (the MPIAIJ writer's split, one pass) against the
+    numpy formulation it replaced, and its contiguity flag on a row whose own columns
+    are not one segment."""
+    from hpccell.sparsity import own_column_segments
+    rng = np.random.default_rng(4)
+    lens = rng.integers(0, 12, size=40)
+    ip = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    cols = np.concatenate([np.sort(rng.choice(60, size=k, replace=False)) for k in lens]).astype(np.int32)
+    c0, c1 = 20, 41
+    lo, hi, own, contiguous = own_column_segments(ip, cols, c0, c1)
+    row = np.repeat(np.arange(len(lens)), lens)
+    assert np.array_equal(own, (cols >= c0) & (cols < c1))
+    assert np.array_equal(lo, np.bincount(row[cols < c0], minlength=len(lens)))
+    assert np.array_equal(hi - lo, np.bincount(row[own], minlength=len(lens)))
+    assert contiguous  # sorted rows: the own columns are one segment of each
+    unsorted = cols.copy()
+    r = int(np.flatnonzero(lens >= 4)[0])
+    unsorted[ip[r]:ip[r + 1]] = np.array([c0, 0, c0 + 1] + [59] * (lens[r] - 3), dtype=np.int32)
+    assert not own_column_segments(ip, unsorted, c0, c1)[3]
