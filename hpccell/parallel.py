@@ -79,12 +79,13 @@ def agreed_write(comm, write, path, kind: str, cleanup=None) -> None:
         raise agreed(err)
 
 
-def alltoall_rows(mpi, rows, dest, with_counts: bool = False):
+def alltoall_rows(mpi, rows, dest, with_plan: bool = False):
     """Collective. The rows of the int64 array ``rows`` (n, k) sent to the ranks ``dest``
     (n,); returns the rows this rank received, by source rank, each source's in their
     order there: what concatenating ``mpi.alltoall([rows[dest == q] for q in ranks])``
     gives, in one Alltoall of counts and one Alltoallv of the values instead of pickled
-    arrays (and, ``with_counts``, the number of rows from each rank)."""
+    arrays. ``with_plan``: also (order, send counts, receive counts), the plan that sends
+    values of the same rows the same way later (petsc.GhostRowPlan)."""
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     k = rows.shape[1]
     order = np.argsort(dest, kind="stable")
@@ -94,7 +95,7 @@ def alltoall_rows(mpi, rows, dest, with_counts: bool = False):
     mpi.Alltoall([send_counts, MPI.INT64_T], [recv_counts, MPI.INT64_T])
     out = np.empty((int(recv_counts.sum()), k), np.int64)
     mpi.Alltoallv([send, (send_counts * k, None), MPI.INT64_T], [out, (recv_counts * k, None), MPI.INT64_T])
-    return (out, recv_counts) if with_counts else out
+    return (out, order, send_counts, recv_counts) if with_plan else out
 
 
 class Log:

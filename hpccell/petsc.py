@@ -205,18 +205,17 @@ class GhostRowPlan:
     def __init__(self, layout: "Layout", pattern):
         mpi = layout.mpi
         self.layout = layout
-        size = mpi.size
         rows = pattern.ghost_rows_petsc.ravel().astype(np.int64) if pattern.ghost_rows_petsc is not None else \
             np.empty(0, np.int64)
         cols = pattern.ghost_cols_petsc.ravel().astype(np.int64) if pattern.ghost_cols_petsc is not None else \
             np.empty(0, np.int64)
         starts = 3 * np.concatenate([[0], np.cumsum(layout.counts)])
         owner = np.searchsorted(starts, rows, side="right") - 1
-        self.order = np.argsort(owner, kind="stable")  # ghost values grouped by owner
-        self.send_counts = np.bincount(owner, minlength=size).astype(np.int64)
-        pairs, self.recv_counts = alltoall_rows(mpi, np.column_stack([rows, cols]), owner, with_counts=True)
+        # the ghost values travel as their (row, column) pairs did: grouped by owner
+        pairs, self.order, self.send_counts, self.recv_counts = alltoall_rows(
+            mpi, np.column_stack([rows, cols]), owner, with_plan=True)
         ip = pattern.indptr_petsc.astype(np.int64)
-        ix = pattern.indices_petsc.astype(np.int64)
+        ix = pattern.indices_petsc  # PETSc's integers as they are (search_sorted_rows takes them)
         # each coupling's column in its own row (the rows' columns are sorted)
         r = pairs[:, 0] - 3 * layout.start
         if len(r) and (r.min() < 0 or r.max() >= len(ip) - 1):

@@ -174,14 +174,14 @@ def main():
             for rep in range(a.repeat):
                 for ranks in a.ranks:
                     for solver in a.solvers:
-                        row = _run_case(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env)
+                        row, = _run_procs(a, petsc, n, ranks, 1, solver, variant, mpirun_cmd, mpirun_env)
                         if a.repeat > 1:
                             row["repeat"] = rep
                         samples.setdefault((variant, n, ranks, solver), []).append(row)
                         _print_row(row, header=sum(map(len, samples.values())) == 1)
                         if a.ceiling and ranks > 1:  # P one-rank copies at once: what the machine allows
-                            for c in _run_copies(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env):
-                                samples.setdefault((variant, n, f"1x{ranks}", solver), []).append(c)
+                            for c in _run_procs(a, petsc, n, 1, ranks, solver, variant, mpirun_cmd, mpirun_env):
+                                samples.setdefault((variant, n, _ranks_key(c), solver), []).append(c)
                                 _print_row(c)
                         rows = [_best_of(v) for v in samples.values()]
                         if a.json:
@@ -200,24 +200,17 @@ def main():
     return 0
 
 
-def _run_case(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env) -> dict:
-    """One case in its own ``mpirun -n ranks`` process; its row (or its error)."""
-    return _run_copies(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env, copies=1)[0]
-
-
-def _run_copies(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env, copies=None) -> list:
-    """``copies`` independent processes of the case at once (``mpirun -n ranks`` each for
-    one copy; ``ranks`` one-rank copies by default, the --ceiling measurement: the same
-    work per core as the ranks-rank run, with no communication and nothing redundant).
-    Their rows (or errors); a copy's row has ``concurrent`` = the number of copies."""
-    many = copies is None
-    copies, P = (ranks, 1) if many else (copies, ranks)
+def _run_procs(a, petsc, n, ranks, copies, solver, variant, mpirun_cmd, mpirun_env) -> list:
+    """``copies`` independent ``mpirun -n ranks`` processes of the case at once; their
+    rows (or errors). With several copies (the --ceiling measurement: one-rank copies,
+    the same work per core as a multi-rank run, with no communication and nothing
+    redundant) each row has ``concurrent`` = the number of copies."""
     outs, procs = [], []
     t0 = time.perf_counter()
     for _ in range(copies):
         with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
             outs.append(f.name)
-        cmd = mpirun_cmd(P) + [sys.executable, str(Path(__file__).resolve()), "--worker", "--n",
+        cmd = mpirun_cmd(ranks) + [sys.executable, str(Path(__file__).resolve()), "--worker", "--n",
                                str(n), "--solver", solver, "--variant", variant, "--out", outs[-1],
                                "--spacing", str(a.spacing), "--hours", str(a.hours)] \
             + (["--max-cuts", str(a.max_cuts)] if a.max_cuts is not None else []) + petsc
@@ -225,7 +218,7 @@ def _run_copies(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env, cop
                                       env=mpirun_env()))
     rows = []
     for proc, out in zip(procs, outs):
-        base = {"cells": n, "ranks": P, "variant": variant, "solver": solver}
+        base = {"cells": n, "ranks": ranks, "variant": variant, "solver": solver}
         try:
             stdout, stderr = proc.communicate(timeout=max(1.0, a.timeout - (time.perf_counter() - t0)))
             ok = proc.returncode == 0 and os.path.getsize(out) > 0
@@ -236,7 +229,7 @@ def _run_copies(a, petsc, n, ranks, solver, variant, mpirun_cmd, mpirun_env, cop
             row = {**base, "error": f"timeout after {a.timeout:g} s"}
         os.unlink(out)
         row["process_s"] = time.perf_counter() - t0
-        if many:
+        if copies > 1:
             row["concurrent"] = copies
         rows.append(row)
     return rows

@@ -109,8 +109,10 @@ def test_alltoall_rows_is_the_pickled_alltoall():
     dest = rng.integers(0, world.size, size=n)
     if world.rank == 0:
         dest[:] = np.where(dest == world.size - 1, 0, dest)  # rank 0 sends nothing to the last rank
-    got, counts = alltoall_rows(world, rows, dest, with_counts=True)
+    got, order, send, counts = alltoall_rows(world, rows, dest, with_plan=True)
     want = world.alltoall([rows[dest == q] for q in range(world.size)])
     assert np.array_equal(got, np.concatenate(want).reshape(-1, 3))
     assert counts.tolist() == [len(w) for w in want]
+    assert send.tolist() == [int((dest == q).sum()) for q in range(world.size)]
+    assert np.array_equal(rows[order], np.concatenate([rows[dest == q] for q in range(world.size)]))
     assert got.dtype == np.int64
