@@ -55,7 +55,8 @@ def build_interactions(scene, ext: ExtendedCells, xe: np.ndarray, mine: np.ndarr
     key, cand_pts, cand_tris, cell_n, cell_t = key[order], cand_pts[order], cand_tris[order], cell_n[order], \
         cell_t[order]
     if smooth:
-        out.contact_term = smooth_contact(ext, sp, key, cand_pts, cand_tris, cell_n, kappa_p, topology)
+        out.contact_term = smooth_contact(ext, sp, key, cand_pts, cand_tris, cell_n, kappa_p, topology,
+                                          scene.contact.onset)
     else:
         out.contacts = pair_contacts(ext, sp, key, cand_pts, cand_tris, cell_n, cell_t, kappa_p, topology)
     if scene.adhesion.kappa > 0:
@@ -99,7 +100,7 @@ def pair_contacts(ext: ExtendedCells, sp: dict, key, cand_pts, cand_tris, cell_n
 
 
 def smooth_contact(ext: ExtendedCells, sp: dict, key, cand_pts, cand_tris, cell_n, kappa_p: float,
-                   topology: dict):
+                   topology: dict, onset: float = 0.0):
     """The smooth contact term of every candidate at once (ordered by directed pair in
     global ids, then slave point, then triangle: the order of the frozen formulation's
     terms): the slave points, their candidates as triangles of ``ext.tris`` (every own
@@ -123,7 +124,8 @@ def smooth_contact(ext: ExtendedCells, sp: dict, key, cand_pts, cand_tris, cell_
         n_verts += len(verts)
     topo = (n_edges, np.concatenate(edge_of), np.arange(n_verts), np.concatenate(local))
     return SmoothContact(np.column_stack([sp["i0"][P], sp["i1"][P]]), np.column_stack([sp["w0"][P], sp["w1"][P]]),
-                         sp["area"][P], cand_ptr, cand_tris, ext.tris, topo, kappa_p, slave_cell=cell_n[first])
+                         sp["area"][P], cand_ptr, cand_tris, ext.tris, topo, kappa_p, slave_cell=cell_n[first],
+                         onset=onset)
 
 
 def slave_points(ext: ExtendedCells, quadrature: str) -> dict:

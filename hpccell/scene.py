@@ -128,6 +128,10 @@ class ContactSpec(_PenaltyScale):
                                  "keeps the closest features it started with and the run re-solves until the "
                                  "set at the solution is that one (freeze_margin, set_tolerance, set_rtol, "
                                  "cycle_rtol; docs/lifecycle.md#smooth-contact)")
+    onset: float = param(0.0, unit="µm", ge=0.0,
+                         doc="formulation = smooth: width δ of the penalty's C² onset (energy 2π³/(3δ) − "
+                             "π⁴/(4δ²) below π = δ, κ_p/2 π² less a constant from δ on: the same force beyond δ); "
+                             "0 = κ_p/2 π² throughout, C¹ where a point enters contact")
     freeze_margin: float = param(0.4, unit="µm", ge=-1.0,
                                  doc="formulation = frozen: nodes closer than this to the other cell when a Newton "
                                      "solve starts keep their closest feature for the solve (unilateral penalty); "

@@ -267,9 +267,9 @@ def test_cluster_slave_points_cover_the_surface(quadrature):
 
 # -- the smooth formulation (contact.formulation = "smooth") ------------------------------
 
-def _smooth_of(*terms):
+def _smooth_of(*terms, onset=0.0):
     from hpccell.physics.contact import SmoothContact
-    return SmoothContact.from_terms(list(terms))
+    return SmoothContact.from_terms(list(terms), onset=onset)
 
 
 def dented_pair():
@@ -300,19 +300,65 @@ def dented_pair():
     raise AssertionError("no reflex edge found")  # pragma: no cover
 
 
+@pytest.mark.parametrize("onset", [0.0, 0.04])
 @pytest.mark.parametrize("points", ["nodes", "edges"])
-def test_smooth_contact_gradient_and_exact_tangent(points):
-    """κ/2 Σ A d² to the closest point, both directions in one term: gradient and exact
-    tangent by finite differences, at a state whose active set has face, edge and vertex
-    features."""
+def test_smooth_contact_gradient_and_exact_tangent(points, onset):
+    """κ/2 Σ A d² to the closest point (with ``onset``: κ A φ(d), the C² onset), both
+    directions in one term: gradient and exact tangent by finite differences, at a state
+    whose active set has face, edge and vertex features, and with the onset points on
+    both sides of its width."""
     from hpccell.physics.contact import EDGE01, EDGE20, FACE, VERT0
     st = dented_pair()
     make = contact_of if points == "nodes" else edge_contact_of
-    t = _smooth_of(make(st, 0, 1), make(st, 1, 0))
+    t = _smooth_of(make(st, 0, 1), make(st, 1, 0), onset=onset)
     x = st.x + 1e-4 * np.random.default_rng(11).standard_normal(st.x.shape)
     af = t.active(x)[2]
     assert (af == FACE).sum() >= 3 and ((af >= EDGE01) & (af <= EDGE20)).any() and (af >= VERT0).any()
+    if onset:
+        pen = t.penetration(x)[t.active(x)[0]]
+        assert (pen < onset).sum() >= 2 and (pen > onset).sum() >= 2
     _check_term(t, x, h=1e-7)
+
+
+def test_onset_law_is_c2_convex_and_keeps_the_force_beyond_its_width():
+    """φ of the C² onset: φ, φ' and φ'' continuous at 0 and at δ (φ'' by finite differences
+    of φ' too), φ'' ≥ 0 and φ'' ≥ φ'/π (what makes the edge and vertex parts semi-definite),
+    and from δ on the force of the law without onset (φ' = π)."""
+    from hpccell.physics.contact import onset_law
+    d = 0.03
+    law = onset_law.py_func
+    pens = np.linspace(0.0, 3 * d, 3001)
+    vals = np.array([law(p, d) for p in pens])
+    assert vals[0].tolist() == [0.0, 0.0, 0.0]
+    below, above = law(d * (1 - 1e-12), d), law(d, d)
+    assert np.allclose(below, above, rtol=1e-9, atol=1e-15)
+    h = pens[1] - pens[0]
+    # central differences: O(h²) from φ''' (and O(h) where it jumps, at δ)
+    assert np.allclose(np.gradient(vals[:, 0], h)[1:-1], vals[1:-1, 1], rtol=1e-4, atol=1e-6 * vals[:, 1].max())
+    assert np.allclose(np.gradient(vals[:, 1], h)[1:-1], vals[1:-1, 2], rtol=1e-3, atol=1e-3)
+    assert vals[:, 2].min() >= 0.0 and vals[:, 2].max() == pytest.approx(4.0 / 3.0, rel=1e-5)
+    assert np.all(vals[1:, 2] >= vals[1:, 1] / pens[1:] - 1e-12)
+    beyond = pens >= d
+    assert np.array_equal(vals[beyond, 1], pens[beyond])
+    with pytest.raises(ValueError, match="onset"):
+        _smooth_of(contact_of(pressed_pair(overlap=0.8, level=1), 1, 0), onset=-0.1)
+
+
+def test_onset_changes_only_the_points_within_its_width():
+    """Where every penetrating point is deeper than δ the onset's forces are those of the
+    law without it, to round-off; points shallower than δ push less (φ' < π)."""
+    st = pressed_pair(overlap=0.8, level=2)
+    base, soft = (_smooth_of(contact_of(st, 1, 0), onset=o) for o in (0.0, 0.04))
+    pen = base.penetration(st.x)
+    r0, r1 = np.zeros_like(st.x), np.zeros_like(st.x)
+    base.add_residual(st.x, r0)
+    soft.add_residual(st.x, r1)
+    deep = pen >= 0.04
+    assert deep.sum() >= 3 and ((pen > 0) & ~deep).sum() >= 2
+    nodes_deep = np.unique(base.pts[deep, 0])
+    only_shallow = np.setdiff1d(np.unique(base.pts[(pen > 0) & ~deep, 0]), nodes_deep)
+    assert np.allclose(r1[nodes_deep], r0[nodes_deep], rtol=1e-12, atol=1e-12 * abs(r0).max())
+    assert np.all(np.linalg.norm(r1[only_shallow], axis=1) < np.linalg.norm(r0[only_shallow], axis=1))
 
 
 def test_smooth_contact_is_c1_where_the_closest_feature_changes():

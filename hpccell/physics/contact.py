@@ -934,14 +934,30 @@ def _closest_point(p, feature, tpar):
     return (1.0 - tpar) * p[i] + tpar * p[j], i, j, tpar
 
 
+@njit(cache=True, inline="always")
+def onset_law(pen, delta):
+    """(φ, φ', φ'') at the penetration π ≥ 0 of the penalty κ A φ(π) with a C² onset of
+    width δ > 0 (``contact.onset``): φ = π²/2 − δ²/12 from δ on (the chapter's law π = d:
+    the force κ A π, shifted in energy by a constant), and φ = 2π³/(3δ) − π⁴/(4δ²) below
+    it, where φ'' = s (4 − 3s), s = π/δ, rises from 0 at contact through 4/3 at 2δ/3 to 1
+    at δ. Energy, force and stiffness are continuous at 0 and at δ, and φ is convex
+    (docs/lifecycle.md#c2-onset)."""
+    if pen >= delta:
+        return 0.5 * pen * pen - delta * delta / 12.0, pen, 1.0
+    s = pen / delta
+    return pen * pen * s * (2.0 / 3.0 - 0.25 * s), pen * s * (2.0 - s), s * (4.0 - 3.0 * s)
+
+
 @njit(cache=True)
-def smooth_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, r, want_grad):
+def smooth_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, r, want_grad,
+                       onset=0.0):
     """κ_p/2 Σ A d² over an active set of penetrating points (:func:`find_active` at x,
     margin 0) and, with ``want_grad``, its gradient into r: a face's d is the plane
     distance n̂·(x − t0) (its gradient as in :func:`_signed_distance_grad`), an edge's or
     vertex's the distance to the closest point p*, whose gradient is κ A (x − p*) on the
     slave point and −κ A (1 − τ)(x − p*), −κ A τ (x − p*) on the edge's ends (τ is optimal,
-    so its own variation does not enter)."""
+    so its own variation does not enter). ``onset`` > 0: κ A φ(d) with :func:`onset_law`
+    instead of κ/2 A d² (the gradients scaled by φ'(d)/d)."""
     p = np.empty((4, 3))
     g = np.empty((4, 3))
     e = 0.0
@@ -955,9 +971,14 @@ def smooth_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, ac
         f = act_feat[m]
         if f == FACE:
             dist = _signed_distance_grad(p, FACE, act_nrm[m], 0.0, g)
-            e += 0.5 * kappa * A * dist * dist
-            if want_grad:
+            if onset > 0.0:  # dist = −π
+                ph, dph, _ = onset_law(-dist, onset)
+                e += kappa * A * ph
+                c = -kappa * A * dph
+            else:
+                e += 0.5 * kappa * A * dist * dist
                 c = kappa * A * dist
+            if want_grad:
                 r[a0] += (c * w0) * g[0]
                 if w1 != 0.0:
                     r[a1] += (c * w1) * g[0]
@@ -966,9 +987,16 @@ def smooth_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, ac
             continue
         ps, i, j, tau = _closest_point(p, f, act_t[m])
         d = p[0] - ps
-        e += 0.5 * kappa * A * (d @ d)
+        if onset > 0.0:
+            pen = np.sqrt(d @ d)
+            ph, dph, _ = onset_law(pen, onset)
+            e += kappa * A * ph
+            scale = dph / pen if pen > 0.0 else 0.0
+        else:
+            e += 0.5 * kappa * A * (d @ d)
+            scale = 1.0
         if want_grad:
-            c = kappa * A * d
+            c = (kappa * A * scale) * d if onset > 0.0 else kappa * A * d
             r[a0] += w0 * c
             if w1 != 0.0:
                 r[a1] += w1 * c
@@ -1004,13 +1032,16 @@ def _edge_hessian(d, e, tau, h, psd):
 
 @njit(cache=True)
 def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, pvals, kmap,
-                    want_exact, want_psd):
+                    want_exact, want_psd, onset=0.0):
     """The Hessian of :func:`smooth_energy_grad`'s energy into ``vals`` (``want_exact``)
     and its positive semi-definite part into ``pvals`` (``want_psd``), each entry's
     (12 × 12) block over (slave point, t0, t1, t2) expanded onto the element (a0, a1, t0,
     t1, t2) with the slave point's weights (kmap: (m, 15 * 15)). A face: κ A (∇Δ∇Δᵀ +
     Δ ∇²Δ) exactly, κ A ∇Δ∇Δᵀ as its part; an edge: :func:`_edge_hessian`; a vertex:
-    κ A [I −I; −I I] (exact and semi-definite)."""
+    κ A [I −I; −I I] (exact and semi-definite). ``onset`` > 0 (:func:`onset_law`): a face
+    κ A (φ'' ∇Δ∇Δᵀ − φ' ∇²Δ), its part κ A φ'' ∇Δ∇Δᵀ; an edge or a vertex, with
+    q = ½ d², κ A (φ'/d ∇²q + (φ'' − φ'/d) Jᵀ û ûᵀ J), û = (x − p*)/d, J = ∂(x − p*)/∂y,
+    whose second term is semi-definite (φ'' ≥ φ'/d) and in both."""
     pr = np.empty((4, 3))
     gr = np.empty((4, 3))
     h = np.empty((12, 12))
@@ -1021,6 +1052,8 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
     we = np.empty(5)
     blk = np.array([0, 0, 1, 2, 3])
     loc = np.empty(3, dtype=np.int64)
+    uu = np.zeros(3)
+    cj = np.empty(3)
     for m in range(len(act_node)):
         s = act_node[m]
         we[0], we[1] = wts[s, 0], wts[s, 1]
@@ -1036,24 +1069,45 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
             dist = _signed_distance_grad(pr, FACE, act_nrm[m], 0.0, gr)
             if want_exact:
                 face_distance_hessian(pr, hf, work)
+            c1, c2 = kA, kA * dist  # κ A (∇Δ∇Δᵀ + Δ ∇²Δ)
+            if onset > 0.0:
+                _, dph, ddph = onset_law(-dist, onset)
+                c1, c2 = kA * ddph, -kA * dph
             for row in range(12):
                 for col in range(12):
-                    gg = kA * gr[row // 3, row % 3] * gr[col // 3, col % 3]
+                    gg = c1 * gr[row // 3, row % 3] * gr[col // 3, col % 3]
                     hp[row, col] = gg
                     if want_exact:
-                        h[row, col] = gg + kA * dist * hf[row, col]
+                        h[row, col] = gg + c2 * hf[row, col]
         else:
             ps, i, j, tau = _closest_point(pr, f, act_t[m])
+            d = pr[0] - ps
+            s1, s2 = 1.0, 0.0  # φ'/d and φ'' − φ'/d (1 and 0 for the law π²/2)
+            if onset > 0.0:
+                pen = np.sqrt(d @ d)
+                _, dph, ddph = onset_law(pen, onset)
+                s1 = dph / pen if pen > 0.0 else 0.0
+                s2 = ddph - s1 if pen > 0.0 else 0.0
+                for k in range(3):
+                    uu[k] = d[k] / pen if pen > 0.0 else 0.0
             if i == j:  # a vertex: ½|x − p_v|²
                 for k in range(3):
-                    h[k, k] = h[3 * i + k, 3 * i + k] = kA
-                    h[k, 3 * i + k] = h[3 * i + k, k] = -kA
+                    h[k, k] = h[3 * i + k, 3 * i + k] = kA * s1
+                    h[k, 3 * i + k] = h[3 * i + k, k] = -kA * s1
+                if s2 != 0.0:
+                    for k in range(3):
+                        for q in range(3):
+                            v = kA * s2 * uu[k] * uu[q]
+                            h[k, q] += v
+                            h[3 * i + k, 3 * i + q] += v
+                            h[k, 3 * i + q] -= v
+                            h[3 * i + k, q] -= v
                 for row in range(12):
                     for col in range(12):
                         hp[row, col] = h[row, col]
             else:
                 loc[0], loc[1], loc[2] = 0, i, j
-                d = pr[0] - ps
+                cj[0], cj[1], cj[2] = 1.0, -(1.0 - tau), -tau
                 ev = pr[j] - pr[i]
                 for pass_ in range(2):
                     psd = pass_ == 1
@@ -1065,7 +1119,10 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
                         for bj in range(3):
                             for k in range(3):
                                 for q in range(3):
-                                    out[3 * loc[bi] + k, 3 * loc[bj] + q] = kA * h9[3 * bi + k, 3 * bj + q]
+                                    v = h9[3 * bi + k, 3 * bj + q]
+                                    if onset > 0.0:
+                                        v = s1 * v + s2 * cj[bi] * cj[bj] * uu[k] * uu[q]
+                                    out[3 * loc[bi] + k, 3 * loc[bj] + q] = kA * v
         if want_exact:
             _scatter_weighted(vals, kmap, m, we, blk, h)
         if want_psd:
@@ -1082,13 +1139,19 @@ class SmoothContact(Term):
     compiled search finds each point's closest feature (:func:`find_active`, with the
     pseudo-normals of every master surface); its penetrating points carry κ_p/2 A d²
     (:func:`smooth_energy_grad`, :func:`smooth_tangents`). ``slave_cell``: the cell of
-    each point (any numbering; for measurements per cell)."""
+    each point (any numbering; for measurements per cell). ``onset``: the width δ (µm) of
+    the penalty's C² onset (:func:`onset_law`; 0: κ_p/2 A d², C¹ where a point enters or
+    leaves contact)."""
 
     name = "contact"
 
-    def __init__(self, pts, wts, areas, cand_ptr, cand_tri, tris, topology, penalty: float, slave_cell=None):
+    def __init__(self, pts, wts, areas, cand_ptr, cand_tri, tris, topology, penalty: float, slave_cell=None,
+                 onset: float = 0.0):
         if penalty <= 0:
             raise ValueError("contact penalty must be > 0")
+        if not onset >= 0.0:
+            raise ValueError(f"contact onset must be >= 0 µm, got {onset}")
+        self.onset = float(onset)
         self.pts = np.ascontiguousarray(pts, dtype=np.int64).reshape(-1, 2)
         self.wts = np.ascontiguousarray(wts, dtype=float).reshape(-1, 2)
         self.areas = np.ascontiguousarray(areas, dtype=float)
@@ -1107,7 +1170,7 @@ class SmoothContact(Term):
         self._kmap_cache = (None, None)
 
     @classmethod
-    def from_terms(cls, terms):
+    def from_terms(cls, terms, onset: float = 0.0):
         """The points, candidates and master surfaces (each once) of
         :class:`NodeSurfaceContact` terms, as one smooth term."""
         ts = [t for t in terms if len(t.cand_tri)]
@@ -1135,7 +1198,8 @@ class SmoothContact(Term):
         cand_tri = np.concatenate([t.cand_tri + surf[(int(t.tris.min()), len(t.tris))] for t in ts])
         return cls(np.concatenate([t.pts for t in ts]), np.concatenate([t.wts for t in ts]),
                    np.concatenate([t.areas for t in ts]), cand_ptr, cand_tri, np.concatenate(tris),
-                   (n_edge, np.concatenate(edge_of), np.concatenate(verts), np.concatenate(local)), ts[0].kappa)
+                   (n_edge, np.concatenate(edge_of), np.concatenate(verts), np.concatenate(local)), ts[0].kappa,
+                   onset=onset)
 
     def node_pairs(self):
         k = np.repeat(np.arange(len(self.pts)), np.diff(self.cand_ptr))
@@ -1171,11 +1235,12 @@ class SmoothContact(Term):
         if not len(self.pts):
             return 0.0
         return smooth_energy_grad(x, self.pts, self.wts, self.areas, self.tris, *self.active(x), self.kappa,
-                                  np.empty((0, 3)), False)
+                                  np.empty((0, 3)), False, self.onset)
 
     def add_residual(self, x, r):
         if len(self.pts):
-            smooth_energy_grad(x, self.pts, self.wts, self.areas, self.tris, *self.active(x), self.kappa, r, True)
+            smooth_energy_grad(x, self.pts, self.wts, self.areas, self.tris, *self.active(x), self.kappa, r, True,
+                               self.onset)
         return True
 
     def _tangents(self, x, vals, pvals, exact, psd):
@@ -1185,7 +1250,7 @@ class SmoothContact(Term):
         if not len(act[0]):
             return
         smooth_tangents(x, self.pts, self.wts, self.areas, self.tris, *act, self.kappa, vals, pvals, self._kmap(act),
-                        exact, psd)
+                        exact, psd, self.onset)
 
     def add_tangent(self, x, vals):
         self._tangents(x, vals, vals, True, False)
