@@ -102,6 +102,10 @@ class ClusterRun(QuasiStaticRun):
         # per solve, no frozen sets); "frozen" freezes them per solve and re-solves
         self.smooth = sc.contact.formulation == "smooth"
         self.skin_resolves = 0  # solves repeated because a node left the neighbour-list skin
+        # smooth contact: a solve stops this many times at most when a node leaves the skin
+        # on the way, and goes on from there with fresh lists (NonlinearSolver.watch)
+        self.max_watch_stops = sc.contact.watch_stops if self.smooth else 0
+        self.watch_stops = 0  # those stops
         self.search_time = 0.0
         # re-solves per step: the contact's, plus a subclass's (the servo shell's)
         self.max_resolves = sc.contact.max_resolves + extra_resolves
@@ -152,6 +156,8 @@ class ClusterRun(QuasiStaticRun):
         # round-off (docs/parallel.md)
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=self.prefix, exchange=self.exchange,
                                       max_step=sc.contact.max_step, cells=st.node_ptr)
+        if self.max_watch_stops > 0:
+            self.solver.watch(self._lists_stale)
         self._last = None if x_last is None else (x_last, self._last[1])
 
     def _extra_terms(self, store: CellStore) -> list:
@@ -205,6 +211,19 @@ class ClusterRun(QuasiStaticRun):
         r = u - t - eps * d0
         moved = np.einsum("ij,ij->i", r, r)
         return bool(stale or (moved.size and moved.max() > (0.5 * self.scene.contact.skin) ** 2))
+
+    def _lists_stale(self, x: np.ndarray) -> bool:
+        """Collective. Have the lists gone stale at the own positions x (on any rank)?
+        The solver's watch during a smooth-contact solve (contact.watch_stops)."""
+        if self.n_cells_total < 2:
+            return False
+        return bool(self.layout.mpi.allreduce(int(self._needs_rebuild(x)), op=MPI.MAX))
+
+    def _after_stale(self, x_iter: np.ndarray) -> None:
+        """The lists went stale during a solve: rebuilt at its iterate, which it goes on
+        from (cheaper than converging on the stale lists and re-solving)."""
+        self.watch_stops += 1
+        self._refresh(x_iter, force=True)
 
     def ext_positions(self, x_own: np.ndarray) -> np.ndarray:
         """Collective. Own positions followed by the ghost positions."""

@@ -479,6 +479,26 @@ def _petsc_int():
     return ctypes.c_int64 if np.dtype(IntType).itemsize == 8 else ctypes.c_int32
 
 
+_CONVERGED_DEFAULT = []
+
+
+def snes_converged_default(snes: PETSc.SNES, its: int, xnorm: float, ynorm: float, fnorm: float) -> int:
+    """SNESConvergedDefault's reason for these norms (for a Python convergence test that
+    adds to PETSc's own; petsc4py wraps no call of it, so the C function of the loaded
+    library is called directly, as for :func:`set_function_domain_error`)."""
+    if not _CONVERGED_DEFAULT:
+        f = _libpetsc().SNESConvergedDefault
+        f.argtypes = [ctypes.c_void_p, _petsc_int(), ctypes.c_double, ctypes.c_double, ctypes.c_double,
+                      ctypes.POINTER(ctypes.c_int), ctypes.c_void_p]
+        f.restype = ctypes.c_int
+        _CONVERGED_DEFAULT.append(f)
+    reason = ctypes.c_int(0)
+    if _CONVERGED_DEFAULT[0](ctypes.c_void_p(snes.handle), int(its), float(xnorm), float(ynorm), float(fnorm),
+                             ctypes.byref(reason), None):
+        raise RuntimeError("SNESConvergedDefault failed")
+    return reason.value
+
+
 def has_package(name: str) -> bool:
     try:
         return bool(PETSc.Sys.hasExternalPackage(name))

@@ -128,6 +128,11 @@ class ContactSpec(_PenaltyScale):
                                  "keeps the closest features it started with and the run re-solves until the "
                                  "set at the solution is that one (freeze_margin, set_tolerance, set_rtol, "
                                  "cycle_rtol; docs/lifecycle.md#smooth-contact)")
+    watch_stops: int = param(0, ge=0, le=100,
+                             doc="formulation = smooth: a Newton solve stops up to this many times when a node "
+                                 "leaves the neighbour-list skin on the way, and goes on from there with lists "
+                                 "rebuilt at its iterate (0: the lists are checked at the solution only, and the "
+                                 "solve is repeated)")
     onset: float = param(0.0, unit="µm", ge=0.0,
                          doc="formulation = smooth: width δ of the penalty's C² onset (energy 2π³/(3δ) − "
                              "π⁴/(4δ²) below π = δ, κ_p/2 π² less a constant from δ on: the same force beyond δ); "

@@ -112,6 +112,30 @@ class QuasiStaticRun:
         with; False asks for one more solve from x_new (candidates were refreshed)."""
         return True
 
+    #: stops of one solve by the solver's watch (:meth:`NonlinearSolver.watch`) after
+    #: which it runs to its end unwatched
+    max_watch_stops = 0
+
+    def _after_stale(self, x_iter: np.ndarray) -> None:
+        """Hook: the solve stopped at x_iter because what it watches went stale; refresh
+        it there (the solve goes on from x_iter)."""
+        raise NotImplementedError
+
+    def _solve(self, guess: np.ndarray):
+        """Collective. One solve from ``guess`` as the step control sees it: with the
+        solver's watch, the pieces between its stops (each followed by
+        :meth:`_after_stale` at the iterate) make one solve, their iterations summed."""
+        res = self.solver.solve(guess, watch=self.max_watch_stops > 0)
+        its, lits, stops = res.newton_its, res.linear_its, 0
+        while res.stale:
+            stops += 1
+            self._after_stale(guess)
+            res = self.solver.solve(guess, watch=stops < self.max_watch_stops)
+            its += res.newton_its
+            lits += res.linear_its
+        res.newton_its, res.linear_its = its, lits
+        return res
+
     def try_step(self, t0: float, t1: float):
         """Collective. Attempt one step; on failure nothing changes (returns None).
 
@@ -128,7 +152,7 @@ class QuasiStaticRun:
             guess = x0.copy()
         self._grow_guess(guess, g0)
         self._before_solve(x0, guess)
-        res = self.solver.solve(guess)
+        res = self._solve(guess)
         its, lits = res.newton_its, res.linear_its
         most = first = its
         solves = 1
@@ -139,7 +163,7 @@ class QuasiStaticRun:
             if self._after_solve(guess):
                 valid = True
                 break
-            res = self.solver.solve(guess)
+            res = self._solve(guess)
             solves += 1
             its += res.newton_its
             lits += res.linear_its

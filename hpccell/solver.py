@@ -23,7 +23,7 @@ from mpi4py import MPI
 from hpccell.descent import DescentGuard
 from hpccell.petsc import (OWN_OPTIONS, PETSc, Layout, ensure_petsc_arrays, OptionDefaults, event,
                            get_lag_preconditioner, release_writers, set_direct_solver, set_function_domain_error,
-                           set_lag_preconditioner)
+                           set_lag_preconditioner, snes_converged_default)
 from hpccell.problem import Problem
 
 _MPI_MAX = MPI.MAX
@@ -37,6 +37,9 @@ class SolveResult:
     linear_its: int
     domain_error: bool
     residual_norm: float
+    #: stopped because the watched state went stale (:meth:`NonlinearSolver.watch`); the
+    #: iterate it reached was written back, and the solve goes on from it
+    stale: bool = False
 
 
 #: default absolute residual tolerance (nN). The energy is resolved to about 1e-16
@@ -370,10 +373,33 @@ class NonlinearSolver:
         if self._near_null and pc.getType() == "gamg":
             self.A.setNearNullSpace(self.layout.rigid_body_modes(x_local))
 
-    def solve(self, x_local: np.ndarray) -> SolveResult:
-        """Collective. Solve from the guess x_local (n, 3); on success x_local is updated."""
+    def watch(self, stale) -> None:
+        """Collective. Check ``stale(x)`` (collective, x the own positions (n, 3), the same
+        answer on every rank) at every Newton iteration after the first of a
+        :meth:`solve` with ``watch=True``: once it is true the solve stops, with the
+        iterate written back and ``SolveResult.stale`` set, so that the caller can refresh
+        what went stale (the neighbour lists) and go on from there instead of converging
+        on a stale problem first. PETSc's default test decides everything else."""
+        self._stale = stale
+        self.snes.setConvergenceTest(self._converged)
+
+    def _converged(self, snes, its, norms) -> int:
+        """The SNES convergence test with :meth:`watch`: PETSc's default, and a stop when
+        the watched state went stale while the default says go on."""
+        reason = snes_converged_default(snes, its, *norms)
+        if reason == 0 and its > 0 and self._watching and \
+                self._stale(snes.getSolution().getArray(readonly=True).reshape(-1, 3)):
+            self._stopped_stale = True
+            return PETSc.SNES.ConvergedReason.CONVERGED_ITS
+        return reason
+
+    def solve(self, x_local: np.ndarray, watch: bool = True) -> SolveResult:
+        """Collective. Solve from the guess x_local (n, 3); on success (and on a stop by
+        :meth:`watch`, with ``watch``) x_local is updated."""
         self.problem.apply_constraints(x_local)
         self.x.getArray()[:] = x_local.ravel()
+        self._watching = watch and getattr(self, "_stale", None) is not None
+        self._stopped_stale = False
         self._domain_error = False
         self._energy_cache = None  # the state (time, growth, sets) may have changed since
         self.set_near_null_space(x_local)
@@ -386,6 +412,10 @@ class NonlinearSolver:
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
         fnorm = float(self.snes.getFunctionNorm())
+        if self._stopped_stale:
+            x_local.ravel()[:] = self.x.getArray(readonly=True)
+            return SolveResult(False, "STOPPED_STALE", its, self.snes.getLinearSolveIterations(), False, fnorm,
+                               stale=True)
         name = _REASONS.get(reason, str(reason))
         atol = self.snes.getTolerances()[1]
         if reason == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH and fnorm <= FLOOR_FACTOR * atol \

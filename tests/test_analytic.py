@@ -144,3 +144,49 @@ def test_energy_line_search_backs_off_an_inverting_step():
     assert np.inf in infinite  # some trial points were outside the domain ...
     assert np.allclose(x, m.nodes, atol=1e-4)  # ... and were backed off
     solver.destroy()
+
+
+def _growing_cell_solver(prefix):
+    m = M.ellipsoid_mesh((5.0, 5.0, 5.0), 2, 2)
+    el = NeoHookeanGrowth(m.nodes, m.tets, LAM, MU)
+    el.set_growth(np.full(len(m.tets), 1.2))
+    drag = Drag(M.nodal_volumes(m.nodes, m.tets, m.n_nodes), 1e-3)
+    c = m.node_sets["centre"]
+    pb = Problem(m.n_nodes, [el, drag], [Dirichlet(c, m.nodes[c])])
+    solver = NonlinearSolver(pb, Layout(MPI.COMM_SELF, m.n_nodes), prefix=prefix)
+    pb.update(TermContext(dt=1.0, x_prev=m.nodes.copy()))
+    return m, solver
+
+
+def test_watch_stops_a_solve_where_its_state_goes_stale_and_changes_nothing_else():
+    """NonlinearSolver.watch: a predicate that never fires leaves the solve as it was (the
+    convergence test is PETSc's default, bit for bit); one that fires at the third
+    iteration stops the solve there with the iterate written back (SolveResult.stale),
+    and an unwatched solve from it ends where the uninterrupted one does."""
+    m, plain = _growing_cell_solver("watch_plain_")
+    x_plain = m.nodes.copy()
+    r_plain = plain.solve(x_plain)
+    assert r_plain.converged and r_plain.newton_its >= 4
+    plain.destroy()
+
+    m, quiet = _growing_cell_solver("watch_quiet_")
+    seen = []
+    quiet.watch(lambda x: seen.append(x.copy()) or False)
+    x_quiet = m.nodes.copy()
+    r_quiet = quiet.solve(x_quiet)
+    assert (r_quiet.converged, r_quiet.newton_its, r_quiet.stale) == (True, r_plain.newton_its, False)
+    assert np.array_equal(x_quiet, x_plain)
+    assert len(seen) == r_plain.newton_its - 1 and seen[0].shape == m.nodes.shape  # iterations 1 ... last-1
+    quiet.destroy()
+
+    m, stopped = _growing_cell_solver("watch_stop_")
+    calls = []
+    stopped.watch(lambda x: calls.append(1) or len(calls) >= 3)
+    x = m.nodes.copy()
+    r1 = stopped.solve(x)
+    assert r1.stale and not r1.converged and r1.newton_its == 3 and r1.reason == "STOPPED_STALE"
+    assert not np.array_equal(x, m.nodes) and np.isfinite(x).all()  # the iterate, written back
+    r2 = stopped.solve(x, watch=False)
+    assert r2.converged and not r2.stale and len(calls) == 3  # unwatched: the predicate is not asked
+    assert np.allclose(x, x_plain, atol=1e-6)
+    stopped.destroy()

@@ -133,6 +133,34 @@ def test_smooth_contact_grows_a_cluster_without_active_set_resolves():
     assert max(np.linalg.norm(c_s[i] - c_f[i]) for i in c_s) < 0.5  # µm, against a 2.8 µm radius
 
 
+def test_watched_solves_refresh_the_lists_on_the_way_and_reach_the_same_cluster():
+    """contact.watch_stops: a solve that sees a node leave the skin stops, the lists are
+    rebuilt at its iterate and it goes on from there. The same scene with and without it:
+    the watch stops at least once, re-solves after convergence less often, and ends with
+    the same cells at the same places within the solver tolerance's reach (both are
+    equilibria of the same energy at every step)."""
+    import numpy as np
+    from mpi4py import MPI
+
+    from hpccell.growing import GrowingClusterRun
+    from hpccell.scene import load_scene
+    base = ["time.end=14", "cluster.initial_cells=2", "lifecycle.min_age=5", "growth.duration=5", "output.every=0"]
+    out = {}
+    for stops in (0, 3):
+        run = GrowingClusterRun(load_scene("cluster", base + [f"contact.watch_stops={stops}"]), MPI.COMM_SELF)
+        try:
+            run.run(writers=False)
+            st = run.store
+            centres = {int(i): st.x[st.node_ptr[c]:st.node_ptr[c + 1]].mean(axis=0) for c, i in enumerate(st.ids)}
+            out[stops] = (run.watch_stops, run.skin_resolves, centres)
+        finally:
+            run.destroy()
+    (w0, r0, c0), (w3, r3, c3) = out[0], out[3]
+    assert w0 == 0 and w3 > 0 and r3 < r0
+    assert sorted(c0) == sorted(c3) and len(c0) >= 4
+    assert max(np.linalg.norm(c0[i] - c3[i]) for i in c0) < 1e-3  # µm
+
+
 def test_steps_split_the_time_to_the_next_tick_evenly():
     """A Δt that does not divide the decision interval (0.375 h of 0.5 h) takes each
     interval in equal steps, 0.25 + 0.25 h, not 0.375 h and a 0.125 h remainder (a short
