@@ -375,7 +375,7 @@ class NonlinearSolver:
 
     def watch(self, stale) -> None:
         """Collective. Check ``stale(x)`` (collective, x the own positions (n, 3), the same
-        answer on every rank) at every Newton iteration after the first of a
+        answer on every rank) after each Newton iteration (not at the start) of a
         :meth:`solve` with ``watch=True``: once it is true the solve stops, with the
         iterate written back and ``SolveResult.stale`` set, so that the caller can refresh
         what went stale (the neighbour lists) and go on from there instead of converging
@@ -462,7 +462,8 @@ class NonlinearSolver:
         # a destroyed SNES keeps its callbacks (bound methods: a reference cycle), so drop
         # every large attribute now (docs/incidents.md#solver-cycle)
         for name in ("problem", "layout", "exchange", "cells", "prolongation", "krylov", "blocks", "vals",
-                     "pvals", "_pattern", "_x_loc", "_r_loc", "_energy_cache", "snes", "guard", "A", "Pm", "x", "r"):
+                     "pvals", "_pattern", "_x_loc", "_r_loc", "_energy_cache", "_stale", "snes", "guard", "A", "Pm",
+                     "x", "r"):
             if name in self.__dict__:
                 setattr(self, name, None)
 
