@@ -615,6 +615,12 @@ def _check_scene(scene: Scene, label: str) -> None:
         raise SceneError(label, "adhesion.smoothing",
                          f"expected a width <= 0.9 adhesion.delta0 = {0.9 * scene.adhesion.delta0:g} µm "
                          f"(the bond core takes the first 0.1 δ₀), got {scene.adhesion.smoothing}")
+    for key in ("onset", "watch_stops"):  # options of the smooth formulation only
+        value = getattr(scene.contact, key)
+        if value and scene.contact.formulation != "smooth":
+            raise SceneError(label, f"contact.{key}",
+                             f"expected 0 with contact.formulation = {scene.contact.formulation!r} (it acts on the "
+                             f"smooth formulation only), got {value}")
     if s > 12:
         raise SceneError(label, "mesh.surface_level", f"expected at most 12, got {s}")
     nodes, _ = meshmod.estimate_counts(s, r, scene.mesh.pole_refinement)

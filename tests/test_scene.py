@@ -131,3 +131,13 @@ def test_docs_scene_reference_is_current():
     from hpccell.scene import reference_markdown
     doc = (ROOT / "docs" / "scenes.md").read_text(encoding="utf-8")
     assert doc == reference_markdown(), "regenerate: .venv/bin/python -m hpccell.scene > docs/scenes.md"
+
+
+@pytest.mark.parametrize("key, value", [("onset", "0.01"), ("watch_stops", "2")])
+def test_smooth_contact_options_refuse_the_frozen_formulation(key, value):
+    """contact.onset and contact.watch_stops act on the smooth formulation only: with the
+    frozen one they are refused with the key, not ignored; with the smooth one (the
+    cluster scene's) they load."""
+    with pytest.raises(SceneError, match=rf"contact\.{key}.*smooth formulation only"):
+        load_scene("cluster", [f"contact.{key}={value}", "contact.formulation=frozen"])
+    assert getattr(load_scene("cluster", [f"contact.{key}={value}"]).contact, key) == float(value)

@@ -915,7 +915,9 @@ class ContactBatch(_ActiveSetTerm):
 # leaves contact. So one Newton solve sees one C¹ energy, with its exact Hessian; no set
 # is frozen and none is re-solved. (The gradient still turns where the closest triangle
 # changes inside the other cell, on the bisector of a convex edge: by the dihedral angle,
-# times κ_p d, which is small at the penetrations a penalty allows.)
+# times κ_p d, which is small at the penetrations a penalty allows.) Optionally
+# (``contact.onset`` = δ > 0, :func:`onset_law`) the penalty starts C² instead: the same
+# force from π = δ on, a stiffness that rises from 0 at contact.
 
 
 @njit(cache=True)
