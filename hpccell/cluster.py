@@ -214,7 +214,8 @@ class ClusterRun(QuasiStaticRun):
 
     def _lists_stale(self, x: np.ndarray) -> bool:
         """Collective. Have the lists gone stale at the own positions x (on any rank)?
-        The solver's watch during a smooth-contact solve (contact.watch_stops)."""
+        Asked at a smooth-contact solution and by the solver's watch during a solve
+        (contact.watch_stops)."""
         if self.n_cells_total < 2:
             return False
         return bool(self.layout.mpi.allreduce(int(self._needs_rebuild(x)), op=MPI.MAX))
@@ -343,8 +344,7 @@ class ClusterRun(QuasiStaticRun):
         tolerances (:meth:`hpccell.activeset.FrozenSets.accept`); otherwise the lists are
         refreshed at x_new and the solve repeated."""
         if self.smooth:  # only a node beyond the skin asks for more
-            moved = self.layout.mpi.allreduce(int(self._needs_rebuild(x_new)) if self.n_cells_total > 1 else 0,
-                                              op=MPI.MAX)
+            moved = self._lists_stale(x_new)
             if moved:
                 self.skin_resolves += 1
                 self._refresh(x_new, force=True)

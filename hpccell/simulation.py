@@ -118,8 +118,8 @@ class QuasiStaticRun:
 
     def _after_stale(self, x_iter: np.ndarray) -> None:
         """Hook: the solve stopped at x_iter because what it watches went stale; refresh
-        it there (the solve goes on from x_iter)."""
-        raise NotImplementedError
+        it there (the solve goes on from x_iter). A run that watches nothing
+        (``max_watch_stops`` = 0, the loading protocols) never stops there."""
 
     def _solve(self, guess: np.ndarray):
         """Collective. One solve from ``guess`` as the step control sees it: with the

@@ -60,19 +60,6 @@ class Pattern:
         self.nnz = int(self.indptr[-1])
         self.col_offset = col_offset
 
-    def block_positions(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Position in ``vals`` of entry (3a+0, 3b+0) of each node block (a, b), a and b
-        local nodes."""
-        a = np.asarray(a, dtype=np.int64)
-        b = np.asarray(b, dtype=np.int64)
-        start, stop = self.node_ptr[a], self.node_ptr[a + 1]
-        # search global b in node_cols[start:stop]; rows are sorted
-        k = search_sorted_rows(self.node_cols, start.ravel(), stop.ravel(),
-                                self.col_map[b].ravel()).reshape(a.shape)
-        if (k < 0).any():
-            raise ValueError("node block outside the sparsity pattern (a term did not declare its pairs)")
-        return self.indptr[3 * a] + 3 * (k - start)
-
     def rows_of(self, n_rows_nodes: int):
         """(indptr, indices) of the first ``n_rows_nodes`` row nodes (a rank's own rows)."""
         end = self.indptr[3 * n_rows_nodes]

@@ -148,7 +148,7 @@ def test_pattern_element_map_places_blocks():
                     assert pat.indptr[row] <= pos < pat.indptr[row + 1]
                     assert pat.indices[pos] == 3 * m.tets[e, q] + j
     with pytest.raises(ValueError):
-        Pattern(3, np.array([[0, 1]])).block_positions(np.array([0]), np.array([2]))
+        Pattern(3, np.array([[0, 1]])).element_map(np.array([[0, 2]]))
 
 
 def test_shell_gradient_tangent_and_pressure():
