@@ -92,13 +92,19 @@ class CellLayout:
     """The own cells' DOF ranges: cell c owns local DOFs [3 node_ptr[c], 3 node_ptr[c+1]).
     Shared by the solver (which updates the positions at every Jacobian) and the PCs."""
 
-    def __init__(self, node_ptr: np.ndarray):
+    def __init__(self, node_ptr: np.ndarray, held: np.ndarray | None = None):
+        """``held``: cells whose DOFs are all prescribed (a local solve's neighbours): their
+        diagonal blocks are the identity, which the cell-block PC applies as it is
+        instead of factorising it."""
         self.node_ptr = np.asarray(node_ptr, dtype=np.int64)
         self.dof_ptr = 3 * self.node_ptr
         self.n_cells = len(self.node_ptr) - 1
         self.x = None  # own positions (n_own, 3) where the last Jacobian was evaluated
         sizes = np.diff(self.dof_ptr)
-        self.groups = [(int(m), np.flatnonzero(sizes == m)) for m in np.unique(sizes)]
+        solved = np.ones(self.n_cells, bool) if held is None else ~np.asarray(held, bool)
+        self.groups = [(int(m), np.flatnonzero((sizes == m) & solved)) for m in np.unique(sizes[solved])]
+        self.held_dofs = np.concatenate([np.arange(self.dof_ptr[c], self.dof_ptr[c + 1])
+                                         for c in np.flatnonzero(~solved)]) if not solved.all() else None
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"})
@@ -240,6 +246,9 @@ class CellBlocks:
     def apply(self, pc, x, y):
         xa = x.getArray(readonly=True)
         ya = y.getArray()
+        held = self.cells.held_dofs
+        if held is not None:
+            ya[held] = xa[held]
         for starts, L in self.factors:
             if len(starts):
                 _cholesky_apply(L, starts, xa, ya)

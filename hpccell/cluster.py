@@ -28,6 +28,8 @@ from hpccell.balance import Balancer
 from hpccell.cells import CellStore
 from hpccell.halo import ExtendedCells, GhostExchange, HaloCells, exchange_spheres, owner_pattern_extra, request_halo
 from hpccell.interactions import build_interactions
+from hpccell.localsolve import RTOL as LOCAL_RTOL
+from hpccell.localsolve import context, hot_cells, region_state, solve_region
 from hpccell.neighbours import BoundingSpheres, bounding_spheres, candidate_pairs
 from hpccell.parallel import Log
 from hpccell.petsc import Layout, event
@@ -40,7 +42,7 @@ from hpccell.physics.elastic import NeoHookeanGrowth
 from hpccell.problem import Problem
 from hpccell.scene import Scene
 from hpccell.simulation import QuasiStaticRun
-from hpccell.solver import NonlinearSolver
+from hpccell.solver import ATOL, NonlinearSolver
 
 
 def initial_parts(comm, centres: np.ndarray, radii: np.ndarray, weights: np.ndarray, reach: float) -> np.ndarray:
@@ -71,6 +73,10 @@ class ClusterRun(QuasiStaticRun):
     """Collective. ``cells``: this rank's own cells as (global id, mesh) pairs. The
     scene's constraints apply to every cell's named node sets; subclasses add loads
     (``_constraints``) and measurements."""
+
+    #: the solver's stops (contact.watch_stops, contact.local_solves) apply to this run
+    #: (not to a local solve's own run)
+    nested_stops = True
 
     def __init__(self, scene: Scene, comm, cells: list | None, out_dir: str | Path | None = None, prefix: str = "",
                  log: Log | None = None, template: meshmod.Mesh | None = None, store: CellStore | None = None,
@@ -104,8 +110,19 @@ class ClusterRun(QuasiStaticRun):
         self.skin_resolves = 0  # solves repeated because a node left the neighbour-list skin
         # smooth contact: a solve stops this many times at most when a node leaves the skin
         # on the way, and goes on from there with fresh lists (NonlinearSolver.watch)
-        self.max_watch_stops = sc.contact.watch_stops if self.smooth else 0
+        self.stale_stops = sc.contact.watch_stops if self.smooth and self.nested_stops else 0
         self.watch_stops = 0  # those stops
+        # smooth contact: a solve stops this many times at most to solve the few cells its
+        # residual gathered in alone (hpccell/localsolve.py), and goes on from there
+        self.max_local_solves = sc.contact.local_solves if self.smooth and self.nested_stops else 0
+        self.local_solves = 0  # those local solves
+        self.local_its = 0  # and their Newton iterations
+        self.max_watch_stops = self.stale_stops + self.max_local_solves
+        self._budget = [0, 0]  # (stale, local) stops left in the current solve
+        self._pending = None  # the hot cells of a stop for a local solve
+        self._step_span = (0.0, 0.0)  # (t, Δt) of the step being tried
+        # the mesh that sets the mesh size h (κ_p) on every rank: a local solve's run gets it
+        self.template = template
         self.search_time = 0.0
         # re-solves per step: the contact's, plus a subclass's (the servo shell's)
         self.max_resolves = sc.contact.max_resolves + extra_resolves
@@ -130,8 +147,7 @@ class ClusterRun(QuasiStaticRun):
         sc = self.scene
         self.store = st = store
         self.layout = Layout(self.comm, st.n_nodes)
-        self.elastic = NeoHookeanGrowth(st.X, st.tets, st.per_tet(st.lam), st.per_tet(st.mu))
-        self.elastic.set_growth(st.per_tet(st.g))
+        self.elastic = self._elastic_term(st)
         self.base_terms = [self.elastic]
         if sc.drag.eta > 0:
             self.base_terms.append(Drag(st.reference_nodal_volumes(), sc.drag.eta))
@@ -155,10 +171,21 @@ class ClusterRun(QuasiStaticRun):
         # dragged modes, and unbounded steps there cost cuts and make the path depend on
         # round-off (docs/parallel.md)
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=self.prefix, exchange=self.exchange,
-                                      max_step=sc.contact.max_step, cells=st.node_ptr)
+                                      max_step=sc.contact.max_step, cells=st.node_ptr,
+                                      held_cells=self._held_cells(st))
         if self.max_watch_stops > 0:
-            self.solver.watch(self._lists_stale)
+            self.solver.watch(self._watch)
         self._last = None if x_last is None else (x_last, self._last[1])
+
+    def _elastic_term(self, st: CellStore) -> NeoHookeanGrowth:
+        """The cells' neo-Hookean growth term, at their growth stretches."""
+        term = NeoHookeanGrowth(st.X, st.tets, st.per_tet(st.lam), st.per_tet(st.mu))
+        term.set_growth(st.per_tet(st.g))
+        return term
+
+    def _held_cells(self, st: CellStore) -> np.ndarray | None:
+        """Hook: a mask of the own cells whose nodes are all prescribed (none)."""
+        return None
 
     def _extra_terms(self, store: CellStore) -> list:
         """Hook: more terms on the own cells (rebuilt with them, e.g. after a migration)."""
@@ -220,11 +247,42 @@ class ClusterRun(QuasiStaticRun):
             return False
         return bool(self.layout.mpi.allreduce(int(self._needs_rebuild(x)), op=MPI.MAX))
 
+    def _watch(self, x: np.ndarray) -> bool:
+        """Collective. The solver's watch after a Newton iteration: stop when the lists
+        went stale (contact.watch_stops), or when the residual gathered in a few cells
+        while the solve crawls (contact.local_solves; their ids kept for the local solve),
+        each while the solve has stops of that kind left. The same answer on every rank."""
+        if self._budget[0] > 0 and self._lists_stale(x):
+            self._pending = None
+            return True
+        if self._budget[1] > 0 and self.template is not None:
+            hot = hot_cells(self.layout.mpi, self.store, self.solver.residual_array(), self.solver.fnorms,
+                            self.n_cells_total)
+            if hot is not None:
+                self._pending = hot
+                return True
+        return False
+
+    def _solve(self, guess: np.ndarray):
+        self._budget = [self.stale_stops, self.max_local_solves]
+        return super()._solve(guess)
+
     def _after_stale(self, x_iter: np.ndarray) -> None:
-        """The lists went stale during a solve: rebuilt at its iterate, which it goes on
-        from (cheaper than converging on the stale lists and re-solving)."""
-        self.watch_stops += 1
-        self._refresh(x_iter, force=True)
+        """The solve stopped at its iterate x_iter, which it goes on from. The lists went
+        stale: rebuilt there (cheaper than converging on the stale lists and re-solving).
+        Or its residual gathered in a few cells: those solved alone, against their
+        neighbours held at x_iter (:func:`hpccell.localsolve.solve_region`), and the lists
+        rebuilt if that moved a node beyond the skin."""
+        if self._pending is None:
+            self._budget[0] -= 1
+            self.watch_stops += 1
+            self._refresh(x_iter, force=True)
+            return
+        hot, self._pending = self._pending, None
+        self._budget[1] -= 1
+        self.local_solves += 1
+        self.local_its += solve_region(self, x_iter, hot, max(ATOL, LOCAL_RTOL * self.solver.fnorms[-1]))
+        self._refresh(x_iter)
 
     def ext_positions(self, x_own: np.ndarray) -> np.ndarray:
         """Collective. Own positions followed by the ghost positions."""
@@ -257,7 +315,7 @@ class ClusterRun(QuasiStaticRun):
         spheres = bounding_spheres(x, st.tris, st.tri_ptr) if st.n_cells else BoundingSpheres(
             np.empty((0, 3)), np.empty(0))
         table = exchange_spheres(mpi, st.ids, spheres, self.reach)
-        pairs = table.pairs(self.reach)
+        pairs = self._select_pairs(table.pairs(self.reach))
         owner = dict(zip(table.ids.tolist(), table.owners.tolist()))
         me = mpi.rank
         mine = pairs[[owner[int(i)] == me for i in pairs[:, 0]]] if len(pairs) else pairs
@@ -282,6 +340,10 @@ class ClusterRun(QuasiStaticRun):
         self.problem.terms = self.base_terms + batch + self.adhesions
         for t in self.problem.terms:
             self.problem.counts.setdefault(t.name, {"energy": 0, "residual": 0, "tangent": 0})
+
+    def _select_pairs(self, pairs: np.ndarray) -> np.ndarray:
+        """Hook: the candidate pairs (global ids) that get terms; all of them."""
+        return pairs
 
     def _rebuild_pattern(self) -> None:
         """Collective. The pattern over own + ghost nodes, with the couplings other ranks
@@ -400,3 +462,62 @@ class ClusterRun(QuasiStaticRun):
         if self.exchange is not None:
             self.exchange.destroy()
         super().destroy()
+
+
+class LocalRegionRun(ClusterRun):
+    """The subproblem of a local solve (:mod:`hpccell.localsolve`) on ``MPI.COMM_SELF``:
+    the packed cells (hot ones and their neighbours, in id order), the neighbours
+    (``ring``) held where they are, at the parent's step (t, Δt) with its step-start
+    positions and trial growth; the parent's scene, mesh size and prefix (+ ``local_``),
+    the absolute tolerance ``atol``."""
+
+    nested_stops = False
+
+    def __init__(self, parent: ClusterRun, packs: list[dict], ring: np.ndarray, t: float, dt: float,
+                 atol: float):
+        self._held, self._ring = None, np.asarray(ring, np.int64)
+        super().__init__(parent.scene, MPI.COMM_SELF, None, prefix=parent.prefix + "local_",
+                         template=parent.template, store=CellStore.from_packs(packs))
+        self.solver.snes.setTolerances(atol=atol)
+        x_prev, self._held = region_state(self.store, packs, ring)
+        self.problem.set_constraints(self._constraints(t))
+        self.problem.update(context(t, dt, x_prev))
+
+    def _constraints(self, t: float) -> list[Dirichlet]:
+        held = [self._held] if self._held is not None else []
+        return super()._constraints(t) + held
+
+    def _elastic_term(self, st: CellStore) -> NeoHookeanGrowth:
+        """The free cells' tets only: a held cell's elastic energy is a constant."""
+        free = ~np.isin(st.ids, self._ring)
+        tets = np.concatenate([np.arange(st.tet_ptr[c], st.tet_ptr[c + 1]) for c in np.flatnonzero(free)]) \
+            if free.any() else np.empty(0, np.int64)
+        term = NeoHookeanGrowth(st.X, st.tets[tets], st.per_tet(st.lam)[tets], st.per_tet(st.mu)[tets])
+        term.set_growth(st.per_tet(st.g)[tets])
+        return term
+
+    def _held_cells(self, st: CellStore) -> np.ndarray:
+        return np.isin(st.ids, self._ring)
+
+    def _select_pairs(self, pairs: np.ndarray) -> np.ndarray:
+        """The pairs with a free (hot) cell: two held cells' terms are a constant."""
+        if not len(pairs):
+            return pairs
+        return pairs[~(np.isin(pairs[:, 0], self._ring) & np.isin(pairs[:, 1], self._ring))]
+
+    def solve(self) -> tuple[int, bool, np.ndarray]:
+        """(Newton iterations, converged, positions): from the packed positions, with the
+        lists' re-solves of a step."""
+        guess = self.store.x.copy()
+        self._before_solve(guess, guess)
+        res = self._solve(guess)
+        its, ok = res.newton_its, False
+        for _ in range(self.max_resolves + 1):
+            if not res.converged:
+                break
+            if self._after_solve(guess):
+                ok = True
+                break
+            res = self._solve(guess)
+            its += res.newton_its
+        return its, ok, guess

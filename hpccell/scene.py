@@ -133,6 +133,12 @@ class ContactSpec(_PenaltyScale):
                                  "leaves the neighbour-list skin on the way, and goes on from there with lists "
                                  "rebuilt at its iterate (0: the lists are checked at the solution only, and the "
                                  "solve is repeated)")
+    local_solves: int = param(0, ge=0, le=100,
+                              doc="formulation = smooth: a Newton solve whose residual has gathered in a few "
+                                  "cells while it fell by less than half in an iteration stops up to this many "
+                                  "times, those cells are solved alone against their neighbours held in place "
+                                  "(nonlinear elimination), and the solve goes on from there "
+                                  "(docs/lifecycle.md#local-solves); 0 = off")
     onset: float = param(0.0, unit="µm", ge=0.0,
                          doc="formulation = smooth: width δ of the penalty's C² onset (energy 2π³/(3δ) − "
                              "π⁴/(4δ²) below π = δ, κ_p/2 π² less a constant from δ on: the same force beyond δ); "
@@ -449,7 +455,10 @@ def load_scene_text(text: str, label: str, overrides: list[str] = ()) -> Scene:
 #: other value defines the cells that already exist (mesh, material, contact scale, the
 #: life cycle's rates, ...) or the state they were solved in, and is refused
 #: (docs/checkpoints.md#restart-policy). PETSc options are not scene values: they apply.
-RESTART_CHANGEABLE = ("time.*", "output.*", "checkpoint.*", "balance.*", "scene.name", "scene.description")
+#: what a restart may change: the run's clock, outputs and balance, and the solver's
+#: stops (the path of a Newton solve to the same equilibrium, like a PETSc option)
+RESTART_CHANGEABLE = ("time.*", "output.*", "checkpoint.*", "balance.*", "contact.watch_stops",
+                      "contact.local_solves", "scene.name", "scene.description")
 
 
 def restart_changes(stored: Scene, new: Scene) -> tuple[list[str], list[str]]:
@@ -615,12 +624,16 @@ def _check_scene(scene: Scene, label: str) -> None:
         raise SceneError(label, "adhesion.smoothing",
                          f"expected a width <= 0.9 adhesion.delta0 = {0.9 * scene.adhesion.delta0:g} µm "
                          f"(the bond core takes the first 0.1 δ₀), got {scene.adhesion.smoothing}")
-    for key in ("onset", "watch_stops"):  # options of the smooth formulation only
+    for key in ("onset", "watch_stops", "local_solves"):  # options of the smooth formulation only
         value = getattr(scene.contact, key)
         if value and scene.contact.formulation != "smooth":
             raise SceneError(label, f"contact.{key}",
                              f"expected 0 with contact.formulation = {scene.contact.formulation!r} (it acts on the "
                              f"smooth formulation only), got {value}")
+    if scene.contact.local_solves and (scene.confinement.pressure > 0 or scene.confinement.shell_radius > 0):
+        raise SceneError(label, "contact.local_solves",
+                         "expected 0 with a confining shell (confinement.shell_radius or confinement.pressure: "
+                         "the local solves hold no shell term), got " f"{scene.contact.local_solves}")
     if s > 12:
         raise SceneError(label, "mesh.surface_level", f"expected at most 12, got {s}")
     nodes, _ = meshmod.estimate_counts(s, r, scene.mesh.pole_refinement)

@@ -144,6 +144,7 @@ class QuasiStaticRun:
         """
         x0 = self.store.x
         g0 = self.store.g.copy()
+        self._step_span = (t1, t1 - t0)
         self._set_state(t1, t1 - t0, x0)
         if self._last is not None:
             x_before, dt_before = self._last

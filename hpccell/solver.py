@@ -130,10 +130,12 @@ class NonlinearSolver:
     """
 
     def __init__(self, problem: Problem, layout: Layout, prefix: str = "", near_null_space: bool = True,
-                 exchange=None, max_step: float = np.inf, cells: np.ndarray | None = None):
+                 exchange=None, max_step: float = np.inf, cells: np.ndarray | None = None,
+                 held_cells: np.ndarray | None = None):
         """``cells``: the own cells' node ranges (``node_ptr``, own-node numbering) of a
         problem made of cells; it makes the two-level cell-block preconditioner with
-        truncated CG the default linear solver (:mod:`hpccell.cellpc`)."""
+        truncated CG the default linear solver (:mod:`hpccell.cellpc`). ``held_cells``:
+        a mask of those whose DOFs are all prescribed (:class:`hpccell.cellpc.CellLayout`)."""
         self.problem = problem
         self.layout = layout
         self.exchange = exchange  # hpccell.halo.GhostExchange when the problem has ghost nodes
@@ -142,7 +144,7 @@ class NonlinearSolver:
         self.defaults = OptionDefaults()  # the option defaults it put into the database
         self._destroyed = False
         _LIVE.add(self)
-        self._init_cells(cells)
+        self._init_cells(cells, held_cells)
         self._init_matrices(PETSc.Options(prefix))
         self._init_snes(PETSc.Options(prefix), near_null_space)
         # the line search's precheck: a descent direction of bounded length (hpccell/descent.py)
@@ -155,7 +157,7 @@ class NonlinearSolver:
         """Newton directions replaced by a shifted solve so far."""
         return self.guard.n_shifted
 
-    def _init_cells(self, cells) -> None:
+    def _init_cells(self, cells, held_cells=None) -> None:
         """Collective. The two-level solver's cell layout and coarse space, for a problem
         of cells whose blocks fit (else the direct solver)."""
         self.cells = None
@@ -166,7 +168,7 @@ class NonlinearSolver:
             if 3 * self.mpi.allreduce(largest, op=_MPI_MAX) > cellpc.MAX_BLOCK:
                 cells = None  # fine cells: dense blocks would not fit; the direct solver
         if cells is not None:
-            self.cells = cellpc.CellLayout(cells)
+            self.cells = cellpc.CellLayout(cells, held_cells)
             self.prolongation = cellpc.Prolongation(self.cells, self.layout.petsc_comm)
             self.krylov = cellpc.TruncatedCG()
             self.blocks = None
@@ -387,11 +389,17 @@ class NonlinearSolver:
         """The SNES convergence test with :meth:`watch`: PETSc's default, and a stop when
         the watched state went stale while the default says go on."""
         reason = snes_converged_default(snes, its, *norms)
+        self.fnorms.append(float(norms[2]))
         if reason == 0 and its > 0 and self._watching and \
                 self._stale(snes.getSolution().getArray(readonly=True).reshape(-1, 3)):
             self._stopped_stale = True
             return PETSc.SNES.ConvergedReason.CONVERGED_ITS
         return reason
+
+    def residual_array(self) -> np.ndarray:
+        """The own residual rows at the current iterate (n, 3), for a watch's predicate:
+        what the convergence test after a Newton iteration measured (read-only)."""
+        return self.snes.getFunction()[0].getArray(readonly=True).reshape(-1, 3)
 
     def solve(self, x_local: np.ndarray, watch: bool = True) -> SolveResult:
         """Collective. Solve from the guess x_local (n, 3); on success (and on a stop by
@@ -400,6 +408,7 @@ class NonlinearSolver:
         self.x.getArray()[:] = x_local.ravel()
         self._watching = watch and getattr(self, "_stale", None) is not None
         self._stopped_stale = False
+        self.fnorms = []  # this solve's residual norms, by iteration (with a watch)
         self._domain_error = False
         self._energy_cache = None  # the state (time, growth, sets) may have changed since
         self.set_near_null_space(x_local)

@@ -163,6 +163,31 @@ def test_growing_cluster_is_the_same_on_any_rank_count():
     assert acc == s_acc  # the active-set acceptances: decided on global quantities
 
 
+LOCAL = ["time.end=14", "cluster.initial_cells=6", "lifecycle.min_age=5", "growth.duration=5", "output.every=0",
+         "contact.local_solves=4"]
+
+
+def _local(comm):
+    run = GrowingClusterRun(load_scene("cluster", LOCAL), comm)
+    try:
+        events = run.run(writers=False)
+        return events, np.array([r[:-1] for r in run.series_rows]), _positions(run), (run.local_solves, run.local_its)
+    finally:
+        run.destroy()
+
+
+def test_local_solves_are_the_same_on_any_rank_count():
+    """contact.local_solves: the hot cells' groups are solved on whichever rank, each the
+    same subproblem: the same stops, local iterations, events and series, and the same
+    positions within round-off, as on one rank."""
+    events, rows, x, counts = _local(WORLD)
+    s_events, s_rows, s_x, s_counts = _serial(_local)
+    assert s_counts[0] > 0  # local solves happened
+    assert counts == s_counts and events == s_events
+    assert_same_series(rows, s_rows)
+    assert x.shape == s_x.shape and np.abs(x - s_x).max() <= 1e-6  # µm
+
+
 def test_divisions_deaths_and_apoptotic_removals_are_the_same_on_any_rank_count():
     events, counts, lineage = _growing(WORLD, DYING)
     s_events, s_counts, s_lineage = _serial(lambda comm: _growing(comm, DYING))

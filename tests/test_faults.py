@@ -140,12 +140,14 @@ def test_a_restart_refuses_changed_cell_values_and_applies_run_values(tmp_path):
     assert r.returncode == 2
     assert r.stderr.splitlines() == [f"hpccell: error: --restart {ck}: mesh.surface_level cannot change for the cells "
                                      f"that already exist (mesh.surface_level: 1 -> 2); a restart may change only "
-                                     f"time.*, output.*, checkpoint.*, balance.*, scene.name, scene.description "
+                                     f"time.*, output.*, checkpoint.*, balance.*, contact.watch_stops, "
+                                     f"contact.local_solves, scene.name, scene.description "
                                      f"(docs/checkpoints.md#restart-policy)"]
     assert sorted(p.name for p in out.rglob("*")) == before
-    r = hpccell("--restart", "latest", "--out", str(out), "--set", "time.end=3")
+    r = hpccell("--restart", "latest", "--out", str(out), "--set", "time.end=3", "--set", "contact.local_solves=2")
     assert r.returncode == 0, r.stderr
-    assert r.stderr.splitlines()[0] == "restart: time.end: 2.0 -> 3.0 (applied)"
+    assert r.stderr.splitlines()[:2] == ["restart: contact.local_solves: 0 -> 2 (applied)",
+                                         "restart: time.end: 2.0 -> 3.0 (applied)"]
 
 
 def test_the_fault_matrix_fast_cases_pass_on_two_ranks():
