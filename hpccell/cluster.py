@@ -122,6 +122,7 @@ class ClusterRun(QuasiStaticRun):
         self._pending = None  # the hot cells of a stop for a local solve
         self._step_span = (0.0, 0.0)  # (t, Δt) of the step being tried
         # the mesh that sets the mesh size h (κ_p) on every rank: a local solve's run gets it
+        # (the growing cluster passes one; a run without it never stops for a local solve)
         self.template = template
         self.search_time = 0.0
         # re-solves per step: the contact's, plus a subclass's (the servo shell's)

@@ -158,23 +158,31 @@ def solve_region(parent, x_iter: np.ndarray, hot: np.ndarray, atol: float = ATOL
     by_id = {p["id"]: p for p in packs}
     owner = assign(groups, [len(g) + len(r) for g, r in zip(groups, rings)], comm.size)
     t, dt = parent._step_span
-    solved, its = {}, 0
+    solved, its, error = {}, 0, None
     for grp, ring, r in zip(groups, rings, owner):
-        if r != comm.rank:
+        if r != comm.rank or error is not None:
             continue
-        sub = LocalRegionRun(parent, [by_id[i] for i in sorted(np.concatenate([grp, ring]).tolist())], ring, t, dt,
-                             atol)
-        try:
-            n, ok, guess = sub.solve()
-        finally:
-            sub.destroy()
+        try:  # a rank's own work: an error is reported on every rank below, none waits
+            sub = LocalRegionRun(parent, [by_id[i] for i in sorted(np.concatenate([grp, ring]).tolist())], ring, t,
+                                 dt, atol)
+            try:
+                n, ok, guess = sub.solve()
+            finally:
+                sub.destroy()
+        except Exception as exc:  # noqa: BLE001 - raised on every rank below
+            error = f"rank {comm.rank}, cells {grp.tolist()}: {type(exc).__name__}: {exc}"
+            continue
         its += n
         if ok:
             sst, mine = sub.store, set(grp.tolist())
             for k, cid in enumerate(sst.ids.tolist()):
                 if cid in mine:
                     solved[cid] = guess[sst.node_ptr[k]:sst.node_ptr[k + 1]]
-    solved = {i: x for part in comm.allgather(solved) for i, x in part.items()}
+    parts = comm.allgather((solved, error))
+    errors = [e for _, e in parts if e is not None]
+    if errors:
+        raise RuntimeError("local solve failed: " + "; ".join(errors))
+    solved = {i: x for part, _ in parts for i, x in part.items()}
     st = parent.store
     for c, cid in enumerate(st.ids.tolist()):
         if cid in solved:

@@ -229,4 +229,7 @@ def test_the_servo_shell_is_the_same_on_any_rank_count(formulation):
     assert len(rows) == len(s_rows) and rows[-1][1] == 5.0
     r, s_r = np.array(rows), np.array(s_rows)
     assert np.array_equal(r[:, :2], s_r[:, :2])
-    assert np.allclose(r, s_r, rtol=1e-9, atol=1e-12)
+    # the pressure held: a converged solve's (|F| <= 1e-5 nN), so within the solver
+    # tolerance's reach, not bit for bit: 1.06e-9 relative at t = 2 h on 2 ranks on an
+    # AMD EPYC host (below 1e-9 on the machine before); 1e-8 keeps a margin
+    assert np.allclose(r, s_r, rtol=1e-8, atol=1e-12)

@@ -111,3 +111,29 @@ def test_local_solves_refuse_a_confining_shell_and_the_frozen_formulation():
     with pytest.raises(SceneError, match=r"contact\.local_solves.*smooth formulation only"):
         load_scene("cluster", ["contact.local_solves=2", "contact.formulation=frozen"])
     assert load_scene("cluster", ["contact.local_solves=2"]).contact.local_solves == 2
+
+
+def test_an_error_in_a_local_solve_is_raised_not_swallowed(monkeypatch):
+    """A group's subproblem that raises (on whichever rank solves it) ends the step with
+    one RuntimeError naming the cells, on every rank (solve_region gathers the errors
+    before anyone waits for the others' positions)."""
+    from hpccell import cluster
+    run = GrowingClusterRun(load_scene("cluster", BASE), MPI.COMM_SELF)
+    try:
+        run.run(writers=False)
+        t = run.series_rows[-1][0]
+        run._step_span = (t + 0.25, 0.25)
+        run._set_state(t + 0.25, 0.25, run.store.x.copy())
+        guess = run.store.x.copy()
+        run._before_solve(run.store.x, guess)
+
+        def broken(self):
+            raise ValueError("no")
+        monkeypatch.setattr(cluster.LocalRegionRun, "solve", broken)
+        before = guess.copy()
+        with pytest.raises(RuntimeError, match=rf"local solve failed: rank 0, cells \[{run.store.ids[0]}\]: "
+                                               r"ValueError: no"):
+            L.solve_region(run, guess, np.array([run.store.ids[0]]))
+        assert np.array_equal(guess, before)
+    finally:
+        run.destroy()
