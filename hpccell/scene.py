@@ -451,12 +451,11 @@ def load_scene_text(text: str, label: str, overrides: list[str] = ()) -> Scene:
 
 
 #: what a restart may change (``hpccell run --restart ... --set``): the run's clock and
-#: step control, its outputs, checkpoints and load balance, and the scene's words. Every
-#: other value defines the cells that already exist (mesh, material, contact scale, the
-#: life cycle's rates, ...) or the state they were solved in, and is refused
+#: step control, its outputs, checkpoints and load balance, the solver's stops (the path
+#: of a Newton solve to the same equilibrium, as a PETSc option) and the scene's words.
+#: Every other value defines the cells that already exist (mesh, material, contact
+#: scale, the life cycle's rates, ...) or the state they were solved in, and is refused
 #: (docs/checkpoints.md#restart-policy). PETSc options are not scene values: they apply.
-#: what a restart may change: the run's clock, outputs and balance, and the solver's
-#: stops (the path of a Newton solve to the same equilibrium, like a PETSc option)
 RESTART_CHANGEABLE = ("time.*", "output.*", "checkpoint.*", "balance.*", "contact.watch_stops",
                       "contact.local_solves", "scene.name", "scene.description")
 
@@ -633,7 +632,7 @@ def _check_scene(scene: Scene, label: str) -> None:
     if scene.contact.local_solves and (scene.confinement.pressure > 0 or scene.confinement.shell_radius > 0):
         raise SceneError(label, "contact.local_solves",
                          "expected 0 with a confining shell (confinement.shell_radius or confinement.pressure: "
-                         "the local solves hold no shell term), got " f"{scene.contact.local_solves}")
+                         f"the local solves hold no shell term), got {scene.contact.local_solves}")
     if s > 12:
         raise SceneError(label, "mesh.surface_level", f"expected at most 12, got {s}")
     nodes, _ = meshmod.estimate_counts(s, r, scene.mesh.pole_refinement)

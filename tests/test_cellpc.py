@@ -138,13 +138,13 @@ def _ksp(A, pc_type="jacobi", krylov=None):
     return ksp, krylov
 
 
-def _apply_cell_blocks(K, node_ptr, rng):
-    """CellBlocks set up on the matrix K (cells by node_ptr) and applied to a random b:
-    (blocks, b, y)."""
+def _apply_cell_blocks(K, node_ptr, rng, held=None):
+    """CellBlocks set up on the matrix K (cells by node_ptr, ``held`` a mask of cells
+    with prescribed DOFs) and applied to a random b: (blocks, b, y)."""
     A = _petsc_matrix(K)
     pc = PETSc.PC().create(comm=PETSc.COMM_SELF)
     pc.setOperators(A)
-    blocks = CellBlocks(CellLayout(node_ptr))
+    blocks = CellBlocks(CellLayout(node_ptr, held))
     pc.setType(PETSc.PC.Type.PYTHON)
     pc.setPythonContext(blocks)
     pc.setUp()
@@ -171,6 +171,33 @@ def test_cell_blocks_invert_each_cells_diagonal_block():
         s, e = 3 * ptr[c], 3 * ptr[c + 1]
         assert np.allclose(y.getArray()[s:e], np.linalg.solve(K[s:e, s:e], b.getArray()[s:e]))
     assert blocks.clamped == 0
+
+
+def test_held_cells_blocks_are_applied_as_the_identity_and_the_others_as_before():
+    """A local solve's held cells (every DOF prescribed: identity rows) are not
+    factorised: their rows of y are those of b; the other cells' are what they are
+    without the mask, bit for bit."""
+    rng = np.random.default_rng(3)
+    sizes = [6, 9, 6]
+    n = sum(sizes)
+    ptr = np.concatenate([[0], np.cumsum(sizes)]) // 3
+    K = 0.1 * rng.standard_normal((n, n))
+    K = K + K.T
+    for c in range(3):
+        s, e = 3 * ptr[c], 3 * ptr[c + 1]
+        B = rng.standard_normal((e - s, e - s))
+        K[s:e, s:e] = B @ B.T + (e - s) * np.eye(e - s)
+    s1, e1 = 3 * ptr[1], 3 * ptr[2]
+    K[s1:e1, :] = 0.0
+    K[:, s1:e1] = 0.0
+    K[s1:e1, s1:e1] = np.eye(e1 - s1)  # cell 1 held, as the Dirichlet rows make it
+    _, b, y = _apply_cell_blocks(K, ptr, np.random.default_rng(5), held=np.array([False, True, False]))
+    _, b0, y0 = _apply_cell_blocks(K, ptr, np.random.default_rng(5))
+    assert np.array_equal(b.getArray(), b0.getArray())
+    assert np.array_equal(y.getArray()[s1:e1], b.getArray()[s1:e1])
+    keep = np.r_[0:s1, e1:n]
+    assert np.array_equal(y.getArray()[keep], y0.getArray()[keep])
+    assert [(m, i.tolist()) for m, i in CellLayout(ptr, np.array([False, True, False])).groups] == [(6, [0, 2])]
 
 
 def test_cell_blocks_symmetrise_and_clamp_indefinite_blocks():
