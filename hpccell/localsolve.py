@@ -36,12 +36,14 @@ CRAWL = 0.5
 MIN_NORM = 1e-2
 #: ... and the hot cells, those whose residual norm exceeds HOT times the largest cell's,
 #: hold at least SHARE of the squared residual and are at most MAX_SHARE of the cells
-#: (from 300 cells on 2 ranks, docs/lifecycle.md#local-solves: HOT = 0.1, SHARE = 0.8
-#: and MAX_SHARE = 0.1 took the dominant cells only, and the global solve then crawled
-#: on the next ones: 220 Newton iterations against 129 with these)
+#: (docs/lifecycle.md#local-solves, 2 ranks: HOT = 0.1 and SHARE = 0.8 took the
+#: dominant cells only, and the global solve then crawled on the next ones, 220 Newton
+#: iterations from 300 to 362 cells against 129 with these; MAX_SHARE = 0.3 let the hot
+#: groups grow to a third of the cluster, a local stop cost 2.6 s from 300 to 497 cells
+#: and the run 447 s against 305 s with 0.1)
 HOT = 0.01
 SHARE = 0.5
-MAX_SHARE = 0.3
+MAX_SHARE = 0.1
 #: a local solve converges to this fraction of the global residual norm at the stop
 #: (at least the solver's absolute tolerance): the global Newton steps finish the rest
 RTOL = 0.1

@@ -176,10 +176,13 @@ def _local(comm):
         run.destroy()
 
 
-def test_local_solves_are_the_same_on_any_rank_count():
+def test_local_solves_are_the_same_on_any_rank_count(monkeypatch):
     """contact.local_solves: the hot cells' groups are solved on whichever rank, each the
     same subproblem: the same stops, local iterations, events and series, and the same
-    positions within round-off, as on one rank."""
+    positions within round-off, as on one rank (hot groups of up to 30 % of the cells, so
+    that a 26-cell cluster stops often)."""
+    from hpccell import localsolve
+    monkeypatch.setattr(localsolve, "MAX_SHARE", 0.3)
     events, rows, x, counts = _local(WORLD)
     s_events, s_rows, s_x, s_counts = _serial(_local)
     assert s_counts[0] > 0  # local solves happened

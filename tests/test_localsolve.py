@@ -84,10 +84,12 @@ def test_a_local_solve_is_the_global_energy_restricted_to_the_hot_cell():
         run.destroy()
 
 
-def test_local_solves_reach_the_same_cluster():
+def test_local_solves_reach_the_same_cluster(monkeypatch):
     """The same scene with and without contact.local_solves: the local solves happen, and
     the run ends with the same cells at the same places within the solver's tolerance
-    (both are equilibria of the same energy at every step)."""
+    (both are equilibria of the same energy at every step). Hot groups of up to 30 % of
+    the cells (the default 10 % of a 26-cell cluster is two cells, which stop rarely)."""
+    monkeypatch.setattr(L, "MAX_SHARE", 0.3)
     out = {}
     base = ["time.end=14", "cluster.initial_cells=6", "lifecycle.min_age=5", "growth.duration=5", "output.every=0"]
     for n in (0, 4):
