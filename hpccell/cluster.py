@@ -29,7 +29,7 @@ from hpccell.cells import CellStore
 from hpccell.halo import ExtendedCells, GhostExchange, HaloCells, exchange_spheres, owner_pattern_extra, request_halo
 from hpccell.interactions import build_interactions
 from hpccell.localsolve import RTOL as LOCAL_RTOL
-from hpccell.localsolve import context, hot_cells, region_state, solve_region
+from hpccell.localsolve import hot_cells, region_state, solve_region
 from hpccell.neighbours import BoundingSpheres, bounding_spheres, candidate_pairs
 from hpccell.parallel import Log
 from hpccell.petsc import Layout, event
@@ -482,7 +482,7 @@ class LocalRegionRun(ClusterRun):
         self.solver.snes.setTolerances(atol=atol)
         x_prev, self._held = region_state(self.store, packs, ring)
         self.problem.set_constraints(self._constraints(t))
-        self.problem.update(context(t, dt, x_prev))
+        self.problem.update(TermContext(time=t, dt=dt, x_prev=x_prev))
 
     def _constraints(self, t: float) -> list[Dirichlet]:
         held = [self._held] if self._held is not None else []
@@ -511,14 +511,5 @@ class LocalRegionRun(ClusterRun):
         lists' re-solves of a step."""
         guess = self.store.x.copy()
         self._before_solve(guess, guess)
-        res = self._solve(guess)
-        its, ok = res.newton_its, False
-        for _ in range(self.max_resolves + 1):
-            if not res.converged:
-                break
-            if self._after_solve(guess):
-                ok = True
-                break
-            res = self._solve(guess)
-            its += res.newton_its
-        return its, ok, guess
+        res = self._solve_settled(guess)
+        return res.newton_its, res.converged, guess

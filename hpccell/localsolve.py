@@ -24,7 +24,6 @@ import numpy as np
 from mpi4py import MPI
 
 from hpccell.cells import CellStore
-from hpccell.physics.base import TermContext
 from hpccell.physics.dirichlet import Dirichlet
 from hpccell.solver import ATOL
 
@@ -67,13 +66,6 @@ def hot_cells(mpi, store: CellStore, f: np.ndarray, fnorms: list[float], n_total
         return None
     ids = mpi.allgather(store.ids[hot])
     return np.sort(np.concatenate(ids)).astype(np.int64)
-
-
-def neighbours_of(mpi, pairs: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    """Collective. The cells paired with any of ``ids`` in the neighbour lists (every
-    rank's ``pairs``: (lower, higher) global ids with at least one own cell), less
-    ``ids``; sorted, the same on every rank."""
-    return _partners(_touching(mpi, pairs, ids), ids)
 
 
 def _touching(mpi, pairs: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -200,7 +192,3 @@ def region_state(store: CellStore, packs: list[dict], ring: np.ndarray):
     nodes = np.concatenate([np.arange(store.node_ptr[c], store.node_ptr[c + 1]) for c in held]) if len(held) \
         else np.empty(0, np.int64)
     return x_prev, Dirichlet(nodes, store.x[nodes])
-
-
-def context(t: float, dt: float, x_prev: np.ndarray) -> TermContext:
-    return TermContext(time=t, dt=dt, x_prev=x_prev)

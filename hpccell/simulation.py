@@ -153,6 +153,16 @@ class QuasiStaticRun:
             guess = x0.copy()
         self._grow_guess(guess, g0)
         self._before_solve(x0, guess)
+        res = self._solve_settled(guess)
+        if not res.converged:
+            return res, None
+        return res, guess
+
+    def _solve_settled(self, guess: np.ndarray):
+        """Collective. Solve from ``guess`` (updated in place), and again while
+        :meth:`_after_solve` finds the solution's candidates changed, up to
+        ``max_resolves`` times; the iterations summed over the solves. Not converged when
+        a solve failed or the candidates never settled."""
         res = self._solve(guess)
         its, lits = res.newton_its, res.linear_its
         most = first = its
@@ -176,9 +186,7 @@ class QuasiStaticRun:
         res.solves, res.first_solve_its = solves, first
         if res.converged and not valid:  # the candidate/active set never settled: cut the step
             res.converged, res.reason = False, f"active set still changing after {self.max_resolves} re-solves"
-        if not res.converged:
-            return res, None
-        return res, guess
+        return res
 
     def _trial_growth(self) -> np.ndarray:
         """Every own cell's growth stretch g for the step being tried."""

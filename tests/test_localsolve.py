@@ -38,8 +38,10 @@ def test_hot_cells_only_when_the_residual_gathered_in_few_cells_while_it_crawls(
 
 def test_neighbours_of_takes_both_sides_of_the_pairs():
     pairs = np.array([[1, 2], [2, 5], [3, 4], [5, 9]])
-    assert L.neighbours_of(MPI.COMM_SELF, pairs, np.array([2, 9])).tolist() == [1, 5]
-    assert L.neighbours_of(MPI.COMM_SELF, np.empty((0, 2), np.int64), np.array([2])).tolist() == []
+    def neighbours_of(p, ids):  # solve_region's rings: every rank's pairs with them, less them
+        return L._partners(L._touching(MPI.COMM_SELF, p, ids), ids)
+    assert neighbours_of(pairs, np.array([2, 9])).tolist() == [1, 5]
+    assert neighbours_of(np.empty((0, 2), np.int64), np.array([2])).tolist() == []
 
 
 def test_a_local_solve_is_the_global_energy_restricted_to_the_hot_cell():
