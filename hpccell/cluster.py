@@ -480,6 +480,11 @@ class LocalRegionRun(ClusterRun):
         super().__init__(parent.scene, MPI.COMM_SELF, None, prefix=parent.prefix + "local_",
                          template=parent.template, store=CellStore.from_packs(packs))
         self.solver.snes.setTolerances(atol=atol)
+        if self.solver.ew is not None:
+            # inexact Newton as in the global solve: exact linear steps below EW_FINISH
+            # times ATOL; times atol (up to a tenth of the global ‖F‖) they were exact from
+            # the first iteration on
+            self.solver.ew.finish *= ATOL / atol
         x_prev, self._held = region_state(self.store, packs, ring)
         self.problem.set_constraints(self._constraints(t))
         self.problem.update(TermContext(time=t, dt=dt, x_prev=x_prev))
