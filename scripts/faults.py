@@ -174,9 +174,17 @@ def kill9_one_rank(ranks, out):
     return rc, err, took, None  # whatever mpirun returns: reported
 
 
+#: mpirun kills the ranks 2 x odls_base_sigkill_timeout after it forwarded a SIGTERM or
+#: SIGINT (default 1 s), and waits as long before it returns. The signal cases allow 3 s
+#: (6 s to finish the step under way and write the checkpoint; the job scripts set 10,
+#: jobs/slurm.sbatch): with the default 2 s the ranks' status 4 was once never written,
+#: the step and checkpoint outlasting them on a machine loaded by the test suite
+SIGKILL_TIMEOUT = {"OMPI_MCA_odls_base_sigkill_timeout": "3"}
+
+
 def signal_mpirun(sig, expected):
     def case(ranks, out):
-        proc = start(ranks, ["run", "cluster", "--out", str(out), "--set", "time.end=400", *BASE])
+        proc = start(ranks, ["run", "cluster", "--out", str(out), "--set", "time.end=400", *BASE], SIGKILL_TIMEOUT)
         wait_for(lambda: len(checkpoints(out)) >= 2)
         t0 = time.perf_counter()
         proc.send_signal(sig)
