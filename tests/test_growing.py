@@ -50,6 +50,8 @@ def test_a_confining_shell_stops_growth_through_quiescence():
     base = ["time.end=20", "cluster.initial_cells=2", "lifecycle.min_age=5", "growth.duration=5",
             "lifecycle.quiescence_pressure=0.3", "output.every=0"]
     out = {}
+    # the local solves hold no shell term: off for both, the same solver either way
+    base.append("contact.local_solves=0")
     for label, extra in (("free", []), ("shell", ["confinement.shell_radius=6"])):
         run = GrowingClusterRun(load_scene("cluster", base + extra), MPI.COMM_SELF)
         try:
@@ -117,7 +119,8 @@ def test_smooth_contact_grows_a_cluster_without_active_set_resolves():
     base = ["time.end=16", "cluster.initial_cells=2", "lifecycle.min_age=5", "growth.duration=5", "output.every=0"]
     out = {}
     for form in ("smooth", "frozen"):
-        run = GrowingClusterRun(load_scene("cluster", base + [f"contact.formulation={form}"]), MPI.COMM_SELF)
+        run = GrowingClusterRun(load_scene("cluster", base + [f"contact.formulation={form}", "contact.local_solves=0"]),
+                                MPI.COMM_SELF)
         try:
             run.run(writers=False)
             st = run.store
