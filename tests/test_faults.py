@@ -146,7 +146,7 @@ def test_a_restart_refuses_changed_cell_values_and_applies_run_values(tmp_path):
     assert sorted(p.name for p in out.rglob("*")) == before
     r = hpccell("--restart", "latest", "--out", str(out), "--set", "time.end=3", "--set", "contact.local_solves=2")
     assert r.returncode == 0, r.stderr
-    assert r.stderr.splitlines()[:2] == ["restart: contact.local_solves: 0 -> 2 (applied)",
+    assert r.stderr.splitlines()[:2] == ["restart: contact.local_solves: 8 -> 2 (applied)",
                                          "restart: time.end: 2.0 -> 3.0 (applied)"]
 
 
