@@ -47,11 +47,10 @@ def test_a_confining_shell_stops_growth_through_quiescence():
 
     from hpccell.growing import GrowingClusterRun
     from hpccell.scene import load_scene
-    base = ["time.end=20", "cluster.initial_cells=2", "lifecycle.min_age=5", "growth.duration=5",
-            "lifecycle.quiescence_pressure=0.3", "output.every=0"]
-    out = {}
     # the local solves hold no shell term: off for both, the same solver either way
-    base.append("contact.local_solves=0")
+    base = ["time.end=20", "cluster.initial_cells=2", "lifecycle.min_age=5", "growth.duration=5",
+            "lifecycle.quiescence_pressure=0.3", "output.every=0", "contact.local_solves=0"]
+    out = {}
     for label, extra in (("free", []), ("shell", ["confinement.shell_radius=6"])):
         run = GrowingClusterRun(load_scene("cluster", base + extra), MPI.COMM_SELF)
         try:
