@@ -522,10 +522,11 @@ def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, kryl
     coarse.getPC().setType(PETSc.PC.Type.REDUNDANT)
     prefix = ksp.getOptionsPrefix() or ""
     # the coarse factorisation: PETSc's own Cholesky (nested dissection) while the coarse
-    # problem is small, where MUMPS' fixed cost per solve dominates (64 cells: 0.04
-    # against 0.27 ms per solve; the main job 52 against 60 s), MUMPS beyond (512 cells:
-    # 0.29 against 0.49 s of factorisations and solves per step); by the global size, so
-    # every rank and rank count takes the same one. Options the user gave win.
+    # problem is small, where MUMPS' fixed cost per solve dominates (the main job to 70
+    # cells: 0.5 against 2.3 s of factorisations and solves), MUMPS beyond (132-150
+    # cells: even; 217-239 cells: 2.5 against 5.1 s; docs/solvers.md#two-level); by the
+    # global size, so every rank and rank count takes the same one. Options the user
+    # gave win.
     native = prolongation.Nc <= COARSE_NATIVE_MAX or not has_package("mumps")
     defaults.set(prefix + "mg_coarse_redundant_", {
         "pc_type": "cholesky",
@@ -536,4 +537,4 @@ def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, kryl
 
 #: the largest coarse problem (unknowns: 6 per cell) factorised by PETSc's own Cholesky;
 #: larger ones by MUMPS where PETSc has it
-COARSE_NATIVE_MAX = 6 * 256
+COARSE_NATIVE_MAX = 6 * 128
