@@ -111,6 +111,8 @@ class ClusterRun(QuasiStaticRun):
         # smooth contact: a solve stops this many times at most when a node leaves the skin
         # on the way, and goes on from there with fresh lists (NonlinearSolver.watch)
         self.stale_stops = sc.contact.watch_stops if self.smooth and self.nested_stops else 0
+        # ... once the solve's residual norm is below this (contact.watch_below; 0: always)
+        self.watch_below = sc.contact.watch_below
         self.watch_stops = 0  # those stops
         # smooth contact: a solve stops this many times at most to solve the few cells its
         # residual gathered in alone (hpccell/localsolve.py), and goes on from there
@@ -250,10 +252,12 @@ class ClusterRun(QuasiStaticRun):
 
     def _watch(self, x: np.ndarray) -> bool:
         """Collective. The solver's watch after a Newton iteration: stop when the lists
-        went stale (contact.watch_stops), or when the residual gathered in a few cells
+        went stale (contact.watch_stops; checked once the residual norm is below
+        contact.watch_below, where that is set), or when the residual gathered in a few cells
         while the solve crawls (contact.local_solves; their ids kept for the local solve),
         each while the solve has stops of that kind left. The same answer on every rank."""
-        if self._budget[0] > 0 and self._lists_stale(x):
+        if self._budget[0] > 0 and (self.watch_below <= 0.0 or self.solver.fnorms[-1] < self.watch_below) \
+                and self._lists_stale(x):
             self._pending = None
             return True
         if self._budget[1] > 0 and self.template is not None:

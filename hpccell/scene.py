@@ -133,6 +133,12 @@ class ContactSpec(_PenaltyScale):
                                  "leaves the neighbour-list skin on the way, and goes on from there with lists "
                                  "rebuilt at its iterate (0: the lists are checked at the solution only, and the "
                                  "solve is repeated)")
+    watch_below: float = param(0.0, unit="nN", ge=0.0,
+                               doc="formulation = smooth, with watch_stops: the lists are checked during a solve "
+                                   "only once its residual norm is below this, so that a solve whose nodes left "
+                                   "the skin stops before its last, quadratic iterations instead of converging "
+                                   "on the stale lists and being repeated (0: after every iteration; "
+                                   "docs/lifecycle.md#watch-below)")
     local_solves: int = param(0, ge=0, le=100,
                               doc="formulation = smooth: a Newton solve whose residual has gathered in a few "
                                   "cells while it fell by less than half in an iteration stops up to this many "
@@ -457,7 +463,7 @@ def load_scene_text(text: str, label: str, overrides: list[str] = ()) -> Scene:
 #: scale, the life cycle's rates, ...) or the state they were solved in, and is refused
 #: (docs/checkpoints.md#restart-policy). PETSc options are not scene values: they apply.
 RESTART_CHANGEABLE = ("time.*", "output.*", "checkpoint.*", "balance.*", "contact.watch_stops",
-                      "contact.local_solves", "scene.name", "scene.description")
+                      "contact.watch_below", "contact.local_solves", "scene.name", "scene.description")
 
 
 def restart_changes(stored: Scene, new: Scene) -> tuple[list[str], list[str]]:
@@ -623,7 +629,8 @@ def _check_scene(scene: Scene, label: str) -> None:
         raise SceneError(label, "adhesion.smoothing",
                          f"expected a width <= 0.9 adhesion.delta0 = {0.9 * scene.adhesion.delta0:g} µm "
                          f"(the bond core takes the first 0.1 δ₀), got {scene.adhesion.smoothing}")
-    for key in ("onset", "watch_stops", "local_solves"):  # options of the smooth formulation only
+    # options of the smooth formulation only (watch_below only qualifies watch_stops)
+    for key in ("onset", "watch_stops", "local_solves"):
         value = getattr(scene.contact, key)
         if value and scene.contact.formulation != "smooth":
             raise SceneError(label, f"contact.{key}",

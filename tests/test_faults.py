@@ -141,7 +141,7 @@ def test_a_restart_refuses_changed_cell_values_and_applies_run_values(tmp_path):
     assert r.stderr.splitlines() == [f"hpccell: error: --restart {ck}: mesh.surface_level cannot change for the cells "
                                      f"that already exist (mesh.surface_level: 1 -> 2); a restart may change only "
                                      f"time.*, output.*, checkpoint.*, balance.*, contact.watch_stops, "
-                                     f"contact.local_solves, scene.name, scene.description "
+                                     f"contact.watch_below, contact.local_solves, scene.name, scene.description "
                                      f"(docs/checkpoints.md#restart-policy)"]
     assert sorted(p.name for p in out.rglob("*")) == before
     r = hpccell("--restart", "latest", "--out", str(out), "--set", "time.end=3", "--set", "contact.local_solves=2")

@@ -118,7 +118,8 @@ def test_smooth_contact_grows_a_cluster_without_active_set_resolves():
     base = ["time.end=16", "cluster.initial_cells=2", "lifecycle.min_age=5", "growth.duration=5", "output.every=0"]
     out = {}
     for form in ("smooth", "frozen"):
-        run = GrowingClusterRun(load_scene("cluster", base + [f"contact.formulation={form}", "contact.local_solves=0"]),
+        run = GrowingClusterRun(load_scene("cluster", base + [f"contact.formulation={form}", "contact.local_solves=0",
+                                                         "contact.watch_stops=0"]),
                                 MPI.COMM_SELF)
         try:
             run.run(writers=False)

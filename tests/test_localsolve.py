@@ -113,7 +113,7 @@ def test_local_solves_refuse_a_confining_shell_and_the_frozen_formulation():
     with pytest.raises(SceneError, match=r"contact\.local_solves.*confining shell"):
         load_scene("cluster", ["contact.local_solves=2", "confinement.shell_radius=6"])
     with pytest.raises(SceneError, match=r"contact\.local_solves.*smooth formulation only"):
-        load_scene("cluster", ["contact.local_solves=2", "contact.formulation=frozen"])
+        load_scene("cluster", ["contact.local_solves=2", "contact.formulation=frozen", "contact.watch_stops=0"])
     assert load_scene("cluster", ["contact.local_solves=2"]).contact.local_solves == 2
 
 
