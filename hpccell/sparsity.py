@@ -97,7 +97,9 @@ class Pattern:
 @njit(cache=True)
 def _unique_by_row(rows, cols, n_rows):
     """CSR (ptr, cols) of the distinct (row, col) pairs, the columns sorted in each row:
-    a counting sort by row, then a sort of each row's short bucket."""
+    a counting sort by row, then each row's bucket deduplicated with a marker per column
+    (the terms repeat a coupling many times: every tet edge of the elastic term) and its
+    distinct columns sorted in place by insertion (rows hold tens of them)."""
     count = np.zeros(n_rows + 1, dtype=np.int64)
     for k in range(len(rows)):
         count[rows[k] + 1] += 1
@@ -105,17 +107,27 @@ def _unique_by_row(rows, cols, n_rows):
         count[r + 1] += count[r]
     fill = count[:-1].copy()
     bucket = np.empty(len(rows), dtype=np.int64)
+    top = -1
     for k in range(len(rows)):
         r = rows[k]
         bucket[fill[r]] = cols[k]
         fill[r] += 1
+        if cols[k] > top:
+            top = cols[k]
+    mark = np.full(top + 1, -1, dtype=np.int64)
     ptr = np.zeros(n_rows + 1, dtype=np.int64)
     m = 0
     for r in range(n_rows):
-        seg = np.sort(bucket[count[r]:count[r + 1]])
-        for q in range(len(seg)):
-            if q == 0 or seg[q] != seg[q - 1]:
-                bucket[m] = seg[q]
+        m0 = m
+        for q in range(count[r], count[r + 1]):  # m <= q: written behind the reading
+            c = bucket[q]
+            if mark[c] != r:
+                mark[c] = r
+                j = m
+                while j > m0 and bucket[j - 1] > c:
+                    bucket[j] = bucket[j - 1]
+                    j -= 1
+                bucket[j] = c
                 m += 1
         ptr[r + 1] = m
     return ptr, bucket[:m].copy()

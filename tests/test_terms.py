@@ -165,6 +165,23 @@ def test_shell_gradient_tangent_and_pressure():
     assert Shell(surf, areas, (0, 0, 0), 100.0, 50.0).energy(x) == 0.0  # a wide shell: no contact
 
 
+def test_unique_by_row_matches_numpy():
+    """The pattern's row buckets (sparsity._unique_by_row: a marker per column, insertion
+    sort) against numpy's unique of the (row, col) keys: repeated couplings, empty rows,
+    rows in any order."""
+    from hpccell.sparsity import _unique_by_row
+    rng = np.random.default_rng(3)
+    n_rows = 50
+    rows = rng.integers(0, n_rows, size=2000)
+    rows = rows[rows % 7 != 3]  # some rows without any entry
+    cols = rng.integers(0, 90, size=len(rows))
+    ptr, got = _unique_by_row(rows, cols, n_rows)
+    key = np.unique(rows * 1000 + cols)
+    assert np.array_equal(got, key % 1000)
+    assert np.array_equal(ptr, np.searchsorted(key // 1000, np.arange(n_rows + 1)))
+    assert np.all(np.diff(ptr)[np.arange(n_rows) % 7 == 3] == 0)
+
+
 def test_own_column_segments_match_numpy():
     """sparsity.own_column_segments (the MPIAIJ writer's split, one pass) against the
     numpy formulation it replaced, and its contiguity flag on a row whose own columns
