@@ -122,7 +122,7 @@ def test_a_restart_refuses_changed_cell_values_and_applies_run_values(tmp_path):
 
     applied, refused = restart_changes(load_scene("cluster"), load_scene("cluster", [
         "time.end=100", "checkpoint.every=3", "mesh.surface_level=2", "contact.penalty_factor=5"]))
-    assert applied == ["time.end: 72.0 -> 100.0", "checkpoint.every: 50 -> 3"]
+    assert applied == ["time.end: 96.0 -> 100.0", "checkpoint.every: 50 -> 3"]
     assert [r.split(":")[0] for r in refused] == ["mesh.surface_level", "contact.penalty_factor"]
 
     out = tmp_path / "run"
