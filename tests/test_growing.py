@@ -164,6 +164,38 @@ def test_watched_solves_refresh_the_lists_on_the_way_and_reach_the_same_cluster(
     assert max(np.linalg.norm(c0[i] - c3[i]) for i in c0) < 1e-3  # µm
 
 
+def test_watch_below_gates_the_watch_by_the_residual_norm():
+    """contact.watch_below: the watch checks the lists only once the solve's residual norm
+    is below it. Above every norm a solve reaches (1e9 nN) it is the plain watch, stop
+    for stop and bit for bit; below every norm (1e-12 nN, under the 1e-5 nN tolerance) it
+    never checks, and the run is the one without a watch, bit for bit; at 1 nN (the
+    cluster scenes') it stops, and re-solves after convergence no more often than that."""
+    import numpy as np
+    from mpi4py import MPI
+
+    from hpccell.growing import GrowingClusterRun
+    from hpccell.scene import load_scene
+    base = ["time.end=14", "cluster.initial_cells=2", "lifecycle.min_age=5", "growth.duration=5", "output.every=0",
+            "contact.local_solves=0"]
+    out = {}
+    for label, sets in (("none", ["contact.watch_stops=0"]),
+                        ("plain", ["contact.watch_stops=3", "contact.watch_below=0"]),
+                        ("high", ["contact.watch_stops=3", "contact.watch_below=1e9"]),
+                        ("low", ["contact.watch_stops=3", "contact.watch_below=1e-12"]),
+                        ("default", ["contact.watch_stops=1", "contact.watch_below=1"])):
+        run = GrowingClusterRun(load_scene("cluster", base + sets), MPI.COMM_SELF)
+        try:
+            run.run(writers=False)
+            out[label] = (run.watch_stops, run.skin_resolves, run.store.x.copy(), [r[8] for r in run.series_rows])
+        finally:
+            run.destroy()
+    assert out["plain"][0] > 0 and out["none"][0] == 0
+    assert out["high"][:2] == out["plain"][:2] and np.array_equal(out["high"][2], out["plain"][2])
+    assert out["low"][:2] == out["none"][:2] and np.array_equal(out["low"][2], out["none"][2])
+    assert out["low"][3] == out["none"][3]
+    assert out["default"][0] > 0 and out["default"][1] <= out["none"][1]
+
+
 def test_steps_split_the_time_to_the_next_tick_evenly():
     """A Δt that does not divide the decision interval (0.375 h of 0.5 h) takes each
     interval in equal steps, 0.25 + 0.25 h, not 0.375 h and a 0.125 h remainder (a short
