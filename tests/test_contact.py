@@ -434,10 +434,52 @@ def test_smooth_search_finds_what_a_brute_force_search_finds(points):
     same triangles and features."""
     st = dented_pair()
     make = contact_of if points == "nodes" else edge_contact_of
-    t = _smooth_of(make(st, 0, 1, reach=3.0), make(st, 1, 0, reach=3.0))
-    assert np.diff(t.cand_ptr).max() >= 20
     for seed in range(3):
+        # a fresh term each time: its next search would leave out the points that cannot
+        # have touched since this one (test_bounded_search_...), and a 3 µm reach makes
+        # points 3 µm from their candidates, farther than the lists' guarantee
+        t = _smooth_of(make(st, 0, 1, reach=3.0), make(st, 1, 0, reach=3.0))
+        assert np.diff(t.cand_ptr).max() >= 20
         x = st.x + 0.05 * np.random.default_rng(seed).standard_normal(st.x.shape)
         an, at, af = t.active(x)[:3]
         assert len(an) >= 5
         assert list(zip(an.tolist(), at.tolist(), af.tolist())) == _closest_by_brute_force(t, x)
+
+
+@pytest.mark.parametrize("points", ["nodes", "edges"])
+def test_bounded_search_skips_points_that_cannot_touch_and_answers_as_the_full_one(points):
+    """SmoothContact's search along a path of positions (each search leaves out the points
+    whose distance bound, less twice their nodes' and candidates' motion, stays outside):
+    at every position the full search's answer, points left out at small motions, every
+    point searched again after a large one."""
+    from hpccell.physics.contact import find_active
+    st = pressed_pair(overlap=0.6, level=1)
+    make = contact_of if points == "nodes" else edge_contact_of
+    t = _smooth_of(make(st, 0, 1, reach=1.0), make(st, 1, 0, reach=1.0))
+    rng = np.random.default_rng(7)
+    x = st.x.copy()
+    c0, c1 = (st.x[st.node_ptr[i]:st.node_ptr[i + 1]].mean(axis=0) for i in (0, 1))
+    towards = (c1 - c0) / np.linalg.norm(c1 - c0)
+    skipped = 0
+    for step in range(40):
+        # small jitter, the cells pressed together and pulled apart, now and then a jump
+        scale = 0.2 if step % 13 == 12 else 0.003
+        x = x + scale * rng.standard_normal(x.shape)
+        x[st.node_ptr[0]:st.node_ptr[1]] += 0.01 * np.sin(step / 3.0) * towards
+        before = t._lower.copy() if t._found[0] is not None else None
+        found = t.active(x)
+        fn, en, vn = _pseudo_normals_of(t, x)
+        full = find_active(x, t.pts, t.wts, t.cand_ptr, t.cand_tri, t.tris, t.local, fn, en, vn, t.edge_of)
+        assert len(full[0]) >= 3
+        for a, b in zip(found, full):
+            assert np.array_equal(a, b), step
+        if before is not None:
+            # a point left out keeps a bound strictly below its old one, above the slack
+            left = (t._lower > 0) & (t._lower < before)
+            skipped += int(left.sum())
+    assert skipped > 0.3 * 40 * len(t.pts) / 2  # most points were left out of most searches
+
+
+def _pseudo_normals_of(t, x):
+    from hpccell.physics.contact import _pseudo_normals
+    return _pseudo_normals(x, t.tris, t.edge_of, t.local, t.n_edges, t.n_verts)

@@ -240,6 +240,12 @@ def _dist2(x, t0, t1, t2, px, py, pz):
     return qx * qx + qy * qy + qz * qz
 
 
+#: a point is left out of a bounded search (:func:`find_active_bounded`) only when its
+#: distance bound exceeds this (µm) besides the margin: a guard against round-off in the
+#: bound's arithmetic, far below any penetration the penalty resolves
+BOUND_SLACK = 1e-9
+
+
 @njit(cache=True)
 def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert, edge_of,
                 margin=0.0):
@@ -248,6 +254,29 @@ def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, 
     index, triangle, feature, unit pseudo-normal, edge parameter). Ties within
     :data:`TIE` are decided by the triangle order and by :func:`snap_feature`, not by
     round-off."""
+    return find_active_bounded(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge,
+                               pseudo_vert, edge_of, margin, np.empty(0), np.empty(0))
+
+
+@njit(cache=True)
+def find_active_bounded(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert,
+                        edge_of, margin, lower, moved):
+    """:func:`find_active`, skipping the points that cannot be active. ``lower`` (one per
+    point, or empty: no skipping): a lower bound on each point's distance to its nearest
+    candidate at the positions of the last search, where it was outside (−inf: unknown);
+    ``moved`` (one per node): how far each node moved since. Point-triangle distance is
+    1-Lipschitz in the point and in each corner (the triangle's points are convex
+    combinations of its corners), so a point whose nodes and candidates' corners moved
+    at most δ is still farther than ``lower`` − 2δ from every candidate; above the
+    margin (and BOUND_SLACK) it is not searched and not active. The answer is the full
+    search's wherever the candidates hold each point's nearest point of the master
+    surface, which the neighbour lists guarantee within their skin: the sign is then
+    the surface's inside or outside, and a point outside gets inside only through the
+    surface, at distance 0 (a point farther from its candidates than the lists cover
+    can get a sign from a patch's rim in the full search, never in the bounded one).
+    ``lower`` is updated in place to the bounds at x (a searched point's distance when
+    outside, 0 when inside)."""
+    bounded = len(lower) > 0
     n = len(pts)
     act_node = np.empty(n, dtype=np.int64)
     act_tri = np.empty(n, dtype=np.int64)
@@ -263,24 +292,12 @@ def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, 
     # edge) at x, for the triangles some point may touch: a triangle whose sphere is
     # farther than the best distance so far plus its tie width cannot be the closest nor
     # tie with it, and is skipped without changing the result
+    # (made on first use, for the triangles of the points searched)
     nt = len(tris)
-    used = np.zeros(nt, dtype=np.bool_)
-    for q in range(len(cand_tri)):
-        used[cand_tri[q]] = True
+    ready = np.zeros(nt, dtype=np.bool_)
     tc = np.empty((nt, 3))
     tr = np.empty(nt)
     ts = np.empty(nt)
-    for t in range(nt):
-        if not used[t]:
-            continue
-        a, b, c = x[tris[t, 0]], x[tris[t, 1]], x[tris[t, 2]]
-        for i in range(3):
-            tc[t, i] = (a[i] + b[i] + c[i]) / 3.0
-        r2 = 0.0
-        for v in (a, b, c):
-            r2 = max(r2, (v[0] - tc[t, 0]) ** 2 + (v[1] - tc[t, 1]) ** 2 + (v[2] - tc[t, 2]) ** 2)
-        tr[t] = np.sqrt(r2)
-        ts[t] = np.sqrt(max((b - a) @ (b - a), (c - b) @ (c - b), (a - c) @ (a - c)))
     m = 0
     xa = np.empty(3)
     for k in range(n):
@@ -289,6 +306,30 @@ def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, 
         if nq == 0:
             continue
         i0, i1, w0, w1 = pts[k, 0], pts[k, 1], wts[k, 0], wts[k, 1]
+        if bounded:
+            d = moved[i0] if w0 != 0.0 else 0.0
+            if w1 != 0.0:
+                d = max(d, moved[i1])
+            for q in range(q0, q0 + nq):
+                t = cand_tri[q]
+                d = max(d, moved[tris[t, 0]], moved[tris[t, 1]], moved[tris[t, 2]])
+            lb = lower[k] - 2.0 * d * (1.0 + 1e-12)
+            if lb > margin + BOUND_SLACK:
+                lower[k] = lb
+                continue
+        for q in range(q0, q0 + nq):
+            t = cand_tri[q]
+            if ready[t]:
+                continue
+            ready[t] = True
+            a, b, c = x[tris[t, 0]], x[tris[t, 1]], x[tris[t, 2]]
+            for i in range(3):
+                tc[t, i] = (a[i] + b[i] + c[i]) / 3.0
+            r2 = 0.0
+            for v in (a, b, c):
+                r2 = max(r2, (v[0] - tc[t, 0]) ** 2 + (v[1] - tc[t, 1]) ** 2 + (v[2] - tc[t, 2]) ** 2)
+            tr[t] = np.sqrt(r2)
+            ts[t] = np.sqrt(max((b - a) @ (b - a), (c - b) @ (c - b), (a - c) @ (a - c)))
         px = w0 * x[i0, 0] + w1 * x[i1, 0]
         py = w0 * x[i0, 1] + w1 * x[i1, 1]
         pz = w0 * x[i0, 2] + w1 * x[i1, 2]
@@ -335,6 +376,8 @@ def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, 
         else:
             nrm = pseudo_edge[edge_of[bt, bf - EDGE01]]
         s = 1.0 if (xa - bp) @ nrm >= 0.0 else -1.0
+        if bounded:  # its distance to the nearest candidate, when outside (0 inside)
+            lower[k] = min(best, dists[j]) * (1.0 - 1e-12) if s > 0.0 else 0.0
         if s < 0.0 or (margin > 0.0 and dists[j] < margin):
             act_node[m], act_tri[m], act_feat[m] = k, bt, bf
             act_nrm[m] = nrm / np.sqrt(nrm @ nrm)
@@ -1219,8 +1262,16 @@ class SmoothContact(Term):
         if last_x is not None and np.array_equal(last_x, xd):
             return last
         fn, en, vn = _pseudo_normals(x, self.tris, self.edge_of, self.local, self.n_edges, self.n_verts)
-        found = find_active(x, self.pts, self.wts, self.cand_ptr, self.cand_tri, self.tris, self.local,
-                            fn, en, vn, self.edge_of)
+        # the points that cannot have reached a surface since the last search are not
+        # searched (find_active_bounded: the same answer)
+        if last_x is None:
+            self._lower = np.full(len(self.pts), -np.inf)
+        moved = np.zeros(len(x))
+        if last_x is not None:
+            u = xd - last_x
+            moved[self._dep] = np.sqrt(np.einsum("ij,ij->i", u, u))
+        found = find_active_bounded(x, self.pts, self.wts, self.cand_ptr, self.cand_tri, self.tris, self.local,
+                                    fn, en, vn, self.edge_of, 0.0, self._lower, moved)
         self._found = (xd, found)
         return found
 
