@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hpccell.halo import ExtendedCells
-from hpccell.neighbours import cluster_point_triangle_candidates, cluster_triangle_pair_candidates
+from hpccell.neighbours import cluster_triangle_pair_candidates, pair_point_triangle_candidates
 from hpccell.physics.adhesion import Adhesion
 from hpccell.physics.contact import NodeSurfaceContact, SmoothContact, edge_topology
 
@@ -38,17 +38,15 @@ def build_interactions(scene, ext: ExtendedCells, xe: np.ndarray, mine: np.ndarr
     # the pairs this rank computes, as lower * n + upper over extended cell indices
     wanted = np.array([min(pos[int(i)], pos[int(j)]) * n_cells + max(pos[int(i)], pos[int(j)]) for i, j in mine],
                       dtype=np.int64)
-    # slave-point/triangle candidates over own + halo cells in one pass, kept for the
-    # pairs this rank computes; one contact term per directed pair (slave points of a
-    # against the surface of b)
+    # slave-point/triangle candidates of the pairs this rank computes, over own + halo
+    # cells in one pass; one contact term per directed pair (slave points of a against
+    # the surface of b)
     sp = slave_points(ext, scene.contact.quadrature)
     px = sp["w0"][:, None] * xe[sp["i0"]] + sp["w1"][:, None] * xe[sp["i1"]]
-    cand_pts, cand_tris = cluster_point_triangle_candidates(px, sp["cell"], xe, ext.tris, ext.tri_ptr, skin)
+    cand_pts, cand_tris = pair_point_triangle_candidates(px, sp["cell"], xe, ext.tris, ext.tri_ptr,
+                                                         np.column_stack([wanted // n_cells, wanted % n_cells]), skin)
     cell_n = sp["cell"][cand_pts]
     cell_t = np.searchsorted(ext.tri_ptr, cand_tris, side="right") - 1
-    lo, hi = np.minimum(cell_n, cell_t), np.maximum(cell_n, cell_t)
-    keep = np.isin(lo * n_cells + hi, wanted)
-    cand_pts, cand_tris, cell_n, cell_t = cand_pts[keep], cand_tris[keep], cell_n[keep], cell_t[keep]
     # order by (global id of a, global id of b): the same term order on any rank count
     key = ext.ids[cell_n] * (int(ext.ids.max()) + 1) + ext.ids[cell_t]
     order = np.lexsort((cand_tris, cand_pts, key))
@@ -145,7 +143,7 @@ def slave_points(ext: ExtendedCells, quadrature: str) -> dict:
         return dict(i0=nodes, i1=nodes, w0=np.ones(len(nodes)), w1=np.zeros(len(nodes)), area=ext.areas[nodes],
                     cell=cell, name=name)
     e = np.sort(ext.tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    edges = np.unique(e, axis=0)  # sorted by first node: grouped by cell
+    edges = _unique_rows(e, ext.n_nodes)  # sorted by first node: grouped by cell
     deg = np.bincount(edges.ravel(), minlength=ext.n_nodes)
     ecell = np.searchsorted(ext.node_ptr, edges[:, 0], side="right") - 1
     first = np.searchsorted(ecell, np.arange(len(ext.ids)))
@@ -161,3 +159,10 @@ def slave_points(ext: ExtendedCells, quadrature: str) -> dict:
                 w1=np.concatenate([np.zeros(len(nodes)), np.full(len(edges), 0.5)])[order],
                 area=np.concatenate([0.25 * a[nodes], e_area])[order], cell=cells[order],
                 name=np.concatenate([name, ename])[order])
+
+
+def _unique_rows(e: np.ndarray, n: int) -> np.ndarray:
+    """np.unique(e, axis=0) of node pairs (k, 2) below n, by one integer key per row (the
+    same rows in the same order, several times faster)."""
+    key = np.unique(e[:, 0].astype(np.int64) * n + e[:, 1])
+    return np.column_stack([key // n, key % n])

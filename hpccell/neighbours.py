@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 
@@ -207,3 +208,100 @@ def cluster_point_triangle_candidates(points: np.ndarray, cell_of_point: np.ndar
     ni, ti = ni[keep], ti[keep]
     order = np.lexsort((ti, ni))
     return ni[order], ti[order]
+
+
+def pair_point_triangle_candidates(points: np.ndarray, cell_of_point: np.ndarray, x: np.ndarray,
+                                   tris: np.ndarray, tri_ptr: np.ndarray, pairs: np.ndarray,
+                                   reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`cluster_point_triangle_candidates` kept to the cell pairs ``pairs`` (cell
+    indices into ``tri_ptr``, either order), both directions of each: (point index,
+    triangle id) with the point within ``reach`` of the triangle (centre distance less
+    its circumradius), sorted by point then triangle. The points must be grouped by cell
+    (``cell_of_point`` non-decreasing). Per pair, only the points near the other cell's
+    bounding sphere meet only the triangles near theirs (one compiled pass): the list
+    of the k-d tree over every point and triangle, at a fraction of its cost when each
+    cell touches a few."""
+    empty = np.empty(0, np.int64)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    n_cells = len(tri_ptr) - 1
+    if len(pairs) == 0 or len(tris) == 0 or len(points) == 0:
+        return empty, empty
+    lo, hi = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])
+    key = np.unique(lo * n_cells + hi)  # each pair once
+    pairs = np.column_stack([key // n_cells, key % n_cells])
+    cell_of_point = np.asarray(cell_of_point, dtype=np.int64)
+    if np.any(np.diff(cell_of_point) < 0):
+        raise ValueError("pair_point_triangle_candidates: the points must be grouped by cell")
+    pt_ptr = np.searchsorted(cell_of_point, np.arange(n_cells + 1)).astype(np.int64)
+    p = x[tris]
+    c = p.mean(axis=1)
+    circ = np.linalg.norm(p - c[:, None, :], axis=2).max(axis=1)
+    points = np.ascontiguousarray(points, dtype=float)
+    tri_ptr = np.asarray(tri_ptr, dtype=np.int64)
+    n = _pair_candidates(points, pt_ptr, c, circ, tri_ptr, pairs, float(reach), np.empty(0, np.int64),
+                         np.empty(0, np.int64))
+    ni, ti = np.empty(n, np.int64), np.empty(n, np.int64)
+    _pair_candidates(points, pt_ptr, c, circ, tri_ptr, pairs, float(reach), ni, ti)
+    order = np.lexsort((ti, ni))
+    return ni[order], ti[order]
+
+
+@njit(cache=True)
+def _pair_candidates(points, pt_ptr, c, circ, tri_ptr, pairs, reach, out_p, out_t):
+    """Count (out_p empty) or write the candidates of pair_point_triangle_candidates.
+    Each cell's centre C is the mean of its triangles' centres; a point p of a can reach a
+    triangle t of b only if |p − C_b| ≤ reach + max_t (|c_t − C_b| + circ_t), and t only
+    if |c_t − C_a| ≤ reach + circ_t + max_p |p − C_a| (the triangle inequality; a
+    relative 1e-9 more against round-off), then exactly |p − c_t| ≤ reach + circ_t."""
+    n_cells = len(tri_ptr) - 1
+    centre = np.zeros((n_cells, 3))
+    rp = np.zeros(n_cells)
+    rt = np.zeros(n_cells)
+    for a in range(n_cells):
+        t0, t1 = tri_ptr[a], tri_ptr[a + 1]
+        if t1 > t0:
+            for t in range(t0, t1):
+                for i in range(3):
+                    centre[a, i] += c[t, i]
+            for i in range(3):
+                centre[a, i] /= t1 - t0
+        for t in range(t0, t1):
+            d = np.sqrt((c[t, 0] - centre[a, 0]) ** 2 + (c[t, 1] - centre[a, 1]) ** 2 + (c[t, 2] - centre[a, 2]) ** 2)
+            rt[a] = max(rt[a], d + circ[t])
+        for k in range(pt_ptr[a], pt_ptr[a + 1]):
+            d = np.sqrt((points[k, 0] - centre[a, 0]) ** 2 + (points[k, 1] - centre[a, 1]) ** 2
+                        + (points[k, 2] - centre[a, 2]) ** 2)
+            rp[a] = max(rp[a], d)
+    write = len(out_p) > 0
+    m = 0
+    near_t = np.empty(tri_ptr[-1], dtype=np.int64)
+    for q in range(len(pairs)):
+        for side in range(2):
+            a = pairs[q, side]
+            b = pairs[q, 1 - side]
+            if a == b:
+                continue
+            # the triangles of b near a
+            nt = 0
+            for t in range(tri_ptr[b], tri_ptr[b + 1]):
+                d = np.sqrt((c[t, 0] - centre[a, 0]) ** 2 + (c[t, 1] - centre[a, 1]) ** 2
+                            + (c[t, 2] - centre[a, 2]) ** 2)
+                if d <= (reach + circ[t] + rp[a]) * (1.0 + 1e-9):
+                    near_t[nt] = t
+                    nt += 1
+            if nt == 0:
+                continue
+            lim = (reach + rt[b]) * (1.0 + 1e-9)
+            for k in range(pt_ptr[a], pt_ptr[a + 1]):
+                px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+                if (px - centre[b, 0]) ** 2 + (py - centre[b, 1]) ** 2 + (pz - centre[b, 2]) ** 2 > lim * lim:
+                    continue
+                for j in range(nt):
+                    t = near_t[j]
+                    d = np.sqrt((px - c[t, 0]) ** 2 + (py - c[t, 1]) ** 2 + (pz - c[t, 2]) ** 2)
+                    if d <= reach + circ[t]:
+                        if write:
+                            out_p[m] = k
+                            out_t[m] = t
+                        m += 1
+    return m

@@ -483,3 +483,16 @@ def test_bounded_search_skips_points_that_cannot_touch_and_answers_as_the_full_o
 def _pseudo_normals_of(t, x):
     from hpccell.physics.contact import _pseudo_normals
     return _pseudo_normals(x, t.tris, t.edge_of, t.local, t.n_edges, t.n_verts)
+
+
+def test_edge_numbering_by_integer_keys_is_numpys_unique_rows():
+    """edge_topology and the slave points' edges number the distinct edges by one integer
+    key each: the numbering of np.unique(..., axis=0)."""
+    from hpccell.interactions import _unique_rows
+    from hpccell.physics.contact import edge_topology
+    tris = M.ellipsoid_mesh((2.8, 2.6, 3.0), 1, 1).tris + 57
+    n_edges, edge_of, verts, local = edge_topology(tris)
+    key = np.sort(np.stack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]], axis=1), axis=2).reshape(-1, 2)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    assert n_edges == len(uniq) and np.array_equal(edge_of, inv.reshape(-1, 3))
+    assert np.array_equal(_unique_rows(key, int(key.max()) + 1), uniq)

@@ -195,3 +195,32 @@ def test_cluster_triangle_pairs_are_the_per_pair_lists_in_one_pass():
         wb.append(b[tt[:, 1]])
     assert len(ta) > 100
     assert np.array_equal(ta, np.concatenate(wa)) and np.array_equal(tb, np.concatenate(wb))
+
+
+def test_pair_candidates_are_the_k_d_tree_ones_of_those_pairs():
+    """The per-pair compiled narrow phase against the k-d tree over every point and
+    triangle kept to the same cell pairs (both directions): the same (point, triangle)
+    list, in the same order, for surface nodes and for points off the nodes (edge
+    midpoints), with some cell pairs left out."""
+    from hpccell.neighbours import cluster_point_triangle_candidates, pair_point_triangle_candidates
+    st = lattice(2, spacing=5.2, radius=2.8, level=1)
+    rng = np.random.default_rng(3)
+    x = st.x + rng.uniform(-0.15, 0.15, st.x.shape)
+    cell_of_node = np.repeat(np.arange(st.n_cells), np.diff(st.node_ptr))
+    surf = np.unique(st.tris)
+    e = np.unique(np.sort(st.tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    pts = np.concatenate([x[surf], 0.5 * (x[e[:, 0]] + x[e[:, 1]])])
+    cell = np.concatenate([cell_of_node[surf], cell_of_node[e[:, 0]]])
+    order = np.argsort(cell, kind="stable")
+    pts, cell = pts[order], cell[order]
+    n = st.n_cells
+    every = np.array([(a, b) for a in range(n) for b in range(a + 1, n)])
+    pairs = every[rng.random(len(every)) < 0.7]
+    for reach in (0.4, 1.0):
+        ni, ti = cluster_point_triangle_candidates(pts, cell, x, st.tris, st.tri_ptr, reach)
+        ct = np.searchsorted(st.tri_ptr, ti, side="right") - 1
+        key = np.minimum(cell[ni], ct) * n + np.maximum(cell[ni], ct)
+        keep = np.isin(key, pairs[:, 0] * n + pairs[:, 1])
+        got = pair_point_triangle_candidates(pts, cell, x, st.tris, st.tri_ptr, pairs[:, ::-1], reach)
+        assert keep.sum() > 50
+        assert np.array_equal(got[0], ni[keep]) and np.array_equal(got[1], ti[keep])

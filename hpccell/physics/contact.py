@@ -395,8 +395,9 @@ def edge_topology(tris: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.nda
     (k, 3) ordered 01, 12, 20, the surface's vertices (v,), the triangles in vertex-local
     ids (k, 3))."""
     e = np.stack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]], axis=1)  # (k, 3, 2)
-    key = np.sort(e, axis=2).reshape(-1, 2)
-    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    key = np.sort(e, axis=2).reshape(-1, 2).astype(np.int64)
+    # the distinct edges by one integer key each (np.unique(key, axis=0)'s numbering)
+    uniq, inv = np.unique(key[:, 0] * (int(key.max()) + 1 if len(key) else 1) + key[:, 1], return_inverse=True)
     verts, local = np.unique(tris, return_inverse=True)
     return len(uniq), inv.reshape(-1, 3), verts, local.reshape(-1, 3)
 
