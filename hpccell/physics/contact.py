@@ -272,8 +272,9 @@ def find_active_bounded(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseud
     search's wherever the candidates hold each point's nearest point of the master
     surface, which the neighbour lists guarantee within their skin: the sign is then
     the surface's inside or outside, and a point outside gets inside only through the
-    surface, at distance 0 (a point farther from its candidates than the lists cover
-    can get a sign from a patch's rim in the full search, never in the bounded one).
+    surface, at distance 0. (A point farther from its candidates than the lists cover
+    can get an inside sign from a patch's rim in the full search; the bounded one may
+    skip it.)
     ``lower`` is updated in place to the bounds at x (a searched point's distance when
     outside, 0 when inside)."""
     bounded = len(lower) > 0
