@@ -11,7 +11,7 @@ import numpy as np
 from hpccell.halo import ExtendedCells
 from hpccell.neighbours import cluster_triangle_pair_candidates, pair_point_triangle_candidates
 from hpccell.physics.adhesion import Adhesion
-from hpccell.physics.contact import NodeSurfaceContact, SmoothContact, edge_topology
+from hpccell.physics.contact import NodeSurfaceContact, SmoothContact, edge_topology, unique_pairs
 
 
 @dataclass
@@ -143,7 +143,7 @@ def slave_points(ext: ExtendedCells, quadrature: str) -> dict:
         return dict(i0=nodes, i1=nodes, w0=np.ones(len(nodes)), w1=np.zeros(len(nodes)), area=ext.areas[nodes],
                     cell=cell, name=name)
     e = np.sort(ext.tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    edges = _unique_rows(e, ext.n_nodes)  # sorted by first node: grouped by cell
+    edges = unique_pairs(e)  # sorted by first node: grouped by cell
     deg = np.bincount(edges.ravel(), minlength=ext.n_nodes)
     ecell = np.searchsorted(ext.node_ptr, edges[:, 0], side="right") - 1
     first = np.searchsorted(ecell, np.arange(len(ext.ids)))
@@ -159,10 +159,3 @@ def slave_points(ext: ExtendedCells, quadrature: str) -> dict:
                 w1=np.concatenate([np.zeros(len(nodes)), np.full(len(edges), 0.5)])[order],
                 area=np.concatenate([0.25 * a[nodes], e_area])[order], cell=cells[order],
                 name=np.concatenate([name, ename])[order])
-
-
-def _unique_rows(e: np.ndarray, n: int) -> np.ndarray:
-    """np.unique(e, axis=0) of node pairs (k, 2) below n, by one integer key per row (the
-    same rows in the same order, several times faster)."""
-    key = np.unique(e[:, 0].astype(np.int64) * n + e[:, 1])
-    return np.column_stack([key // n, key % n])

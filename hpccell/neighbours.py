@@ -238,21 +238,19 @@ def pair_point_triangle_candidates(points: np.ndarray, cell_of_point: np.ndarray
     circ = np.linalg.norm(p - c[:, None, :], axis=2).max(axis=1)
     points = np.ascontiguousarray(points, dtype=float)
     tri_ptr = np.asarray(tri_ptr, dtype=np.int64)
-    n = _pair_candidates(points, pt_ptr, c, circ, tri_ptr, pairs, float(reach), np.empty(0, np.int64),
+    bounds = _cell_bounds(points, pt_ptr, c, circ, tri_ptr)
+    n = _pair_candidates(points, pt_ptr, c, circ, tri_ptr, *bounds, pairs, float(reach), np.empty(0, np.int64),
                          np.empty(0, np.int64))
     ni, ti = np.empty(n, np.int64), np.empty(n, np.int64)
-    _pair_candidates(points, pt_ptr, c, circ, tri_ptr, pairs, float(reach), ni, ti)
+    _pair_candidates(points, pt_ptr, c, circ, tri_ptr, *bounds, pairs, float(reach), ni, ti)
     order = np.lexsort((ti, ni))
     return ni[order], ti[order]
 
 
 @njit(cache=True)
-def _pair_candidates(points, pt_ptr, c, circ, tri_ptr, pairs, reach, out_p, out_t):
-    """Count (out_p empty) or write the candidates of pair_point_triangle_candidates.
-    Each cell's centre C is the mean of its triangles' centres; a point p of a can reach a
-    triangle t of b only if |p − C_b| ≤ reach + max_t (|c_t − C_b| + circ_t), and t only
-    if |c_t − C_a| ≤ reach + circ_t + max_p |p − C_a| (the triangle inequality; a
-    relative 1e-9 more against round-off), then exactly |p − c_t| ≤ reach + circ_t."""
+def _cell_bounds(points, pt_ptr, c, circ, tri_ptr):
+    """Each cell's centre C (the mean of its triangles' centres), the farthest of its
+    points from it (rp) and the farthest reach of its triangles, |c_t − C| + circ_t (rt)."""
     n_cells = len(tri_ptr) - 1
     centre = np.zeros((n_cells, 3))
     rp = np.zeros(n_cells)
@@ -272,6 +270,16 @@ def _pair_candidates(points, pt_ptr, c, circ, tri_ptr, pairs, reach, out_p, out_
             d = np.sqrt((points[k, 0] - centre[a, 0]) ** 2 + (points[k, 1] - centre[a, 1]) ** 2
                         + (points[k, 2] - centre[a, 2]) ** 2)
             rp[a] = max(rp[a], d)
+    return centre, rp, rt
+
+
+@njit(cache=True)
+def _pair_candidates(points, pt_ptr, c, circ, tri_ptr, centre, rp, rt, pairs, reach, out_p, out_t):
+    """Count (out_p empty) or write the candidates of pair_point_triangle_candidates
+    (:func:`_cell_bounds` gives centre, rp, rt): a point p of a can reach a triangle t of
+    b only if |p − C_b| ≤ reach + rt_b, and t only if |c_t − C_a| ≤ reach + circ_t + rp_a
+    (the triangle inequality; a relative 1e-9 more against round-off), then exactly
+    |p − c_t| ≤ reach + circ_t."""
     write = len(out_p) > 0
     m = 0
     near_t = np.empty(tri_ptr[-1], dtype=np.int64)

@@ -404,8 +404,8 @@ def test_smooth_contact_is_c1_where_the_closest_feature_changes():
 def _closest_by_brute_force(t, x):
     """find_active's answer the plain way: every candidate's closest feature (snapped),
     the first candidate within TIE of the nearest, the sign by its pseudo-normal."""
-    from hpccell.physics.contact import EDGE01, _pseudo_normals
-    fn, en, vn = _pseudo_normals(x, t.tris, t.edge_of, t.local, t.n_edges, t.n_verts)
+    from hpccell.physics.contact import EDGE01
+    fn, en, vn = _pseudo_normals_of(t, x)
     out = []
     for k in range(len(t.pts)):
         xa = t.wts[k, 0] * x[t.pts[k, 0]] + t.wts[k, 1] * x[t.pts[k, 1]]
@@ -487,12 +487,11 @@ def _pseudo_normals_of(t, x):
 
 def test_edge_numbering_by_integer_keys_is_numpys_unique_rows():
     """edge_topology and the slave points' edges number the distinct edges by one integer
-    key each: the numbering of np.unique(..., axis=0)."""
-    from hpccell.interactions import _unique_rows
-    from hpccell.physics.contact import edge_topology
+    key each (unique_pairs): the numbering of np.unique(..., axis=0)."""
+    from hpccell.physics.contact import edge_topology, unique_pairs
     tris = M.ellipsoid_mesh((2.8, 2.6, 3.0), 1, 1).tris + 57
     n_edges, edge_of, verts, local = edge_topology(tris)
     key = np.sort(np.stack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]], axis=1), axis=2).reshape(-1, 2)
     uniq, inv = np.unique(key, axis=0, return_inverse=True)
     assert n_edges == len(uniq) and np.array_equal(edge_of, inv.reshape(-1, 3))
-    assert np.array_equal(_unique_rows(key, int(key.max()) + 1), uniq)
+    assert np.array_equal(unique_pairs(key), uniq)

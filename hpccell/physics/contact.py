@@ -396,11 +396,20 @@ def edge_topology(tris: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.nda
     (k, 3) ordered 01, 12, 20, the surface's vertices (v,), the triangles in vertex-local
     ids (k, 3))."""
     e = np.stack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]], axis=1)  # (k, 3, 2)
-    key = np.sort(e, axis=2).reshape(-1, 2).astype(np.int64)
-    # the distinct edges by one integer key each (np.unique(key, axis=0)'s numbering)
-    uniq, inv = np.unique(key[:, 0] * (int(key.max()) + 1 if len(key) else 1) + key[:, 1], return_inverse=True)
+    key = np.sort(e, axis=2).reshape(-1, 2)
+    uniq, inv = unique_pairs(key, return_inverse=True)
     verts, local = np.unique(tris, return_inverse=True)
     return len(uniq), inv.reshape(-1, 3), verts, local.reshape(-1, 3)
+
+
+def unique_pairs(pairs: np.ndarray, return_inverse: bool = False):
+    """np.unique(pairs, axis=0) of non-negative integer pairs (k, 2), with the same rows
+    in the same order (and inverse), by one integer key per row: several times faster."""
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    width = int(pairs[:, 1].max()) + 1 if len(pairs) else 1
+    key, inv = np.unique(pairs[:, 0] * width + pairs[:, 1], return_inverse=True)
+    rows = np.column_stack([key // width, key % width])
+    return (rows, inv) if return_inverse else rows
 
 
 def pseudo_normals(x: np.ndarray, tris: np.ndarray, topology=None):
