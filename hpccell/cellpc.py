@@ -342,11 +342,14 @@ class TruncatedCG:
     * max_it: the iterate so far (reason CONVERGED_ITS: still a descent direction).
 
     ``radius`` (µm) is read from the attribute at each solve (the solver sets it). The
-    counts by exit are kept in ``exits``."""
+    counts by exit are kept in ``exits``. ``products``, where set, gives the matrix to
+    multiply by in place of an operator (collective; the solver's copy without the zero
+    entries, :class:`hpccell.petsc.NonzeroCopy`): the same products, made faster."""
 
     def __init__(self, radius: float = np.inf, fallback: bool = True):
         self.radius = float(radius)
         self.fallback = fallback
+        self.products = None
         #: iterations allowed on the exact tangent before the projected one takes over
         #: (an indefinite tangent can keep CG from converging without showing pᵀJp ≤ 0)
         self.exact_max_it = 100
@@ -370,15 +373,17 @@ class TruncatedCG:
 
     def solve(self, ksp, b, x):
         A, P = ksp.getOperators()
+        products = self.products or _as_given
         if self.fallback and P.handle != A.handle:
-            if self._cg(ksp, A, b, x, self.exact_max_it, keep_z0=True) not in ("negative_curvature", "max_it"):
+            if self._cg(ksp, products(A), b, x, self.exact_max_it, keep_z0=True) not in ("negative_curvature",
+                                                                                       "max_it"):
                 return
             # the exact tangent is not convex along the search: the projected Newton step,
             # from the same preconditioned residual (no second PC apply on b)
-            self._cg(ksp, P, b, x, reuse_z0=True)
+            self._cg(ksp, products(P), b, x, reuse_z0=True)
             self.exits["projected"] += 1
             return
-        self._cg(ksp, A, b, x)
+        self._cg(ksp, products(A), b, x)
 
     def _cg(self, ksp, A, b, x, max_it: int | None = None, keep_z0: bool = False, reuse_z0: bool = False) -> str:
         pc = ksp.getPC()
@@ -443,6 +448,10 @@ class TruncatedCG:
         self.exits[exit] += 1
         self.iterations += k
         return exit
+
+
+def _as_given(M):
+    return M
 
 
 def _preconditioned(pc, r, z, z0, keep_z0: bool, reuse_z0: bool) -> None:

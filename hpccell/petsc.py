@@ -16,7 +16,8 @@ from mpi4py import MPI
 from petsc4py import PETSc  # the CLI calls petsc4py.init(argv) before this import
 
 from hpccell.parallel import alltoall_rows
-from hpccell.sparsity import own_column_segments, scatter_add, search_sorted_rows, split_rows
+from hpccell.sparsity import (nonzero_counts, nonzero_split, own_column_segments, scatter_add, search_sorted_rows,
+                              split_rows)
 
 MPI_DOUBLE = MPI.DOUBLE
 
@@ -409,6 +410,93 @@ def release_writers(pattern) -> None:
             w.A.destroy()
 
 
+class NonzeroCopy:
+    """A copy of a matrix filled by :meth:`Layout.set_matrix_values` without the entries
+    that are exactly zero (each row's diagonal kept), for the Krylov method's products
+    (docs/solvers.md#nonzero-products). The pattern holds every coupling the neighbour
+    lists allow, so that contacts may open and close within its lifetime, and most of
+    them are zero at any one state (63 % of the stored entries at 217 cells, 58 % at
+    930): a product with the copy is the same sum without its zero terms, at a quarter
+    of the time on the growing cluster. Made from the own rows' values in the pattern's
+    order (what :class:`DirectValues` writes), in one compiled pass
+    (:func:`hpccell.sparsity.nonzero_split`), as the two parts of an MPIAIJ matrix (or
+    one SeqAIJ) on arrays this object keeps and PETSc uses as they are; where the kept
+    entries are those of the last copy (no contact opened or closed), only their values
+    change, in place, instead of a new matrix being made. ``builds`` and ``reuses``
+    count both."""
+
+    #: headroom of the arrays over the entries kept when they were sized
+    HEADROOM = 1.25
+
+    def __init__(self, comm: PETSc.Comm):
+        self.comm = comm
+        self.mat = None
+        self._arrays = None  # (dptr, dcols, dvals, optr, ocols (global), ovals), with headroom
+        self._in_place = False  # whether PETSc's value arrays are ours (petsc4py kept them)
+        self.builds = 0
+        self.reuses = 0
+
+    def _sized(self, ip, cols, own_vals, r0, c0, c1) -> tuple:
+        n = len(ip) - 1
+        dptr = np.zeros(n + 1, dtype=IntType)
+        optr = np.zeros(n + 1, dtype=IntType)
+        nonzero_counts(ip, cols, own_vals, r0, c0, c1, dptr, optr)
+        nd = int(self.HEADROOM * dptr.sum()) + 16
+        no = int(self.HEADROOM * optr.sum()) + 16
+        return (np.zeros(n + 1, dtype=IntType), np.full(nd, -1, dtype=IntType), np.empty(nd),
+                np.zeros(n + 1, dtype=IntType), np.full(no, -1, dtype=IntType), np.empty(no))
+
+    def update(self, like: PETSc.Mat, pattern, own_vals: np.ndarray) -> PETSc.Mat:
+        """Collective. The copy of ``like`` (sizes, ownership) whose own rows have the
+        values ``own_vals`` on ``pattern``'s own-row CSR (global columns)."""
+        ip = np.asarray(pattern.indptr_petsc)
+        cols = np.asarray(pattern.indices_petsc)
+        r0 = like.getOwnershipRange()[0]
+        c0, c1 = like.getOwnershipRangeColumn()
+        arrays = self._arrays
+        if arrays is None or len(arrays[0]) != len(ip):
+            arrays = self._sized(ip, cols, own_vals, r0, c0, c1)
+        nd, no, same = nonzero_split(ip, cols, own_vals, r0, c0, c1, *arrays)
+        if nd < 0:  # more entries than the arrays hold: sized anew
+            arrays = self._sized(ip, cols, own_vals, r0, c0, c1)
+            nd, no, same = nonzero_split(ip, cols, own_vals, r0, c0, c1, *arrays)
+        same = same and self._in_place and arrays is self._arrays
+        if self.comm.getSize() > 1:  # a new matrix is made on every rank or on none
+            same = bool(self.comm.tompi4py().allreduce(int(same), op=MPI.MIN))
+        self._arrays = arrays
+        if same:
+            self.reuses += 1
+            self.mat.assemble()  # the values changed in place: a new state for PETSc
+            return self.mat
+        if self.mat is not None:
+            self.mat.destroy()
+        dptr, dcols, dvals, optr, ocols, ovals = arrays
+        diag = (dptr, dcols[:nd], dvals[:nd])
+        if self.comm.getSize() > 1:
+            # PETSc renumbers the off-diagonal part's columns in place: it gets a copy
+            offd = (optr, ocols[:no].copy(), ovals[:no])
+            self.mat = PETSc.Mat().createAIJWithArrays(like.getSizes(), (diag, offd), comm=self.comm)
+        else:
+            self.mat = PETSc.Mat().createAIJWithArrays(like.getSizes(), diag, comm=self.comm)
+        # the values in place later only where PETSc's arrays are ours (petsc4py keeps
+        # the arrays it was given, converted only where their types differ)
+        kept = self.mat.getAttr("__csr__")
+        if kept is None:
+            self._in_place = False
+        elif self.comm.getSize() == 1:
+            self._in_place = np.shares_memory(kept[2], dvals) and kept[0] is dptr
+        else:
+            self._in_place = (np.shares_memory(kept[0][2], dvals) and np.shares_memory(kept[1][2], ovals)
+                              and kept[0][0] is dptr and kept[1][0] is optr)
+        self.builds += 1
+        return self.mat
+
+    def destroy(self) -> None:
+        if self.mat is not None:
+            self.mat.destroy()
+        self.mat = self._arrays = None
+
+
 def ensure_petsc_arrays(pattern, n_own: int | None = None) -> None:
     """Cache PETSc-integer copies of a pattern's CSR arrays: the own rows (the first
     ``n_own`` row nodes, all by default) as CSR, the ghost rows as (row, column) lists."""
@@ -542,7 +630,7 @@ def set_direct_solver(ksp: PETSc.KSP, defaults: OptionDefaults, serial: bool) ->
 #: tuple of its words
 OWN_OPTIONS = {"newton_tangent": ("exact", "projected"), "newton_pc_tangent": ("exact", "projected"),
                "newton_ksp_ew": bool, "newton_ksp_ew_rtol_max": float, "newton_ksp_ew_finish": float,
-               "newton_max_step_mode": ("scale", "shift", "truncate")}
+               "newton_max_step_mode": ("scale", "shift", "truncate"), "newton_nonzero_products": bool}
 
 
 def check_options(prefixes: tuple[str, ...] = ("", "shift_")) -> str | None:

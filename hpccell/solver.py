@@ -21,7 +21,7 @@ from mpi4py import MPI
 
 
 from hpccell.descent import DescentGuard
-from hpccell.petsc import (OWN_OPTIONS, PETSc, Layout, ensure_petsc_arrays, OptionDefaults, event,
+from hpccell.petsc import (OWN_OPTIONS, PETSc, Layout, NonzeroCopy, ensure_petsc_arrays, OptionDefaults, event,
                            get_lag_preconditioner, release_writers, set_direct_solver, set_function_domain_error,
                            set_lag_preconditioner, snes_converged_default)
 from hpccell.problem import Problem
@@ -162,6 +162,7 @@ class NonlinearSolver:
         of cells whose blocks fit (else the direct solver)."""
         self.cells = None
         self.prolongation = None
+        self._nonzero = None  # matrix name -> [NonzeroCopy, up to date]
         if cells is not None:
             from hpccell import cellpc
             largest = int(np.diff(cells).max()) if len(cells) > 1 else 0
@@ -172,6 +173,12 @@ class NonlinearSolver:
             self.prolongation = cellpc.Prolongation(self.cells, self.layout.petsc_comm)
             self.krylov = cellpc.TruncatedCG()
             self.blocks = None
+            # the Krylov products with copies of the matrices without their zero entries
+            # (-newton_nonzero_products, on by default; docs/solvers.md#nonzero-products),
+            # made on first use after each Jacobian
+            if PETSc.Options(self.prefix).getBool("newton_nonzero_products", True):
+                self._nonzero = {}
+                self.krylov.products = self._products
 
     def _init_matrices(self, opts) -> None:
         """The Newton matrix (the exact tangent, or its element-wise positive
@@ -322,8 +329,33 @@ class NonlinearSolver:
                 self.cells.x = x_own
                 self.prolongation.update(x_own)
                 self.pc_setups += 1
+        if self._nonzero:
+            for entry in self._nonzero.values():
+                entry[1] = False
         if self.ew is not None:
             self.ew.set_tolerance(snes)
+
+    def _products(self, M: PETSc.Mat) -> PETSc.Mat:
+        """Collective. The matrix the Krylov method multiplies by in M's place: the copy
+        of the Newton matrix (or of the preconditioner's) without its zero entries, made
+        from the values of the last Jacobian on first use (:class:`NonzeroCopy`)."""
+        if M.handle == self.A.handle:
+            key, vals = "A", self.vals
+        elif self.Pm is not None and M.handle == self.Pm.handle:
+            key, vals = "P", self.pvals
+        else:
+            return M
+        entry = self._nonzero.get(key)
+        if entry is None:
+            entry = self._nonzero[key] = [NonzeroCopy(self.layout.petsc_comm), False]
+        if not entry[1]:
+            entry[0].update(M, self._pattern, vals[:len(self._pattern.indices_petsc)])
+            entry[1] = True
+        return entry[0].mat
+
+    def nonzero_stats(self) -> dict:
+        """Copies without zeros made and refilled in place, per matrix (empty when off)."""
+        return {k: {"builds": e[0].builds, "reuses": e[0].reuses} for k, e in (self._nonzero or {}).items()}
 
     def _precheck(self, X, Y, *args) -> bool:
         self._line_energies = []  # the line search that follows evaluates E(X), then trials
@@ -345,6 +377,7 @@ class NonlinearSolver:
         ensure_petsc_arrays(pat, self.layout.n_local)
         self.vals = np.zeros(pat.nnz)
         release_writers(self._pattern)  # the old matrices' in-place writers (petsc.DirectValues)
+        self._drop_nonzero_copies()
         self._pattern = pat
         old = self.A
         self.A = self.layout.create_matrix(pat)
@@ -461,6 +494,7 @@ class NonlinearSolver:
         release_writers(getattr(self, "_pattern", None))
         if getattr(self, "prolongation", None) is not None:
             self.prolongation.destroy()
+        self._drop_nonzero_copies()
         # (getattr: also a solver whose construction failed half-way)
         if getattr(self, "guard", None) is not None:
             self.guard.destroy()
@@ -472,9 +506,15 @@ class NonlinearSolver:
         # every large attribute now (docs/incidents.md#solver-cycle)
         for name in ("problem", "layout", "exchange", "cells", "prolongation", "krylov", "blocks", "vals",
                      "pvals", "_pattern", "_x_loc", "_r_loc", "_energy_cache", "_stale", "snes", "guard", "A", "Pm",
-                     "x", "r"):
+                     "x", "r", "_nonzero"):
             if name in self.__dict__:
                 setattr(self, name, None)
+
+    def _drop_nonzero_copies(self) -> None:
+        """Collective. The copies without zeros (a pattern rebuild or the end)."""
+        for entry in (getattr(self, "_nonzero", None) or {}).values():
+            entry[0].destroy()
+            entry[1] = False
 
 
 class _Event:

@@ -254,3 +254,66 @@ def own_column_segments(indptr, cols, c0, c1):
         if no and last_own - s + 1 != nb + no:
             contiguous = False
     return lo, hi, own, contiguous
+
+
+@njit(cache=True)
+def nonzero_counts(indptr, cols, vals, r0, c0, c1, dptr, optr):
+    """Row by row of the own rows r0 + r of a CSR with global columns: how many entries
+    are kept in a copy without its zeros (a value other than 0.0, NaN included, or the
+    row's diagonal), those in the own columns [c0, c1) into ``dptr[r + 1]`` and the others
+    into ``optr[r + 1]`` (their running sums then make the two parts' row pointers)."""
+    for r in range(len(indptr) - 1):
+        nd = 0
+        no = 0
+        for q in range(indptr[r], indptr[r + 1]):
+            c = cols[q]
+            if vals[q] != 0.0 or c == r0 + r:
+                if c0 <= c < c1:
+                    nd += 1
+                else:
+                    no += 1
+        dptr[r + 1] = nd
+        optr[r + 1] = no
+
+
+@njit(cache=True)
+def nonzero_split(indptr, cols, vals, r0, c0, c1, dptr, dcols, dvals, optr, ocols, ovals):
+    """The entries :func:`nonzero_counts` keeps, in order, into the diagonal part
+    (``dcols`` local, c - c0) and the off-diagonal part (``ocols`` global) of a copy, with
+    their row pointers ``dptr`` and ``optr`` (n + 1 each), in one pass over arrays of
+    some capacity that hold the last copy. Returns (diagonal entries, off-diagonal
+    entries, whether the row pointers and columns were those already there); (-1, -1,
+    False) where the capacity does not suffice (the arrays then hold nothing usable)."""
+    same = True
+    pd = 0
+    po = 0
+    nd = len(dcols)
+    no = len(ocols)
+    for r in range(len(indptr) - 1):
+        for q in range(indptr[r], indptr[r + 1]):
+            c = cols[q]
+            v = vals[q]
+            if v != 0.0 or c == r0 + r:
+                if c0 <= c < c1:
+                    if pd >= nd:
+                        return -1, -1, False
+                    if dcols[pd] != c - c0:
+                        same = False
+                        dcols[pd] = c - c0
+                    dvals[pd] = v
+                    pd += 1
+                else:
+                    if po >= no:
+                        return -1, -1, False
+                    if ocols[po] != c:
+                        same = False
+                        ocols[po] = c
+                    ovals[po] = v
+                    po += 1
+        if dptr[r + 1] != pd:
+            same = False
+            dptr[r + 1] = pd
+        if optr[r + 1] != po:
+            same = False
+            optr[r + 1] = po
+    return pd, po, same

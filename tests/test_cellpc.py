@@ -435,3 +435,127 @@ def test_no_parallel_object_is_left_to_petscs_deferred_destruction():
     assert not any(v.handle for v in work)
     ksp.destroy()
     A.destroy()
+
+
+class _OwnRows:
+    """The own-row CSR (global columns) a NonzeroCopy reads, as a pattern holds it."""
+
+    def __init__(self, indptr, indices):
+        from hpccell.petsc import IntType
+        self.indptr_petsc = np.asarray(indptr, dtype=IntType)
+        self.indices_petsc = np.asarray(indices, dtype=IntType)
+
+
+def _full_and_copy(comm, dense, rows, vals_of):
+    """The AIJ matrix of ``dense``'s rows ``rows`` (this rank's, all columns stored) with
+    the values vals_of(stored) and its NonzeroCopy's matrix."""
+    from hpccell.petsc import NonzeroCopy
+    n = dense.shape[0]
+    sub = dense[rows[0]:rows[-1] + 1] if len(rows) else dense[:0]
+    indptr = np.concatenate([[0], np.cumsum(np.count_nonzero(sub, axis=1))])
+    indices = np.nonzero(sub)[1]
+    pat = _OwnRows(indptr, indices)
+    vals = vals_of(sub[sub != 0])
+    A = PETSc.Mat().createAIJ(size=((len(rows), n), (len(rows), n)),
+                              csr=(pat.indptr_petsc, pat.indices_petsc, vals), comm=comm)
+    A.assemble()
+    return A, pat, vals, NonzeroCopy(comm)
+
+
+def _products_agree(A, C, seed=0):
+    x, y = A.createVecs()
+    y2 = y.duplicate()
+    rng = np.random.default_rng(seed + A.getOwnershipRange()[0])
+    x.getArray()[:] = rng.standard_normal(x.getLocalSize())
+    A.mult(x, y)
+    C.mult(x, y2)
+    d = y2.copy()
+    d.axpy(-1.0, y)
+    return d.norm() <= 1e-13 * max(y.norm(), 1.0)
+
+
+def _check_nonzero_copy(comm):
+    """A copy without zeros multiplies as the matrix, holds only the nonzeros and the
+    diagonal, refills itself in place while the same entries are zero, and is made anew
+    (on every rank alike) when another entry becomes zero or nonzero, or when more are
+    kept than its arrays hold."""
+    rank, size = comm.getRank(), comm.getSize()
+    n = 24
+    rng = np.random.default_rng(7)
+    dense = (rng.random((n, n)) < 0.35) * rng.standard_normal((n, n)) + 3.0 * np.eye(n)
+    rows = np.array_split(np.arange(n), size)[rank]
+    mask = rng.random(int(np.count_nonzero(dense[rows[0]:rows[-1] + 1]))) < 0.5  # the zero stored entries
+
+    def with_zeros(v):
+        out = v.copy()
+        out[mask[:len(out)]] = 0.0
+        return out
+
+    A, pat, vals, cc = _full_and_copy(comm, dense, rows, with_zeros)
+    try:
+        C = cc.update(A, pat, vals)
+        assert _products_agree(A, C)
+        r0 = rows[0] if len(rows) else 0
+        kept = sum(1 for r in range(len(rows)) for q in range(pat.indptr_petsc[r], pat.indptr_petsc[r + 1])
+                   if vals[q] != 0.0 or pat.indices_petsc[q] == r0 + r)
+        assert C.getInfo(PETSc.Mat.InfoType.LOCAL)["nz_used"] == kept < len(vals)
+        assert (cc.builds, cc.reuses) == (1, 0)
+        # the same zeros, other values: in place
+        vals *= 1.5
+        A.setValuesCSR(pat.indptr_petsc, pat.indices_petsc, vals)
+        A.assemble()
+        assert cc.update(A, pat, vals) is C
+        assert (cc.builds, cc.reuses) == (1, 1)
+        assert _products_agree(A, C, 1)
+        # one entry on the last rank turns nonzero: a new copy on every rank
+        if rank == size - 1:
+            row = np.repeat(np.arange(len(rows)), np.diff(pat.indptr_petsc)) + r0
+            q = int(np.flatnonzero((vals == 0.0) & (pat.indices_petsc != row))[0])
+            vals[q] = 0.25
+        A.setValuesCSR(pat.indptr_petsc, pat.indices_petsc, vals)
+        A.assemble()
+        C2 = cc.update(A, pat, vals)
+        assert (cc.builds, cc.reuses) == (2, 1)
+        assert _products_agree(A, C2, 2)
+        # every stored entry nonzero: more than the arrays' headroom holds
+        vals[vals == 0.0] = -0.5
+        A.setValuesCSR(pat.indptr_petsc, pat.indices_petsc, vals)
+        A.assemble()
+        C3 = cc.update(A, pat, vals)
+        assert (cc.builds, cc.reuses) == (3, 1)
+        assert C3.getInfo(PETSc.Mat.InfoType.LOCAL)["nz_used"] == len(vals)
+        assert _products_agree(A, C3, 3)
+    finally:
+        cc.destroy()
+        A.destroy()
+
+
+def test_nonzero_copy_multiplies_as_the_matrix_and_refills_in_place_while_the_zeros_stay():
+    _check_nonzero_copy(PETSc.COMM_SELF)
+
+
+def test_products_without_zeros_leave_the_solves_as_they_were():
+    """The two-cell scene's press with the Krylov products on the copies without zeros
+    (the default) and on the matrices themselves: the same Newton iterations at every
+    step and the same positions within the solver's tolerance, and the copies were made
+    (none with the option off)."""
+    from mpi4py import MPI
+    from hpccell.scene import load_scene
+    from hpccell.twocells import TwoCellRun
+    sc = load_scene("two_cells", ["loading.steps=4", "loading.duration=8.0", "output.every=0"])
+    out = {}
+    opts = PETSc.Options()
+    for on in (True, False):
+        if not on:
+            opts.setValue("newton_nonzero_products", "0")
+        run = TwoCellRun(sc, MPI.COMM_SELF)
+        try:
+            recs = run.run(writers=False)
+            out[on] = (np.array([r.newton_its for r in recs]), run.store.x.copy(), run.solver.nonzero_stats())
+        finally:
+            run.destroy()
+            opts.delValue("newton_nonzero_products")
+    assert np.array_equal(out[True][0], out[False][0])
+    assert np.abs(out[True][1] - out[False][1]).max() < 1e-8
+    stats = out[True][2]
+    assert stats["A"]["builds"] > 0 and out[False][2] == {}

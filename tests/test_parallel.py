@@ -116,3 +116,12 @@ def test_alltoall_rows_is_the_pickled_alltoall():
     assert send.tolist() == [int((dest == q).sum()) for q in range(world.size)]
     assert np.array_equal(rows[order], np.concatenate([rows[dest == q] for q in range(world.size)]))
     assert got.dtype == np.int64
+
+
+def test_nonzero_copy_across_ranks():
+    """The copy without zeros on rows split over the ranks (tests/test_cellpc.py's check):
+    the products agree, and a change on one rank makes every rank build anew."""
+    from tests.test_cellpc import _check_nonzero_copy
+    from petsc4py import PETSc
+    assert MPI.COMM_WORLD.size >= 2, "run me under mpirun -n 2 or 3"
+    _check_nonzero_copy(PETSc.COMM_WORLD)
