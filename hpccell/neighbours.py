@@ -69,15 +69,21 @@ def candidate_pairs(spheres: BoundingSpheres, reach: float) -> np.ndarray:
     return pairs[order]
 
 
+def triangle_spheres(x: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each triangle's centre (the mean of its corners) and circumradius about it (the
+    farthest corner): the spheres the point-triangle candidate searches screen by."""
+    p = x[tris]
+    c = p.mean(axis=1)
+    return c, np.linalg.norm(p - c[:, None, :], axis=2).max(axis=1)
+
+
 def node_triangle_candidates(x, nodes_a: np.ndarray, tris_b: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
     """(node, triangle) index pairs: nodes of cell A within ``reach`` of a triangle of
     cell B (triangle centre distance minus its circumradius). Returns arrays of indices
     into ``nodes_a`` and ``tris_b``."""
     if len(nodes_a) == 0 or len(tris_b) == 0:
         return np.empty(0, np.int64), np.empty(0, np.int64)
-    p = x[tris_b]
-    c = p.mean(axis=1)
-    circ = np.linalg.norm(p - c[:, None, :], axis=2).max(axis=1)
+    c, circ = triangle_spheres(x, tris_b)
     tree = cKDTree(c)
     hits = tree.query_ball_point(x[nodes_a], reach + float(circ.max()))
     ni = np.repeat(np.arange(len(nodes_a)), [len(h) for h in hits])
@@ -198,9 +204,7 @@ def cluster_point_triangle_candidates(points: np.ndarray, cell_of_point: np.ndar
     if n_cells < 2 or len(tris) == 0 or len(points) == 0:
         return np.empty(0, np.int64), np.empty(0, np.int64)
     cell_of_tri = np.repeat(np.arange(n_cells), np.diff(tri_ptr))
-    p = x[tris]
-    c = p.mean(axis=1)
-    circ = np.linalg.norm(p - c[:, None, :], axis=2).max(axis=1)
+    c, circ = triangle_spheres(x, tris)
     pairs = cKDTree(points).sparse_distance_matrix(cKDTree(c), reach + float(circ.max()), output_type="ndarray")
     ni = pairs["i"].astype(np.int64)
     ti = pairs["j"].astype(np.int64)
@@ -233,9 +237,7 @@ def pair_point_triangle_candidates(points: np.ndarray, cell_of_point: np.ndarray
     if np.any(np.diff(cell_of_point) < 0):
         raise ValueError("pair_point_triangle_candidates: the points must be grouped by cell")
     pt_ptr = np.searchsorted(cell_of_point, np.arange(n_cells + 1)).astype(np.int64)
-    p = x[tris]
-    c = p.mean(axis=1)
-    circ = np.linalg.norm(p - c[:, None, :], axis=2).max(axis=1)
+    c, circ = triangle_spheres(x, tris)
     points = np.ascontiguousarray(points, dtype=float)
     tri_ptr = np.asarray(tri_ptr, dtype=np.int64)
     bounds = _cell_bounds(points, pt_ptr, c, circ, tri_ptr)

@@ -438,11 +438,9 @@ class NonzeroCopy:
 
     def _sized(self, ip, cols, own_vals, r0, c0, c1) -> tuple:
         n = len(ip) - 1
-        dptr = np.zeros(n + 1, dtype=IntType)
-        optr = np.zeros(n + 1, dtype=IntType)
-        nonzero_counts(ip, cols, own_vals, r0, c0, c1, dptr, optr)
-        nd = int(self.HEADROOM * dptr.sum()) + 16
-        no = int(self.HEADROOM * optr.sum()) + 16
+        kd, ko = nonzero_counts(ip, cols, own_vals, r0, c0, c1)
+        nd = int(self.HEADROOM * kd) + 16
+        no = int(self.HEADROOM * ko) + 16
         return (np.zeros(n + 1, dtype=IntType), np.full(nd, -1, dtype=IntType), np.empty(nd),
                 np.zeros(n + 1, dtype=IntType), np.full(no, -1, dtype=IntType), np.empty(no))
 

@@ -257,14 +257,13 @@ def own_column_segments(indptr, cols, c0, c1):
 
 
 @njit(cache=True)
-def nonzero_counts(indptr, cols, vals, r0, c0, c1, dptr, optr):
-    """Row by row of the own rows r0 + r of a CSR with global columns: how many entries
-    are kept in a copy without its zeros (a value other than 0.0, NaN included, or the
-    row's diagonal), those in the own columns [c0, c1) into ``dptr[r + 1]`` and the others
-    into ``optr[r + 1]`` (their running sums then make the two parts' row pointers)."""
+def nonzero_counts(indptr, cols, vals, r0, c0, c1):
+    """How many entries of the own rows r0 + r of a CSR with global columns a copy
+    without its zeros keeps (a value other than 0.0, NaN included, or the row's
+    diagonal): (those in the own columns [c0, c1), the others)."""
+    nd = 0
+    no = 0
     for r in range(len(indptr) - 1):
-        nd = 0
-        no = 0
         for q in range(indptr[r], indptr[r + 1]):
             c = cols[q]
             if vals[q] != 0.0 or c == r0 + r:
@@ -272,8 +271,7 @@ def nonzero_counts(indptr, cols, vals, r0, c0, c1, dptr, optr):
                     nd += 1
                 else:
                     no += 1
-        dptr[r + 1] = nd
-        optr[r + 1] = no
+    return nd, no
 
 
 @njit(cache=True)
