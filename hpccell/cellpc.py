@@ -16,8 +16,9 @@ The preconditioner has two levels (PETSc's PCMG, two levels, Galerkin coarse ope
   (orthonormalised per cell, :func:`rigid_modes`), the Galerkin operator PᵀAP (6 unknowns
   per cell, coupled through contact and adhesion), solved by default redundantly on every
   rank with a sequential Cholesky factorisation (deterministic for a rank count, unlike
-  parallel MUMPS), or by any PETSc solver from the options database
-  (``-mg_coarse_pc_type gamg``).
+  parallel MUMPS), by one sequential GAMG V-cycle past ``COARSE_DIRECT_MAX`` coarse
+  unknowns (:func:`coarse_defaults`), or by any PETSc solver from the options database
+  (``-mg_coarse_pc_type ...``).
 
 :class:`TruncatedCG` is the Krylov method (a Python KSP): preconditioned CG on the Newton
 system that stops where the model turns out not to be convex along a search direction
@@ -530,20 +531,36 @@ def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, kryl
     coarse.setType(PETSc.KSP.Type.PREONLY)
     coarse.getPC().setType(PETSc.PC.Type.REDUNDANT)
     prefix = ksp.getOptionsPrefix() or ""
-    # the coarse factorisation: PETSc's own Cholesky (nested dissection) while the coarse
-    # problem is small, where MUMPS' fixed cost per solve dominates (the main job to 70
-    # cells: 0.5 against 2.3 s of factorisations and solves), MUMPS beyond (132-150
-    # cells: even; 217-239 cells: 2.5 against 5.1 s; docs/solvers.md#two-level); by the
-    # global size, so every rank and rank count takes the same one. Options the user
-    # gave win.
-    native = prolongation.Nc <= COARSE_NATIVE_MAX or not has_package("mumps")
-    defaults.set(prefix + "mg_coarse_redundant_", {
-        "pc_type": "cholesky",
-        "pc_factor_mat_solver_type": "petsc" if native else "mumps",
-        "pc_factor_mat_ordering_type": "nd" if native else None})
+    defaults.set(prefix + "mg_coarse_redundant_", coarse_defaults(prolongation.Nc, has_package("mumps")))
     return blocks
 
 
 #: the largest coarse problem (unknowns: 6 per cell) factorised by PETSc's own Cholesky;
 #: larger ones by MUMPS where PETSc has it
 COARSE_NATIVE_MAX = 6 * 128
+#: the largest coarse problem factorised at all; larger ones get one V-cycle of PETSc's
+#: smoothed aggregation (GAMG) instead, sequential and redundant like the factorisation
+COARSE_DIRECT_MAX = 6 * 3072
+
+
+def coarse_defaults(nc: int, mumps: bool) -> dict:
+    """The coarse level's option defaults (under ``mg_coarse_redundant_``) for ``nc``
+    coarse unknowns: PETSc's own Cholesky (nested dissection) while the coarse problem is
+    small, where MUMPS' fixed cost per solve dominates (the main job to 70 cells: 0.5
+    against 2.3 s of factorisations and solves), MUMPS beyond (132-150 cells: even;
+    217-239 cells: 2.5 against 5.1 s), and past ``COARSE_DIRECT_MAX`` one GAMG V-cycle,
+    whose set-up and apply grow as the coarse problem and not as its factor
+    (docs/solvers.md#two-level). By the global size, so every rank and rank count takes
+    the same one; a value None takes an earlier default back (a cluster that grew), and
+    options the user gave win (:class:`hpccell.petsc.OptionDefaults`)."""
+    # pc_use_amat false, whatever the PC: the coarse KSP's Amat is the shell without
+    # operations (configure_two_level), which one rank's PCREDUNDANT hands on as it is,
+    # and GAMG (as other PCs a user may choose here) would apply it: a segmentation fault
+    # in PETSc 3.18; the Galerkin matrix is the one to use
+    if nc > COARSE_DIRECT_MAX:
+        return {"pc_type": "gamg", "pc_use_amat": "false",
+                "pc_factor_mat_solver_type": None, "pc_factor_mat_ordering_type": None}
+    native = nc <= COARSE_NATIVE_MAX or not mumps
+    return {"pc_type": "cholesky", "pc_use_amat": "false",
+            "pc_factor_mat_solver_type": "petsc" if native else "mumps",
+            "pc_factor_mat_ordering_type": "nd" if native else None}

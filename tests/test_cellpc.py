@@ -559,3 +559,48 @@ def test_products_without_zeros_leave_the_solves_as_they_were():
     assert np.abs(out[True][1] - out[False][1]).max() < 1e-8
     stats = out[True][2]
     assert stats["A"]["builds"] > 0 and out[False][2] == {}
+
+
+def test_coarse_defaults_by_the_coarse_size():
+    """PETSc's Cholesky up to COARSE_NATIVE_MAX coarse unknowns (or where PETSc has no
+    MUMPS), MUMPS up to COARSE_DIRECT_MAX, GAMG beyond; each regime takes back the
+    options of the others (a value None), so a cluster that grows changes regime."""
+    from hpccell import cellpc
+    small = cellpc.coarse_defaults(cellpc.COARSE_NATIVE_MAX, True)
+    mid = cellpc.coarse_defaults(cellpc.COARSE_NATIVE_MAX + 6, True)
+    large = cellpc.coarse_defaults(cellpc.COARSE_DIRECT_MAX + 6, True)
+    assert small["pc_type"] == mid["pc_type"] == "cholesky" and large["pc_type"] == "gamg"
+    assert small["pc_factor_mat_solver_type"] == "petsc" and mid["pc_factor_mat_solver_type"] == "mumps"
+    assert cellpc.coarse_defaults(cellpc.COARSE_NATIVE_MAX + 6, False)["pc_factor_mat_solver_type"] == "petsc"
+    assert large["pc_factor_mat_solver_type"] is None and large["pc_factor_mat_ordering_type"] is None
+    assert small["pc_use_amat"] == mid["pc_use_amat"] == large["pc_use_amat"] == "false"  # not the shell
+    assert set(small) == set(mid) == set(large)
+
+
+def test_a_gamg_coarse_level_gives_the_factorised_ones_solution(monkeypatch):
+    """The pressed 27-cell lattice (3 steps) on one rank with the coarse level solved by
+    one GAMG V-cycle (COARSE_DIRECT_MAX lowered to 0, as for clusters of more than 3,072
+    cells) instead of its Cholesky factorisation: GAMG was the coarse solver, the run
+    converged at every step (on one rank PCREDUNDANT hands the coarse KSP's shell Amat
+    to GAMG, which applying it crashed), and the positions agree with the factorised
+    coarse level's within the Newton tolerance."""
+    from mpi4py import MPI
+    from hpccell import cellpc
+    from hpccell.lattice import LatticeRun
+    from hpccell.scene import load_scene
+    sc = load_scene("lattice", ["lattice.n=3", "loading.steps=3", "loading.duration=3.0", "output.every=0"])
+    out, types = {}, {}
+    for gamg in (False, True):
+        if gamg:
+            monkeypatch.setattr(cellpc, "COARSE_DIRECT_MAX", 0)
+        run = LatticeRun(sc, MPI.COMM_SELF)
+        try:
+            recs = run.run(writers=False)
+            types[gamg] = PETSc.Options().getString("mg_coarse_redundant_pc_type")
+            pos = run.gather_positions()
+            out[gamg] = (np.array([r.newton_its for r in recs]), np.concatenate([pos[i] for i in sorted(pos)]))
+        finally:
+            run.destroy()
+    assert types == {False: "cholesky", True: "gamg"}
+    assert (out[True][0] > 0).all() and len(out[True][0]) == len(out[False][0]) == 3
+    assert np.abs(out[True][1] - out[False][1]).max() < 1e-6

@@ -90,6 +90,20 @@ def test_lattice_same_positions_and_newton_counts_on_any_rank_count():
     assert np.abs(x_par - x_ser).max() <= 1e-8 * np.abs(x_ser).max()
 
 
+def test_lattice_with_a_gamg_coarse_level_on_any_rank_count(monkeypatch):
+    """The coarse level by GAMG (COARSE_DIRECT_MAX lowered to 0, as for clusters of more
+    than 3,072 cells): converged at every step on this rank count and on one rank, with
+    the same positions within the Newton tolerance. GAMG's aggregates follow the coarse
+    unknowns' order, which follows the partition, so the iterates, unlike the
+    factorised coarse level's, may differ by more than round-off."""
+    from hpccell import cellpc
+    monkeypatch.setattr(cellpc, "COARSE_DIRECT_MAX", 0)
+    its_par, x_par, _ = _lattice(WORLD, ["loading.steps=4", "loading.duration=4.0"])
+    its_ser, x_ser, _ = _serial(lambda comm: _lattice(comm, ["loading.steps=4", "loading.duration=4.0"]))
+    assert len(its_par) == len(its_ser) == 4 and (its_par > 0).all()
+    assert np.abs(x_par - x_ser).max() <= 1e-6
+
+
 def test_cell_migrating_mid_run_changes_nothing():
     its_mig, x_mig, migrations = _lattice(WORLD, migrate_after=3)
     assert migrations == 1
