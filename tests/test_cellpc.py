@@ -598,9 +598,11 @@ def test_a_gamg_coarse_level_gives_the_factorised_ones_solution(monkeypatch):
             recs = run.run(writers=False)
             types[gamg] = PETSc.Options().getString("mg_coarse_redundant_pc_type")
             pos = run.gather_positions()
-            out[gamg] = (np.array([r.newton_its for r in recs]), np.concatenate([pos[i] for i in sorted(pos)]))
+            out[gamg] = (np.array([r.newton_its for r in recs]), np.concatenate([pos[i] for i in sorted(pos)]),
+                         sum(r.cuts for r in recs))
         finally:
             run.destroy()
     assert types == {False: "cholesky", True: "gamg"}
     assert (out[True][0] > 0).all() and len(out[True][0]) == len(out[False][0]) == 3
+    assert out[True][2] == out[False][2] == 0  # no step cut: every solve converged
     assert np.abs(out[True][1] - out[False][1]).max() < 1e-6

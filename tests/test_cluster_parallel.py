@@ -93,8 +93,8 @@ def test_lattice_same_positions_and_newton_counts_on_any_rank_count():
 def test_lattice_with_a_gamg_coarse_level_on_any_rank_count(monkeypatch):
     """The coarse level by GAMG (COARSE_DIRECT_MAX lowered to 0, as for clusters of more
     than 3,072 cells): converged at every step on this rank count and on one rank, with
-    the same positions within the Newton tolerance. GAMG's aggregates follow the coarse
-    unknowns' order, which follows the partition, so the iterates, unlike the
+    the same positions within the Newton tolerance. GAMG's aggregates may follow the
+    coarse unknowns' order, which follows the partition, so the iterates, unlike the
     factorised coarse level's, may differ by more than round-off."""
     from hpccell import cellpc
     monkeypatch.setattr(cellpc, "COARSE_DIRECT_MAX", 0)
