@@ -550,7 +550,7 @@ def coarse_defaults(nc: int, mumps: bool) -> dict:
     against 2.3 s of factorisations and solves), MUMPS beyond (132-150 cells: even;
     217-239 cells: 2.5 against 5.1 s), and past ``COARSE_DIRECT_MAX`` one GAMG V-cycle,
     whose set-up and apply grow as the coarse problem and not as its factor
-    (docs/solvers.md#two-level). By the global size, so every rank and rank count takes
+    (docs/solvers.md#coarse-gamg). By the global size, so every rank and rank count takes
     the same one; a value None takes an earlier default back (a cluster that grew), and
     options the user gave win (:class:`hpccell.petsc.OptionDefaults`)."""
     # pc_use_amat false, whatever the PC: the coarse KSP's Amat is the shell without
@@ -558,9 +558,9 @@ def coarse_defaults(nc: int, mumps: bool) -> dict:
     # and GAMG (as other PCs a user may choose here) would apply it: a segmentation fault
     # in PETSc 3.18; the Galerkin matrix is the one to use
     if nc > COARSE_DIRECT_MAX:
-        return {"pc_type": "gamg", "pc_use_amat": "false",
-                "pc_factor_mat_solver_type": None, "pc_factor_mat_ordering_type": None}
-    native = nc <= COARSE_NATIVE_MAX or not mumps
-    return {"pc_type": "cholesky", "pc_use_amat": "false",
-            "pc_factor_mat_solver_type": "petsc" if native else "mumps",
-            "pc_factor_mat_ordering_type": "nd" if native else None}
+        pc_type, solver, ordering = "gamg", None, None
+    else:
+        native = nc <= COARSE_NATIVE_MAX or not mumps
+        pc_type, solver, ordering = "cholesky", "petsc" if native else "mumps", "nd" if native else None
+    return {"pc_type": pc_type, "pc_use_amat": "false",
+            "pc_factor_mat_solver_type": solver, "pc_factor_mat_ordering_type": ordering}
