@@ -65,3 +65,40 @@ def mpirun_cmd(ranks: int, bind: str | None = None) -> list[str]:
     if bind is not None:
         flags[flags.index("--bind-to") + 1] = bind
     return ["mpirun", "-n", str(ranks), *flags]
+
+
+def continuation_parser(description: str, json_help: str):
+    """The command line of a probe that continues a run from a checkpoint: CHECKPOINT,
+    --until (its time.end), --set (more restart overrides), --json."""
+    import argparse
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("checkpoint")
+    ap.add_argument("--until", type=float, required=True, help="time.end of the continuation (h)")
+    ap.add_argument("--set", action="append", default=[], help="more restart overrides (section.key=value)")
+    ap.add_argument("--json", help=json_help)
+    return ap
+
+
+def continue_run(a, comm=None) -> int:
+    """Collective on ``comm`` (default: one rank). ``hpccell run --restart`` of a
+    :func:`continuation_parser` command line to its --until, quiet, without outputs or
+    checkpoints, into a temporary folder removed afterwards; its exit status."""
+    import shutil
+    import tempfile
+
+    from hpccell import cli
+    rank0 = comm is None or comm.rank == 0
+    tmp = tempfile.mkdtemp(prefix="hpccell_probe_") if rank0 else None
+    if comm is not None:
+        tmp = comm.bcast(tmp)
+    args = ["run", "--out", tmp, "--restart", a.checkpoint, "--set", f"time.end={a.until}",
+            "--set", "output.every=0", "--set", "checkpoint.every=0", "--quiet"]
+    for item in a.set:
+        args += ["--set", item]
+    try:
+        return cli.main(args)
+    finally:
+        if comm is not None:
+            comm.Barrier()
+        if rank0:
+            shutil.rmtree(tmp, ignore_errors=True)

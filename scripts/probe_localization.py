@@ -11,10 +11,8 @@ writes them all as JSON.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -23,17 +21,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("checkpoint")
-    ap.add_argument("--until", type=float, required=True, help="time.end of the continuation (h)")
-    ap.add_argument("--set", action="append", default=[], help="more restart overrides (section.key=value)")
-    ap.add_argument("--json", help="write the iterates' statistics here")
-    a = ap.parse_args(argv)
+    from _benchlib import continuation_parser, continue_run
+    a = continuation_parser(__doc__.split("\n\n")[0], "write the iterates' statistics here").parse_args(argv)
     from mpi4py import MPI
     if MPI.COMM_WORLD.size != 1:
         print("probe_localization: one rank only (the residual rows are read as the store's nodes)", file=sys.stderr)
         return 2
-    from hpccell import cli
     from hpccell import cluster as C
     from hpccell import solver as S
     record, current = [], {}
@@ -61,12 +54,7 @@ def main(argv=None) -> int:
 
     C.ClusterRun._before_solve = before_solve
     S.NonlinearSolver._function = residual
-    with tempfile.TemporaryDirectory() as tmp:
-        args = ["run", "--out", tmp, "--restart", a.checkpoint, "--set", f"time.end={a.until}",
-                "--set", "output.every=0", "--set", "checkpoint.every=0", "--quiet"]
-        for item in a.set:
-            args += ["--set", item]
-        status = cli.main(args)
+    status = continue_run(a)
     for k, solve in enumerate(record):
         print(f"\nstep {k + 1}: {len(solve)} residual evaluations (its solves one after the other)")
         print("| iterate | ‖F‖ (nN) | cells holding 90 % of ‖F‖² | above 1 nN | above 0.1 nN |")

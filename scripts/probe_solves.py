@@ -14,10 +14,8 @@ global solve (rank 0) and writes every solve as JSON.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -40,16 +38,12 @@ def _spread(mpi, f: np.ndarray, dof_ptr: np.ndarray) -> list[int]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("checkpoint")
-    ap.add_argument("--until", type=float, required=True, help="time.end of the continuation (h)")
-    ap.add_argument("--set", action="append", default=[], help="more restart overrides (section.key=value)")
-    ap.add_argument("--json", help="write every solve's record here")
-    a = ap.parse_args(argv)
+    from _benchlib import continuation_parser, continue_run
+    a = continuation_parser(__doc__.split("\n\n")[0], "write every solve's record here").parse_args(argv)
     from mpi4py import MPI
     from petsc4py import PETSc
 
-    from hpccell import cellpc, cli, descent
+    from hpccell import cellpc, descent
     from hpccell import solver as S
     solves = []
 
@@ -92,13 +86,7 @@ def main(argv=None) -> int:
     descent.DescentGuard.precheck = precheck
 
     comm = MPI.COMM_WORLD
-    tmp = tempfile.mkdtemp(prefix="probe_solves_") if comm.rank == 0 else None
-    tmp = comm.bcast(tmp)
-    args = ["run", "--restart", a.checkpoint, "--out", tmp, "--quiet", "--set", f"time.end={a.until}",
-            "--set", "output.every=0", "--set", "checkpoint.every=0"]
-    for s in a.set:
-        args += ["--set", s]
-    status = cli.main(args)
+    status = continue_run(a, comm)
     if comm.rank == 0:
         glob = [r for r in solves if r["global"]]
         print(f"{len(glob)} global solves ({sum(len(r['norms']) - 1 for r in glob)} Newton iterations), "
