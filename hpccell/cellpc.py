@@ -12,10 +12,11 @@ The preconditioner has two levels (PETSc's PCMG, two levels, Galerkin coarse ope
   matrix's own-rows diagonal part, factorised in batches (Cholesky; a block that is not
   positive definite is made so by clamping its eigenvalues, counted) and applied by
   forward and backward substitution;
-* **coarse**: the six rigid-body modes of every cell at the current positions
-  (orthonormalised per cell, :func:`rigid_modes`), the Galerkin operator PᵀAP (6 unknowns
-  per cell, coupled through contact and adhesion), solved by default redundantly on every
-  rank with a sequential Cholesky factorisation (deterministic for a rank count, unlike
+* **coarse**: the three translations of every cell (``-newton_coarse_space
+  translations``, the default) or its six rigid-body modes at the current positions
+  (``rigid``; orthonormalised per cell, :func:`rigid_modes`), the Galerkin operator PᵀAP
+  (3 or 6 unknowns per cell, coupled through contact and adhesion), solved by default
+  redundantly on every rank with a sequential Cholesky factorisation (deterministic for a rank count, unlike
   parallel MUMPS), by one sequential GAMG V-cycle past ``COARSE_DIRECT_MAX`` coarse
   unknowns (:func:`coarse_defaults`), or by any PETSc solver from the options database
   (``-mg_coarse_pc_type ...``).
@@ -263,27 +264,42 @@ class CellBlocks:
 
 
 # -- the coarse space ----------------------------------------------------------------------
-def rigid_modes(x: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
-    """(3 n, 6) per-cell orthonormal bases of the rigid-body modes at positions x (n, 3):
-    rows of cell c span its 3 translations and 3 rotations about its node centroid, only
-    on its own rows (the prolongation's values, cell by cell)."""
+#: the coarse spaces (``-newton_coarse_space``): their modes per cell
+COARSE_SPACES = {"rigid": 6, "translations": 3}
+#: the default coarse space: each cell's translations. With the rotations as well, CG
+#: takes 2-16 % fewer iterations, but the coarse problem is twice the size (at 930 cells
+#: its factorisation 4.5x, its solve 2.5x the cost) and, in windows of 510-965 cells,
+#: the exact tangent meets negative curvature up to twice as often: 1,000 cells grown
+#: from one cell in 941 s with the rotations, 827 s without, on 2 ranks
+#: (docs/solvers.md#coarse-space)
+COARSE_SPACE = "translations"
+
+
+def rigid_modes(x: np.ndarray, node_ptr: np.ndarray, modes: int = 6) -> np.ndarray:
+    """(3 n, modes) per-cell orthonormal bases of the rigid-body modes at positions x
+    (n, 3): rows of cell c span its 3 translations and (``modes`` = 6) its 3 rotations
+    about its node centroid, only on its own rows (the prolongation's values, cell by
+    cell). ``modes`` = 3: the translations alone."""
+    if modes not in (3, 6):
+        raise ValueError(f"rigid_modes: modes must be 3 or 6, got {modes}")
     n = len(x)
-    out = np.zeros((3 * n, 6))
+    out = np.zeros((3 * n, modes))
     sizes = np.diff(node_ptr)
     for m in np.unique(sizes):
         idx = np.flatnonzero(sizes == m)
         if m == 0 or len(idx) == 0:
             continue
         rows = node_ptr[idx][:, None] + np.arange(m)[None, :]  # (k, m) node rows
-        d = x[rows] - x[rows].mean(axis=1, keepdims=True)  # (k, m, 3)
-        B = np.zeros((len(idx), m, 3, 6))
+        B = np.zeros((len(idx), m, 3, modes))
         for i in range(3):
             B[:, :, i, i] = 1.0
-        # rotations e_j × d: (ω × d)_i = ε_ijk ω_j d_k
-        B[:, :, 0, 4], B[:, :, 0, 5] = d[:, :, 2], -d[:, :, 1]
-        B[:, :, 1, 3], B[:, :, 1, 5] = -d[:, :, 2], d[:, :, 0]
-        B[:, :, 2, 3], B[:, :, 2, 4] = d[:, :, 1], -d[:, :, 0]
-        Q, _ = np.linalg.qr(B.reshape(len(idx), 3 * m, 6))
+        if modes == 6:
+            d = x[rows] - x[rows].mean(axis=1, keepdims=True)  # (k, m, 3)
+            # rotations e_j × d: (ω × d)_i = ε_ijk ω_j d_k
+            B[:, :, 0, 4], B[:, :, 0, 5] = d[:, :, 2], -d[:, :, 1]
+            B[:, :, 1, 3], B[:, :, 1, 5] = -d[:, :, 2], d[:, :, 0]
+            B[:, :, 2, 3], B[:, :, 2, 4] = d[:, :, 1], -d[:, :, 0]
+        Q, _ = np.linalg.qr(B.reshape(len(idx), 3 * m, modes))
         dofs = (3 * rows[:, :, None] + np.arange(3)[None, None, :]).reshape(len(idx), -1)
         out[dofs] = Q
     return out
@@ -294,21 +310,23 @@ class _NoOperations:
 
 
 class Prolongation:
-    """The fine × coarse AIJ matrix of the cells' rigid modes (6 columns per own cell),
-    created once per cell layout and refilled (same pattern) at each Jacobian."""
+    """The fine × coarse AIJ matrix of the cells' rigid modes (``modes`` columns per own
+    cell: 6, or 3 for the translations alone, :func:`rigid_modes`), created once per cell
+    layout and refilled (same pattern) at each Jacobian."""
 
-    def __init__(self, cells: CellLayout, comm):
+    def __init__(self, cells: CellLayout, comm, modes: int = 6):
         self.cells = cells
+        self.modes = k = int(modes)
         n = int(cells.dof_ptr[-1])
         nc = cells.n_cells
         mpi = comm.tompi4py()
         counts = mpi.allgather(nc)
         c0 = sum(counts[:mpi.rank])
-        self.N, self.Nc = mpi.allreduce(n), 6 * sum(counts)
+        self.N, self.Nc = mpi.allreduce(n), k * sum(counts)
         cell_of_row = np.repeat(np.arange(nc), np.diff(cells.dof_ptr))
-        self.indptr = (6 * np.arange(n + 1)).astype(IntType)
-        self.indices = (6 * (c0 + cell_of_row)[:, None] + np.arange(6)[None, :]).ravel().astype(IntType)
-        self.P = PETSc.Mat().createAIJ(size=((n, self.N), (6 * nc, self.Nc)),
+        self.indptr = (k * np.arange(n + 1)).astype(IntType)
+        self.indices = (k * (c0 + cell_of_row)[:, None] + np.arange(k)[None, :]).ravel().astype(IntType)
+        self.P = PETSc.Mat().createAIJ(size=((n, self.N), (k * nc, self.Nc)),
                                        csr=(self.indptr, self.indices, np.zeros(len(self.indices))), comm=comm)
         self.P.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         self.P.assemble()
@@ -320,7 +338,7 @@ class Prolongation:
 
     def update(self, x: np.ndarray) -> None:
         """Collective. The rigid modes at the own positions x (n_own, 3)."""
-        vals = rigid_modes(x, self.cells.node_ptr)
+        vals = rigid_modes(x, self.cells.node_ptr, self.modes)
         self.P.setValuesCSR(self.indptr, self.indices, vals.ravel())
         self.P.assemble()
 
@@ -535,7 +553,7 @@ def configure_two_level(ksp, cells: CellLayout, prolongation: Prolongation, kryl
     return blocks
 
 
-#: the largest coarse problem (unknowns: 6 per cell) factorised by PETSc's own Cholesky;
+#: the largest coarse problem (unknowns: 3 or 6 per cell) factorised by PETSc's own Cholesky;
 #: larger ones by MUMPS where PETSc has it
 COARSE_NATIVE_MAX = 6 * 128
 #: the largest coarse problem factorised at all; larger ones get one V-cycle of PETSc's

@@ -628,7 +628,8 @@ def set_direct_solver(ksp: PETSc.KSP, defaults: OptionDefaults, serial: bool) ->
 #: tuple of its words
 OWN_OPTIONS = {"newton_tangent": ("exact", "projected"), "newton_pc_tangent": ("exact", "projected"),
                "newton_ksp_ew": bool, "newton_ksp_ew_rtol_max": float, "newton_ksp_ew_finish": float,
-               "newton_max_step_mode": ("scale", "shift", "truncate"), "newton_nonzero_products": bool}
+               "newton_max_step_mode": ("scale", "shift", "truncate"), "newton_nonzero_products": bool,
+               "newton_coarse_space": ("rigid", "translations")}
 
 
 def check_options(prefixes: tuple[str, ...] = ("", "shift_")) -> str | None:

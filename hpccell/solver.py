@@ -170,7 +170,13 @@ class NonlinearSolver:
                 cells = None  # fine cells: dense blocks would not fit; the direct solver
         if cells is not None:
             self.cells = cellpc.CellLayout(cells, held_cells)
-            self.prolongation = cellpc.Prolongation(self.cells, self.layout.petsc_comm)
+            # the coarse space: each cell's rigid modes, or its translations alone
+            # (-newton_coarse_space; docs/solvers.md#coarse-space)
+            space = PETSc.Options(self.prefix).getString("newton_coarse_space", cellpc.COARSE_SPACE)
+            if space not in cellpc.COARSE_SPACES:
+                raise ValueError(f"-{self.prefix}newton_coarse_space: expected "
+                                 f"{' or '.join(cellpc.COARSE_SPACES)}, got {space!r}")
+            self.prolongation = cellpc.Prolongation(self.cells, self.layout.petsc_comm, cellpc.COARSE_SPACES[space])
             self.krylov = cellpc.TruncatedCG()
             self.blocks = None
             # the Krylov products with copies of the matrices without their zero entries

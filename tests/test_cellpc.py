@@ -117,6 +117,59 @@ def test_rigid_modes_are_orthonormal_per_cell_and_null_for_elasticity():
     assert np.abs(K @ R[:n]).max() < 1e-9 * np.abs(K).max()
 
 
+def test_the_translations_coarse_space_is_orthonormal_per_cell_and_inside_the_rigid_one():
+    m = M.ellipsoid_mesh((2.8, 2.4, 2.0), 1, 1)
+    x = np.concatenate([m.nodes, m.nodes * 1.1 + 7.0])
+    ptr = np.array([0, m.n_nodes, 2 * m.n_nodes])
+    T, R = rigid_modes(x, ptr, 3), rigid_modes(x, ptr, 6)
+    n = 3 * m.n_nodes
+    assert T.shape == (2 * n, 3)
+    assert np.allclose(T[:n].T @ T[:n], np.eye(3)) and np.allclose(T[n:].T @ T[n:], np.eye(3))
+    assert np.abs(T[:n][:, :] - T[:n][:3].reshape(1, 3, 3).repeat(m.n_nodes, 0).reshape(n, 3)).max() < 1e-14
+    for rows in (slice(0, n), slice(n, 2 * n)):  # each cell's translations lie in its rigid modes
+        assert np.abs(T[rows] - R[rows] @ (R[rows].T @ T[rows])).max() < 1e-12
+    with pytest.raises(ValueError, match="modes must be 3 or 6"):
+        rigid_modes(x, ptr, 4)
+
+
+def test_the_coarse_space_option_changes_the_preconditioner_not_the_solution():
+    """The two-cell press with each coarse space (-newton_coarse_space): the prolongation
+    has 6 or 3 columns per cell, and the same equilibria: the contact and adhesion forces,
+    the peak pressure and the contact area of every step within 1e-6 relative (they agree
+    to about 1e-8), the positions within 1e-3 µm (they differ by 3.5e-4 µm: the pair is
+    held along its soft modes by the drag alone, where the residual tolerance of 1e-5 nN
+    leaves that much freedom, so the two preconditioners' Newton paths end there apart). A
+    value that is neither is refused, naming the option."""
+    from mpi4py import MPI
+    from hpccell.scene import load_scene
+    from hpccell.twocells import TwoCellRun
+    sc = load_scene("two_cells", ["loading.steps=4", "loading.duration=8.0", "output.every=0"])
+    out = {}
+    opts = PETSc.Options()
+    for space in ("rigid", "translations", "planes"):
+        opts.setValue("newton_coarse_space", space)
+        try:
+            if space == "planes":
+                with pytest.raises(ValueError, match="-newton_coarse_space: expected rigid or translations"):
+                    TwoCellRun(sc, MPI.COMM_SELF)
+                continue
+            run = TwoCellRun(sc, MPI.COMM_SELF)
+            try:
+                recs = run.run(writers=False)
+                forces = np.array([(r.contact, r.adhesion, r.max_pressure, r.area) for r in recs])
+                P = run.solver.prolongation
+                out[space] = (run.store.x.copy(), P.P.getSize()[1] // run.solver.cells.n_cells, forces)
+            finally:
+                run.destroy()
+        finally:
+            opts.delValue("newton_coarse_space")
+    assert out["rigid"][1] == 6 and out["translations"][1] == 3
+    (xr, _, fr), (xt, _, ft) = out["rigid"], out["translations"]
+    assert fr.shape == ft.shape and np.abs(fr).min() > 0
+    assert (np.abs(fr - ft) <= 1e-6 * np.abs(fr)).all()
+    assert np.abs(xr - xt).max() < 1e-3
+
+
 def _petsc_matrix(K):
     A = PETSc.Mat().createAIJ(size=K.shape, comm=PETSc.COMM_SELF)
     A.setUp()
