@@ -12,14 +12,14 @@ The preconditioner has two levels (PETSc's PCMG, two levels, Galerkin coarse ope
   matrix's own-rows diagonal part, factorised in batches (Cholesky; a block that is not
   positive definite is made so by clamping its eigenvalues, counted) and applied by
   forward and backward substitution;
-* **coarse**: the three translations of every cell (``-newton_coarse_space
-  translations``, the default) or its six rigid-body modes at the current positions
-  (``rigid``; orthonormalised per cell, :func:`rigid_modes`), the Galerkin operator PᵀAP
-  (3 or 6 unknowns per cell, coupled through contact and adhesion), solved by default
-  redundantly on every rank with a sequential Cholesky factorisation (deterministic for a rank count, unlike
-  parallel MUMPS), by one sequential GAMG V-cycle past ``COARSE_DIRECT_MAX`` coarse
-  unknowns (:func:`coarse_defaults`), or by any PETSc solver from the options database
-  (``-mg_coarse_pc_type ...``).
+* **coarse**: the six rigid-body modes of every cell at the current positions
+  (``-newton_coarse_space rigid``, the default) or its three translations
+  (``translations``), orthonormalised per cell (:func:`rigid_modes`), the Galerkin
+  operator PᵀAP (6 or 3 unknowns per cell, coupled through contact and adhesion), solved
+  by default redundantly on every rank with a sequential Cholesky factorisation
+  (deterministic for a rank count, unlike parallel MUMPS), by one sequential GAMG V-cycle
+  past ``COARSE_DIRECT_MAX`` coarse unknowns (:func:`coarse_defaults`), or by any PETSc
+  solver from the options database (``-mg_coarse_pc_type ...``).
 
 :class:`TruncatedCG` is the Krylov method (a Python KSP): preconditioned CG on the Newton
 system that stops where the model turns out not to be convex along a search direction
@@ -266,13 +266,13 @@ class CellBlocks:
 # -- the coarse space ----------------------------------------------------------------------
 #: the coarse spaces (``-newton_coarse_space``): their modes per cell
 COARSE_SPACES = {"rigid": 6, "translations": 3}
-#: the default coarse space: each cell's translations. With the rotations as well, CG
-#: takes 2-16 % fewer iterations, but the coarse problem is twice the size (at 930 cells
-#: its factorisation 4.5x, its solve 2.5x the cost) and, in windows of 510-965 cells,
-#: the exact tangent meets negative curvature up to twice as often: 1,000 cells grown
-#: from one cell in 941 s with the rotations, 827 s without, on 2 ranks
-#: (docs/solvers.md#coarse-space)
-COARSE_SPACE = "translations"
+#: the default coarse space: each cell's rigid modes. The translations alone halve the
+#: coarse problem (at 930 cells its factorisation 4.5x, its solve 2.5x cheaper) and grew
+#: 1,000 cells from one cell in 827 against 941 s on 2 ranks, but the rotations, held by
+#: the drag alone, are then resolved only by CG: the pressed 27-cell lattice ends 0.25 µm
+#: apart on 1 and 2 ranks, and the split pair's forces differ by more than 1e-8 relative
+#: (docs/solvers.md#coarse-space); an option, not the default
+COARSE_SPACE = "rigid"
 
 
 def rigid_modes(x: np.ndarray, node_ptr: np.ndarray, modes: int = 6) -> np.ndarray:
