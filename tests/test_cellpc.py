@@ -125,7 +125,8 @@ def test_the_translations_coarse_space_is_orthonormal_per_cell_and_inside_the_ri
     n = 3 * m.n_nodes
     assert T.shape == (2 * n, 3)
     assert np.allclose(T[:n].T @ T[:n], np.eye(3)) and np.allclose(T[n:].T @ T[n:], np.eye(3))
-    assert np.abs(T[:n][:, :] - T[:n][:3].reshape(1, 3, 3).repeat(m.n_nodes, 0).reshape(n, 3)).max() < 1e-14
+    nodes = T[:n].reshape(m.n_nodes, 3, 3)  # a translation moves every node alike
+    assert np.abs(nodes - nodes[0]).max() < 1e-14
     for rows in (slice(0, n), slice(n, 2 * n)):  # each cell's translations lie in its rigid modes
         assert np.abs(T[rows] - R[rows] @ (R[rows].T @ T[rows])).max() < 1e-12
     with pytest.raises(ValueError, match="modes must be 3 or 6"):
@@ -136,10 +137,10 @@ def test_the_coarse_space_option_changes_the_preconditioner_not_the_solution():
     """The two-cell press with each coarse space (-newton_coarse_space): the prolongation
     has 6 or 3 columns per cell, and the same equilibria: the contact and adhesion forces,
     the peak pressure and the contact area of every step within 1e-6 relative (they agree
-    to about 1e-8), the positions within 1e-3 µm (they differ by 3.5e-4 µm: the pair is
-    held along its soft modes by the drag alone, where the residual tolerance of 1e-5 nN
-    leaves that much freedom, so the two preconditioners' Newton paths end there apart). A
-    value that is neither is refused, naming the option."""
+    to about 1e-8), the positions within 1e-3 µm (measured: 3.5e-4 µm apart, after 38 and
+    25 Newton iterations over the 4 steps: the two preconditioners take different paths
+    to equilibria whose forces agree). A value that is neither is refused, naming the
+    option."""
     from mpi4py import MPI
     from hpccell.scene import load_scene
     from hpccell.twocells import TwoCellRun
