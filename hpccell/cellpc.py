@@ -268,7 +268,7 @@ class CellBlocks:
 COARSE_SPACES = {"rigid": 6, "translations": 3}
 #: the default coarse space: each cell's rigid modes. The translations alone halve the
 #: coarse problem (at 930 cells its factorisation 4.5x, its solve 2.5x cheaper) and grew
-#: 1,000 cells from one cell in 827 against 941 s on 2 ranks, but the rotations, held by
+#: 1,000 cells from one cell 1.06-1.14x faster on 2 ranks, but the rotations, held by
 #: the drag alone, are then resolved only by CG: the pressed 27-cell lattice ends 0.25 µm
 #: apart on 1 and 2 ranks, and the split pair's forces differ by more than 1e-8 relative
 #: (docs/solvers.md#coarse-space); an option, not the default
