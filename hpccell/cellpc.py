@@ -264,7 +264,8 @@ class CellBlocks:
 
 
 # -- the coarse space ----------------------------------------------------------------------
-#: the coarse spaces (``-newton_coarse_space``): their modes per cell
+#: the coarse spaces (the words of ``-newton_coarse_space``, petsc.OWN_OPTIONS): their
+#: modes per cell
 COARSE_SPACES = {"rigid": 6, "translations": 3}
 #: the default coarse space: each cell's rigid modes. The translations alone halve the
 #: coarse problem (at 930 cells its factorisation 4.5x, its solve 2.5x cheaper) and grew

@@ -173,9 +173,9 @@ class NonlinearSolver:
             # the coarse space: each cell's rigid modes, or its translations alone
             # (-newton_coarse_space; docs/solvers.md#coarse-space)
             space = PETSc.Options(self.prefix).getString("newton_coarse_space", cellpc.COARSE_SPACE)
-            if space not in cellpc.COARSE_SPACES:
-                raise ValueError(f"-{self.prefix}newton_coarse_space: expected "
-                                 f"{' or '.join(cellpc.COARSE_SPACES)}, got {space!r}")
+            words = OWN_OPTIONS["newton_coarse_space"]
+            if space not in words:
+                raise ValueError(f"-{self.prefix}newton_coarse_space: expected {' or '.join(words)}, got {space!r}")
             self.prolongation = cellpc.Prolongation(self.cells, self.layout.petsc_comm, cellpc.COARSE_SPACES[space])
             self.krylov = cellpc.TruncatedCG()
             self.blocks = None
