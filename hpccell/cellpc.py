@@ -12,10 +12,9 @@ The preconditioner has two levels (PETSc's PCMG, two levels, Galerkin coarse ope
   matrix's own-rows diagonal part, factorised in batches (Cholesky; a block that is not
   positive definite is made so by clamping its eigenvalues, counted) and applied by
   forward and backward substitution;
-* **coarse**: the six rigid-body modes of every cell at the current positions
-  (``-newton_coarse_space rigid``, the default) or its three translations
-  (``translations``), orthonormalised per cell (:func:`rigid_modes`), the Galerkin
-  operator PᵀAP (6 or 3 unknowns per cell, coupled through contact and adhesion), solved
+* **coarse**: the six rigid-body modes of every cell at the current positions,
+  orthonormalised per cell (:func:`rigid_modes`), the Galerkin operator PᵀAP (6
+  unknowns per cell, coupled through contact and adhesion), solved
   by default redundantly on every rank with a sequential Cholesky factorisation
   (deterministic for a rank count, unlike parallel MUMPS), by one sequential GAMG V-cycle
   past ``COARSE_DIRECT_MAX`` coarse unknowns (:func:`coarse_defaults`), or by any PETSc
@@ -23,11 +22,10 @@ The preconditioner has two levels (PETSc's PCMG, two levels, Galerkin coarse ope
 
 :class:`TruncatedCG` is the Krylov method (a Python KSP): preconditioned CG on the Newton
 system that stops where the model turns out not to be convex along a search direction
-(negative curvature: the step so far, or the preconditioned gradient scaled to the bound)
-or where the step would leave the box ‖y‖∞ ≤ radius (the Newton step bound,
-``contact.max_step``): Steihaug's truncated CG with the bound enforced inside the Krylov
-solve, so every direction it returns is a descent direction of the energy of bounded
-length. Each part stays configurable from the options database under the solver's
+(negative curvature: the step so far, or the preconditioned gradient), so every
+direction it returns is a descent direction of the energy (the step bound,
+``contact.max_step``, scales it afterwards: :mod:`hpccell.descent`). Each part stays
+configurable from the options database under the solver's
 prefix (``-ksp_type``, ``-pc_type``, ``-mg_levels_1_*``, ``-mg_coarse_*``); the direct
 solver is ``-ksp_type preonly -pc_type cholesky``.
 
@@ -39,8 +37,6 @@ import ctypes
 
 import numpy as np
 from numba import njit
-
-from mpi4py import MPI
 
 from hpccell.petsc import PETSc, IntType, OptionDefaults, _libpetsc, has_package
 from hpccell.scene import TWO_LEVEL_MAX_DOFS
@@ -264,25 +260,15 @@ class CellBlocks:
 
 
 # -- the coarse space ----------------------------------------------------------------------
-#: the coarse spaces (the words of ``-newton_coarse_space``, petsc.OWN_OPTIONS): their
-#: modes per cell
-COARSE_SPACES = {"rigid": 6, "translations": 3}
-#: the default coarse space: each cell's rigid modes. The translations alone halve the
-#: coarse problem (at 930 cells its factorisation 4.5x, its solve 2.5x cheaper) and grew
-#: 1,000 cells from one cell 1.06-1.14x faster on 2 ranks, but the rotations, held by
-#: the drag alone, are then resolved only by CG: the pressed 27-cell lattice ends 0.25 µm
-#: apart on 1 and 2 ranks, and the split pair's forces differ by more than 1e-8 relative
-#: (docs/solvers.md#coarse-space); an option, not the default
-COARSE_SPACE = "rigid"
+#: coarse unknowns per cell: its rigid-body modes
+MODES = 6
 
 
-def rigid_modes(x: np.ndarray, node_ptr: np.ndarray, modes: int = 6) -> np.ndarray:
-    """(3 n, modes) per-cell orthonormal bases of the rigid-body modes at positions x
-    (n, 3): rows of cell c span its 3 translations and (``modes`` = 6) its 3 rotations
-    about its node centroid, only on its own rows (the prolongation's values, cell by
-    cell). ``modes`` = 3: the translations alone."""
-    if modes not in (3, 6):
-        raise ValueError(f"rigid_modes: modes must be 3 or 6, got {modes}")
+def rigid_modes(x: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
+    """(3 n, 6) per-cell orthonormal bases of the rigid-body modes at positions x (n, 3):
+    rows of cell c span its 3 translations and its 3 rotations about its node centroid,
+    only on its own rows (the prolongation's values, cell by cell)."""
+    modes = MODES
     n = len(x)
     out = np.zeros((3 * n, modes))
     sizes = np.diff(node_ptr)
@@ -294,12 +280,11 @@ def rigid_modes(x: np.ndarray, node_ptr: np.ndarray, modes: int = 6) -> np.ndarr
         B = np.zeros((len(idx), m, 3, modes))
         for i in range(3):
             B[:, :, i, i] = 1.0
-        if modes == 6:
-            d = x[rows] - x[rows].mean(axis=1, keepdims=True)  # (k, m, 3)
-            # rotations e_j × d: (ω × d)_i = ε_ijk ω_j d_k
-            B[:, :, 0, 4], B[:, :, 0, 5] = d[:, :, 2], -d[:, :, 1]
-            B[:, :, 1, 3], B[:, :, 1, 5] = -d[:, :, 2], d[:, :, 0]
-            B[:, :, 2, 3], B[:, :, 2, 4] = d[:, :, 1], -d[:, :, 0]
+        d = x[rows] - x[rows].mean(axis=1, keepdims=True)  # (k, m, 3)
+        # rotations e_j × d: (ω × d)_i = ε_ijk ω_j d_k
+        B[:, :, 0, 4], B[:, :, 0, 5] = d[:, :, 2], -d[:, :, 1]
+        B[:, :, 1, 3], B[:, :, 1, 5] = -d[:, :, 2], d[:, :, 0]
+        B[:, :, 2, 3], B[:, :, 2, 4] = d[:, :, 1], -d[:, :, 0]
         Q, _ = np.linalg.qr(B.reshape(len(idx), 3 * m, modes))
         dofs = (3 * rows[:, :, None] + np.arange(3)[None, None, :]).reshape(len(idx), -1)
         out[dofs] = Q
@@ -311,13 +296,13 @@ class _NoOperations:
 
 
 class Prolongation:
-    """The fine × coarse AIJ matrix of the cells' rigid modes (``modes`` columns per own
-    cell: 6, or 3 for the translations alone, :func:`rigid_modes`), created once per cell
-    layout and refilled (same pattern) at each Jacobian."""
+    """The fine × coarse AIJ matrix of the cells' rigid modes (6 columns per own cell,
+    :func:`rigid_modes`), created once per cell layout and refilled (same pattern) at
+    each Jacobian."""
 
-    def __init__(self, cells: CellLayout, comm, modes: int = 6):
+    def __init__(self, cells: CellLayout, comm):
         self.cells = cells
-        self.modes = k = int(modes)
+        k = MODES
         n = int(cells.dof_ptr[-1])
         nc = cells.n_cells
         mpi = comm.tompi4py()
@@ -339,7 +324,7 @@ class Prolongation:
 
     def update(self, x: np.ndarray) -> None:
         """Collective. The rigid modes at the own positions x (n_own, 3)."""
-        vals = rigid_modes(x, self.cells.node_ptr, self.modes)
+        vals = rigid_modes(x, self.cells.node_ptr)
         self.P.setValuesCSR(self.indptr, self.indices, vals.ravel())
         self.P.assemble()
 
@@ -351,29 +336,25 @@ class Prolongation:
 # -- the Krylov method ---------------------------------------------------------------------
 class TruncatedCG:
     """Python KSP: preconditioned CG for the Newton system J y = F that returns a descent
-    direction of bounded length (Steihaug-Toint), for any J:
+    direction, for any J:
 
     * converged: ‖r‖ ≤ max(rtol ‖F‖, atol) (the KSP's tolerances; Eisenstat-Walker sets
       rtol per Newton iteration);
     * negative curvature pᵀJp ≤ 0: the iterate so far (at the first iteration the
-      preconditioned gradient, scaled to the bound); reason CONVERGED_CG_NEG_CURVE;
-    * the next iterate would leave ‖y‖∞ ≤ ``radius``: the point where the segment meets
-      the box; reason CONVERGED_CG_CONSTRAINED;
+      preconditioned gradient); reason CONVERGED_CG_NEG_CURVE;
     * max_it: the iterate so far (reason CONVERGED_ITS: still a descent direction).
 
-    ``radius`` (µm) is read from the attribute at each solve (the solver sets it). The
-    counts by exit are kept in ``exits``. ``products``, where set, gives the matrix to
+    The counts by exit are kept in ``exits``. ``products``, where set, gives the matrix to
     multiply by in place of an operator (collective; the solver's copy without the zero
     entries, :class:`hpccell.petsc.NonzeroCopy`): the same products, made faster."""
 
-    def __init__(self, radius: float = np.inf, fallback: bool = True):
-        self.radius = float(radius)
+    def __init__(self, fallback: bool = True):
         self.fallback = fallback
         self.products = None
         #: iterations allowed on the exact tangent before the projected one takes over
         #: (an indefinite tangent can keep CG from converging without showing pᵀJp ≤ 0)
         self.exact_max_it = 100
-        self.exits = {"converged": 0, "negative_curvature": 0, "bound": 0, "max_it": 0, "projected": 0}
+        self.exits = {"converged": 0, "negative_curvature": 0, "max_it": 0, "projected": 0}
         self.iterations = 0
         self._work = None
 
@@ -410,7 +391,6 @@ class TruncatedCG:
         rtol, atol, _, ksp_max_it = ksp.getTolerances()
         max_it = ksp_max_it if max_it is None else min(max_it, ksp_max_it)
         r, z, p, q, z0 = self._vecs(b)
-        mpi = b.getComm().tompi4py()
         x.set(0.0)
         b.copy(r)
         _preconditioned(pc, r, z, z0, keep_z0, reuse_z0)
@@ -418,7 +398,6 @@ class TruncatedCG:
         rz = r.dot(z)
         rnorm = r.norm()
         stop = max(rtol * rnorm, atol)
-        R = self.radius
         k = 0
         reason = PETSc.KSP.ConvergedReason.CONVERGED_ITS
         exit = "max_it"
@@ -434,20 +413,12 @@ class TruncatedCG:
             A.mult(p, q)
             pq = p.dot(q)
             if not pq > 0.0 or not np.isfinite(pq):
-                if k == 0:  # the preconditioned gradient, to the bound
+                if k == 0:  # the preconditioned gradient
                     p.copy(x)
-                    if np.isfinite(R):
-                        x.scale(R / max(x.norm(PETSc.NormType.NORM_INFINITY), 1e-300))
                 reason = PETSc.KSP.ConvergedReason.CONVERGED_CG_NEG_CURVE
                 exit = "negative_curvature"
                 break
             alpha = rz / pq
-            if np.isfinite(R) and _leaves_box(x, p, alpha, R, mpi):
-                x.axpy(_to_box(x.getArray(readonly=True), p.getArray(readonly=True), R, alpha, mpi), p)
-                reason = PETSc.KSP.ConvergedReason.CONVERGED_CG_CONSTRAINED
-                exit = "bound"
-                k += 1
-                break
             x.axpy(alpha, p)
             r.axpy(-alpha, q)
             k += 1
@@ -483,20 +454,6 @@ def _preconditioned(pc, r, z, z0, keep_z0: bool, reuse_z0: bool) -> None:
     pc.apply(r, z)
     if keep_z0:
         z.copy(z0)
-
-
-def _leaves_box(x, p, alpha: float, R: float, mpi) -> bool:
-    """Collective. Would x + αp leave the box ‖·‖∞ ≤ R on any rank?"""
-    xa, pa = x.getArray(readonly=True), p.getArray(readonly=True)
-    top = np.abs(xa + alpha * pa).max() if len(xa) else 0.0
-    return mpi.allreduce(top, op=MPI.MAX) > R
-
-
-def _to_box(xa, pa, R, alpha, mpi) -> float:
-    """The largest step t ≤ alpha along p from x (‖x‖∞ ≤ R) that stays in ‖·‖∞ ≤ R."""
-    nz = pa != 0.0
-    t = ((np.sign(pa[nz]) * R - xa[nz]) / pa[nz]).min() if nz.any() else alpha
-    return float(min(mpi.allreduce(float(t), op=MPI.MIN), alpha))
 
 
 # -- assembling the default -----------------------------------------------------------------

@@ -214,14 +214,19 @@ def _restart(args, comm, log) -> int:
     return _run(scene, args, comm, log)
 
 
-def _load(comm, source: str, overrides, label: str | None = None):
-    """Collective. A scene: ``source`` is a name or file, or TOML text when ``label``
-    (what the text is, for messages) is given; _Refused for a bad one."""
+def _load(comm, source: str, overrides, label: str | None = None, log=None):
+    """Collective. A scene: ``source`` is a name or file, or a checkpoint's stored scene
+    (TOML text) when ``label`` (what the text is, for messages) is given, whose keys
+    removed from hpccell since get one note through ``log`` (scene.load_stored_scene);
+    _Refused for a bad one."""
     from hpccell.parallel import on_root
-    from hpccell.scene import SceneError, load_scene, load_scene_text
+    from hpccell.scene import SceneError, load_scene, load_stored_scene
     try:
         if label is not None:
-            return on_root(comm, load_scene_text, source, label, overrides)
+            scene, note = on_root(comm, load_stored_scene, source, label, overrides)
+            if note is not None and log is not None:
+                log(f"restart: {note}")
+            return scene
         return on_root(comm, load_scene, source, overrides)
     except SceneError as exc:
         raise _Refused(str(exc)) from None
@@ -256,10 +261,11 @@ def _restart_scene(args, comm, log, path, meta):
     it changes."""
     from hpccell.scene import RESTART_CHANGEABLE, restart_changes
     where = f"the scene stored in {path}"
+    stored = _load(comm, meta["scene"], [], where, log)
     scene = _load(comm, args.scene, args.overrides) if args.scene else \
         _load(comm, meta["scene"], args.overrides, where)
     _restartable(scene)
-    applied, refused = restart_changes(_load(comm, meta["scene"], [], where), scene)
+    applied, refused = restart_changes(stored, scene)
     if refused:
         raise _Refused(f"--restart {path}: {refused[0].split(':')[0]} cannot change for the cells that already exist "
                        f"({'; '.join(refused)}); a restart may change only {', '.join(RESTART_CHANGEABLE)} "

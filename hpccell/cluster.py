@@ -10,7 +10,7 @@ its adhesion term live there, read the ghost positions, and add their rows for t
 ghost nodes into the owners' rows (the residual through the ghost exchange, the tangent
 through PETSc's assembly). Candidates come from a Verlet list (rebuilt when a node has
 moved more than half the skin, on every rank at once); a converged step whose nodes
-moved farther, or whose contact set changed, is solved again with fresh candidates.
+moved farther is solved again with fresh candidates.
 """
 from __future__ import annotations
 
@@ -22,7 +22,6 @@ from mpi4py import MPI
 
 from decomposition import cell_graph, partition
 from hpccell import mesh as meshmod
-from hpccell.activeset import FrozenSets
 from hpccell.analytic import young_poisson
 from hpccell.balance import Balancer
 from hpccell.cells import CellStore
@@ -35,7 +34,6 @@ from hpccell.parallel import Log
 from hpccell.petsc import Layout, event
 from hpccell.physics.adhesion import Adhesion
 from hpccell.physics.base import TermContext
-from hpccell.physics.contact import ContactBatch, NodeSurfaceContact
 from hpccell.physics.dirichlet import Dirichlet
 from hpccell.physics.drag import Drag
 from hpccell.physics.elastic import NeoHookeanGrowth
@@ -103,20 +101,16 @@ class ClusterRun(QuasiStaticRun):
         self.kappa_p = sc.contact.stiffness(E, self.h)
         self.with_adhesion = sc.adhesion.kappa > 0
         self.reach = sc.interaction_reach
-        self.freeze_margin = sc.contact.freeze_margin if sc.contact.freeze_margin >= 0 else None
-        # contact.formulation: "smooth" evaluates the closest points afresh (one C¹ energy
-        # per solve, no frozen sets); "frozen" freezes them per solve and re-solves
-        self.smooth = sc.contact.formulation == "smooth"
         self.skin_resolves = 0  # solves repeated because a node left the neighbour-list skin
-        # smooth contact: a solve stops this many times at most when a node leaves the skin
-        # on the way, and goes on from there with fresh lists (NonlinearSolver.watch)
-        self.stale_stops = sc.contact.watch_stops if self.smooth and self.nested_stops else 0
+        # a solve stops this many times at most when a node leaves the skin on the way,
+        # and goes on from there with fresh lists (NonlinearSolver.watch)
+        self.stale_stops = sc.contact.watch_stops if self.nested_stops else 0
         # ... once the solve's residual norm is below this (contact.watch_below; 0: always)
         self.watch_below = sc.contact.watch_below
         self.watch_stops = 0  # those stops
-        # smooth contact: a solve stops this many times at most to solve the few cells its
-        # residual gathered in alone (hpccell/localsolve.py), and goes on from there
-        self.max_local_solves = sc.contact.local_solves if self.smooth and self.nested_stops else 0
+        # a solve stops this many times at most to solve the few cells its residual
+        # gathered in alone (hpccell/localsolve.py), and goes on from there
+        self.max_local_solves = sc.contact.local_solves if self.nested_stops else 0
         self.local_solves = 0  # those local solves
         self.local_its = 0  # and their Newton iterations
         self.max_watch_stops = self.stale_stops + self.max_local_solves
@@ -127,10 +121,9 @@ class ClusterRun(QuasiStaticRun):
         # (the growing cluster passes one; a run without it never stops for a local solve)
         self.template = template
         self.search_time = 0.0
-        # re-solves per step: the contact's, plus a subclass's (the servo shell's)
+        # re-solves per step: the contact's (a node left the skin), plus a subclass's (the
+        # servo shell's)
         self.max_resolves = sc.contact.max_resolves + extra_resolves
-        # the frozen formulation's contact-set control and its counts (hpccell/activeset.py)
-        self.sets = FrozenSets(self)
         self.balancer = Balancer(self)  # repartition and migration of the cells
         self.list_builds = 0
         self.migrations = 0
@@ -155,7 +148,6 @@ class ClusterRun(QuasiStaticRun):
         if sc.drag.eta > 0:
             self.base_terms.append(Drag(st.reference_nodal_volumes(), sc.drag.eta))
         self.base_terms += self._extra_terms(st)
-        self.contacts: list[NodeSurfaceContact] = []
         self.contact_term = None
         self.adhesions: list[Adhesion] = []
         self._areas = st.reference_nodal_areas()
@@ -244,7 +236,7 @@ class ClusterRun(QuasiStaticRun):
 
     def _lists_stale(self, x: np.ndarray) -> bool:
         """Collective. Have the lists gone stale at the own positions x (on any rank)?
-        Asked at a smooth-contact solution and by the solver's watch during a solve
+        Asked at a solution and by the solver's watch during a solve
         (contact.watch_stops)."""
         if self.n_cells_total < 2:
             return False
@@ -335,12 +327,8 @@ class ClusterRun(QuasiStaticRun):
             self.exchange = GhostExchange(self.layout, halo.nodes)
             self.halo_bytes = self.exchange.bytes_forward
         xe = self.ext_positions(x)
-        built = build_interactions(self.scene, self.ext, xe, mine, self.kappa_p, self._topology, self.smooth)
-        self.contacts, self.contact_term, self.adhesions = built.contacts, built.contact_term, built.adhesions
-        # the contact terms evaluated as one (SmoothContact or ContactBatch); the list
-        # stays the handles
-        if not self.smooth:
-            self.contact_term = ContactBatch(self.contacts) if self.contacts else None
+        built = build_interactions(self.scene, self.ext, xe, mine, self.kappa_p, self._topology)
+        self.contact_term, self.adhesions = built.contact_term, built.adhesions
         batch = [self.contact_term] if self.contact_term is not None else []
         self.problem.terms = self.base_terms + batch + self.adhesions
         for t in self.problem.terms:
@@ -392,31 +380,21 @@ class ClusterRun(QuasiStaticRun):
         return np.column_stack([key // width, key % width])
 
     def _before_solve(self, x: np.ndarray, guess: np.ndarray) -> None:
-        """Collective. The neighbour lists and the contact set for a solve from ``guess``
-        (the step's predicted positions) of the step that starts at x. Smooth contact
-        searches around the guess, which the solution is nearer to than x (the growing
-        cluster's nodes move farther than skin/2 in a step); the frozen formulation
-        freezes the set at x."""
-        self.sets.new_step()
-        if self.smooth:
-            self._refresh(guess)
-            return
-        self._refresh(x)
-        self.sets.freeze(self.ext_positions(x))
+        """Collective. The neighbour lists for a solve from ``guess`` (the step's predicted
+        positions) of the step that starts at x: built around the guess, which the
+        solution is nearer to than x (the growing cluster's nodes move farther than
+        skin/2 in a step)."""
+        self._refresh(guess)
 
     def _after_solve(self, x_new: np.ndarray) -> bool:
-        """A converged solve counts when its nodes stayed within the skin (the smooth
-        formulation: the closest points are fresh) and, for the frozen formulation, its
-        active contact set is the one it was solved with or differs within the
-        tolerances (:meth:`hpccell.activeset.FrozenSets.accept`); otherwise the lists are
+        """A converged solve counts when its nodes stayed within the skin (the closest
+        points are measured afresh at every evaluation); otherwise the lists are
         refreshed at x_new and the solve repeated."""
-        if self.smooth:  # only a node beyond the skin asks for more
-            moved = self._lists_stale(x_new)
-            if moved:
-                self.skin_resolves += 1
-                self._refresh(x_new, force=True)
-            return not moved
-        return self.sets.accept(x_new)
+        moved = self._lists_stale(x_new)
+        if moved:
+            self.skin_resolves += 1
+            self._refresh(x_new, force=True)
+        return not moved
 
     # -- measurements ---------------------------------------------------------------------
     def cell_rows(self, cell_id: int) -> np.ndarray:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from mpi4py import MPI
 
-from hpccell.petsc import OWN_OPTIONS, PETSc, set_direct_solver
+from hpccell.petsc import PETSc, set_direct_solver
 
 
 class DescentGuard:
@@ -17,13 +17,12 @@ class DescentGuard:
     (rotation, rolling, sliding between frictionless neighbours); Y can then point uphill,
     or be huge along a nearly singular mode so that even tiny λ overshoot. A descent
     direction longer than ``max_step`` (µm; the one setting of the bound, the scene's
-    ``contact.max_step`` for cluster runs) is scaled to it (``step_mode`` "scale", the
-    two-level solver's default; "truncate" lets truncated CG stop on the bound instead);
-    otherwise (``step_mode`` "shift", the direct solver's default, or a direction that
-    points uphill) (J + τ D) Y = F, D = |diag J|, is solved for τ = 1e-3, 1e-2, ... until
-    F·Y > 0 and max |Y| <= max_step (a Levenberg-Marquardt / trust-region shift, starting
-    a decade below the last τ that worked). ``-newton_max_step_mode`` chooses the mode.
-    Counts: ``n_scaled``, ``n_shifted``."""
+    ``contact.max_step`` for cluster runs) is scaled to it with the two-level solver
+    (``step_mode`` "scale"); otherwise (``step_mode`` "shift", the direct solver, or a
+    direction that points uphill) (J + τ D) Y = F, D = |diag J|, is solved for τ = 1e-3,
+    1e-2, ... until F·Y > 0 and max |Y| <= max_step (a Levenberg-Marquardt / trust-region
+    shift, starting a decade below the last τ that worked). Counts: ``n_scaled``,
+    ``n_shifted``."""
 
     def __init__(self, solver, max_step: float):
         self.solver = solver
@@ -38,10 +37,7 @@ class DescentGuard:
         self.n_shifted = 0
         self.max_step = float(max_step)
         krylov = solver.cells is not None and solver.snes.getKSP().getType() == PETSc.KSP.Type.PYTHON
-        self.step_mode = PETSc.Options(prefix).getString("newton_max_step_mode", "scale" if krylov else "shift")
-        modes = OWN_OPTIONS["newton_max_step_mode"] if krylov else ("scale", "shift")  # truncate: CG's own
-        if self.step_mode not in modes:
-            raise ValueError(f"-{prefix}newton_max_step_mode: expected {' or '.join(modes)}, got {self.step_mode!r}")
+        self.step_mode = "scale" if krylov else "shift"
         self.n_scaled = 0
         self.last_tau = 1e-3
 

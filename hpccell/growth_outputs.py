@@ -174,11 +174,8 @@ class GrowthOutputs:
                 "newton_its": int(sum(r[8] for r in rows)), "time_h": rows[-1][0] if rows else 0.0,
                 "implied_doubling_time_h": run._doubling_time(),
                 "wall_s": rows[-1][-1] if rows else 0.0, "migrations": run.migrations,
-                "contact_formulation": run.scene.contact.formulation,
-                "active_set_resolves": run.sets.resolves, "skin_resolves": run.skin_resolves,
+                "skin_resolves": run.skin_resolves,
                 "watch_stops": run.watch_stops, "local_solves": run.local_solves, "local_its": run.local_its,
-                "active_sets_accepted": run.sets.accepted, "cycling_sets_accepted": run.sets.cycle_accepted,
-                "cycling_gap_max_nN": run.sets.cycle_gap_max,
                 "shell_pressure_kPa": run.shell_pressure(), "stopped_by": getattr(run, "stopped_by", None),
                 "external_pressure_kPa": run.scene.confinement.pressure,
                 "shell_pressure_mean_kPa": self._mean_shell_pressure()}

@@ -1,7 +1,7 @@
 """The cell-cell interaction terms of a cluster over its own and halo cells
-(:class:`hpccell.halo.ExtendedCells`): penalty contact (the smooth formulation's one
-term, or the frozen formulation's term per directed cell pair) and adhesion, built from
-the candidates within the neighbour-list skin of the cell pairs this rank computes."""
+(:class:`hpccell.halo.ExtendedCells`): penalty contact (one term over every candidate)
+and adhesion, built from the candidates within the neighbour-list skin of the cell pairs
+this rank computes."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -11,21 +11,19 @@ import numpy as np
 from hpccell.halo import ExtendedCells
 from hpccell.neighbours import cluster_triangle_pair_candidates, pair_point_triangle_candidates
 from hpccell.physics.adhesion import Adhesion
-from hpccell.physics.contact import NodeSurfaceContact, SmoothContact, edge_topology, unique_pairs
+from hpccell.physics.contact import SmoothContact, edge_topology, unique_pairs
 
 
 @dataclass
 class Interactions:
-    """The terms of one list build: ``contacts`` (the frozen formulation's per-pair
-    terms, kept as handles), ``contact_term`` (the smooth formulation's one term; None
-    for the frozen one until batched) and ``adhesions``."""
-    contacts: list = field(default_factory=list)
+    """The terms of one list build: ``contact_term`` (None without contact candidates)
+    and ``adhesions``."""
     contact_term: object = None
     adhesions: list = field(default_factory=list)
 
 
 def build_interactions(scene, ext: ExtendedCells, xe: np.ndarray, mine: np.ndarray, kappa_p: float,
-                       topology: dict, smooth: bool) -> Interactions:
+                       topology: dict) -> Interactions:
     """The terms of the cell pairs ``mine`` (global id pairs this rank computes) at the
     extended positions ``xe``. ``topology``: the cache of each cell's surface
     connectivity (a cell's never changes), filled as needed."""
@@ -39,9 +37,9 @@ def build_interactions(scene, ext: ExtendedCells, xe: np.ndarray, mine: np.ndarr
     wanted = np.array([min(pos[int(i)], pos[int(j)]) * n_cells + max(pos[int(i)], pos[int(j)]) for i, j in mine],
                       dtype=np.int64)
     # slave-point/triangle candidates of the pairs this rank computes, over own + halo
-    # cells in one pass; one contact term per directed pair (slave points of a against
-    # the surface of b)
-    sp = slave_points(ext, scene.contact.quadrature)
+    # cells in one pass (both directions of a pair: slave points of a against the
+    # surface of b, and of b against a)
+    sp = slave_points(ext)
     px = sp["w0"][:, None] * xe[sp["i0"]] + sp["w1"][:, None] * xe[sp["i1"]]
     cand_pts, cand_tris = pair_point_triangle_candidates(px, sp["cell"], xe, ext.tris, ext.tri_ptr,
                                                          np.column_stack([wanted // n_cells, wanted % n_cells]), skin)
@@ -50,13 +48,8 @@ def build_interactions(scene, ext: ExtendedCells, xe: np.ndarray, mine: np.ndarr
     # order by (global id of a, global id of b): the same term order on any rank count
     key = ext.ids[cell_n] * (int(ext.ids.max()) + 1) + ext.ids[cell_t]
     order = np.lexsort((cand_tris, cand_pts, key))
-    key, cand_pts, cand_tris, cell_n, cell_t = key[order], cand_pts[order], cand_tris[order], cell_n[order], \
-        cell_t[order]
-    if smooth:
-        out.contact_term = smooth_contact(ext, sp, key, cand_pts, cand_tris, cell_n, kappa_p, topology,
-                                          scene.contact.onset)
-    else:
-        out.contacts = pair_contacts(ext, sp, key, cand_pts, cand_tris, cell_n, cell_t, kappa_p, topology)
+    key, cand_pts, cand_tris, cell_n = key[order], cand_pts[order], cand_tris[order], cell_n[order]
+    out.contact_term = smooth_contact(ext, sp, key, cand_pts, cand_tris, cell_n, kappa_p, topology)
     if scene.adhesion.kappa > 0:
         # one term over every candidate triangle pair, cell pair after cell pair in
         # the order of ``mine`` (the same values, added in the same order, as one
@@ -69,40 +62,12 @@ def build_interactions(scene, ext: ExtendedCells, xe: np.ndarray, mine: np.ndarr
     return out
 
 
-def pair_contacts(ext: ExtendedCells, sp: dict, key, cand_pts, cand_tris, cell_n, cell_t, kappa_p: float,
-                  topology: dict) -> list:
-    """The frozen formulation's terms, one per directed cell pair (slave points of a
-    against the surface of b), in the candidates' (global) order."""
-    contacts = []
-    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.empty(0, np.int64)
-    for s0, s1 in zip(starts, np.r_[starts[1:], len(key)].astype(np.int64)):
-        b = int(cell_t[s0])
-        pts, ni = np.unique(cand_pts[s0:s1], return_inverse=True)
-        ti = cand_tris[s0:s1] - ext.tri_ptr[b]
-        ptr = np.zeros(len(pts) + 1, dtype=np.int64)
-        np.cumsum(np.bincount(ni, minlength=len(pts)), out=ptr[1:])
-        tris_b = ext.tris[ext.tri_ptr[b]:ext.tri_ptr[b + 1]]
-        cid = int(ext.ids[b])
-        if cid not in topology:  # a cell's surface connectivity never changes
-            topology[cid] = edge_topology(tris_b)
-        term = NodeSurfaceContact(np.column_stack([sp["i0"][pts], sp["i1"][pts]]), sp["area"][pts], tris_b, ptr,
-                                  ti, kappa_p, topology=topology[cid],
-                                  weights=np.column_stack([sp["w0"][pts], sp["w1"][pts]]))
-        # global names of its set entries (cell ids, slave point in its cell,
-        # triangle-in-cell): the same across list rebuilds (see FrozenSets.key)
-        a = int(cell_n[s0])
-        term.pair_ids = np.array([ext.ids[a], cid], np.int64)
-        term.slave_names = sp["name"][pts]
-        contacts.append(term)
-    return contacts
-
-
 def smooth_contact(ext: ExtendedCells, sp: dict, key, cand_pts, cand_tris, cell_n, kappa_p: float,
-                   topology: dict, onset: float = 0.0):
-    """The smooth contact term of every candidate at once (ordered by directed pair in
-    global ids, then slave point, then triangle: the order of the frozen formulation's
-    terms): the slave points, their candidates as triangles of ``ext.tris`` (every own
-    and ghost surface, with its cached connectivity). None without candidates."""
+                   topology: dict):
+    """The contact term of every candidate at once (ordered by directed pair in global
+    ids, then slave point, then triangle: the same order on any rank count): the slave
+    points, their candidates as triangles of ``ext.tris`` (every own and ghost surface,
+    with its cached connectivity). None without candidates."""
     if not len(key):
         return None
     new = np.r_[True, (key[1:] != key[:-1]) | (cand_pts[1:] != cand_pts[:-1])]
@@ -122,32 +87,22 @@ def smooth_contact(ext: ExtendedCells, sp: dict, key, cand_pts, cand_tris, cell_
         n_verts += len(verts)
     topo = (n_edges, np.concatenate(edge_of), np.arange(n_verts), np.concatenate(local))
     return SmoothContact(np.column_stack([sp["i0"][P], sp["i1"][P]]), np.column_stack([sp["w0"][P], sp["w1"][P]]),
-                         sp["area"][P], cand_ptr, cand_tris, ext.tris, topo, kappa_p, slave_cell=cell_n[first],
-                         onset=onset)
+                         sp["area"][P], cand_ptr, cand_tris, ext.tris, topo, kappa_p, slave_cell=cell_n[first])
 
 
-def slave_points(ext: ExtendedCells, quadrature: str) -> dict:
-    """The contact slave points of every own and halo cell, in extended numbering:
-    ``contact.quadrature = "nodes"``: the surface nodes with their tributary areas;
-    ``"edges"``: the nodes with a quarter of it and every edge midpoint with
-    (3/4)(A_i/deg_i + A_j/deg_j) (once-refined nodal quadrature; the areas add up to
-    the surface's). Arrays i0, i1, w0, w1 (a node is (i, i) with weights (1, 0)), area,
-    cell, name (number among its cell's surface nodes ≥ 0; −1 − edge number for a
-    midpoint): global names, the same on every rank count."""
+def slave_points(ext: ExtendedCells) -> dict:
+    """The contact slave points of every own and halo cell, in extended numbering: the
+    surface nodes with a quarter of their tributary areas and every edge midpoint with
+    (3/4)(A_i/deg_i + A_j/deg_j) (once-refined nodal quadrature; the areas add up to the
+    surface's; a coarse edge passing through the other cell's face with both end nodes
+    outside is felt). Arrays i0, i1, w0, w1 (a node is (i, i) with weights (1, 0)),
+    area, cell; per cell its nodes, then its edge midpoints."""
     nodes = np.unique(ext.tris.ravel())
     cell = np.searchsorted(ext.node_ptr, nodes, side="right") - 1
-    # a node's name is its number among its cell's surface nodes: the same for an own
-    # cell (whose nodes include the interior ones) and for a ghost (surface only)
-    name = np.arange(len(nodes)) - np.searchsorted(cell, cell)
-    if quadrature == "nodes":
-        return dict(i0=nodes, i1=nodes, w0=np.ones(len(nodes)), w1=np.zeros(len(nodes)), area=ext.areas[nodes],
-                    cell=cell, name=name)
     e = np.sort(ext.tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     edges = unique_pairs(e)  # sorted by first node: grouped by cell
     deg = np.bincount(edges.ravel(), minlength=ext.n_nodes)
     ecell = np.searchsorted(ext.node_ptr, edges[:, 0], side="right") - 1
-    first = np.searchsorted(ecell, np.arange(len(ext.ids)))
-    ename = -1 - (np.arange(len(edges)) - first[ecell])
     a = ext.areas
     e_area = 0.75 * (a[edges[:, 0]] / deg[edges[:, 0]] + a[edges[:, 1]] / deg[edges[:, 1]])
     # per cell: its nodes, then its edge midpoints
@@ -157,5 +112,4 @@ def slave_points(ext: ExtendedCells, quadrature: str) -> dict:
     return dict(i0=np.concatenate([nodes, edges[:, 0]])[order], i1=np.concatenate([nodes, edges[:, 1]])[order],
                 w0=np.concatenate([np.ones(len(nodes)), np.full(len(edges), 0.5)])[order],
                 w1=np.concatenate([np.zeros(len(nodes)), np.full(len(edges), 0.5)])[order],
-                area=np.concatenate([0.25 * a[nodes], e_area])[order], cell=cells[order],
-                name=np.concatenate([name, ename])[order])
+                area=np.concatenate([0.25 * a[nodes], e_area])[order], cell=cells[order])

@@ -22,7 +22,7 @@ from hpccell.parallel import Log
 from hpccell.scene import Scene
 
 LATTICE_COLUMNS = ("step", "time_h", "n_cells", "mean_pressure_kPa", "max_pressure_kPa", "newton_its", "step_cuts",
-                   "active_set_resolves", "imbalance", "halo_kB_max", "wall_s")
+                   "skin_resolves", "imbalance", "halo_kB_max", "wall_s")
 
 
 @dataclass
@@ -34,7 +34,7 @@ class LatticeRecord:
     max_pressure: float
     newton_its: int
     cuts: int
-    resolves: int
+    resolves: int  # solves repeated because a node left the neighbour-list skin
     imbalance: float
     halo_kb: float
     wall: float
@@ -76,7 +76,7 @@ class LatticeRun(ClusterRun):
                 f"{L.steps} steps over {L.duration:g} h")
 
     def before_step(self) -> int:
-        return self.sets.resolves
+        return self.skin_resolves
 
     def record(self, k, t, its, lits, cuts, before, wall) -> LatticeRecord:
         _, cell_p = self.pressures()
@@ -85,7 +85,7 @@ class LatticeRun(ClusterRun):
         stats = self.comm.bcast((float(allp.mean()), float(allp.max())) if self.comm.rank == 0 else None)
         halo = self.comm.allreduce(self.halo_bytes, op=MPI.MAX) / 1e3
         return LatticeRecord(k, t, self.n_cells_total, stats[0], stats[1], its, cuts,
-                             self.sets.resolves - before, self.balancer.imbalance(), halo, wall)
+                             self.skin_resolves - before, self.balancer.imbalance(), halo, wall)
 
     def step_line(self, rec: LatticeRecord) -> str:
         return (f"step {rec.step:4d}/{self.scene.loading.steps}  t = {rec.time:6.2f} h  p mean "
@@ -98,6 +98,6 @@ class LatticeRun(ClusterRun):
                 "steps": len(self.records), "newton_its": int(sum(r.newton_its for r in self.records)),
                 "newton_its_per_step": [r.newton_its for r in self.records],
                 "step_cuts": int(sum(r.cuts for r in self.records)), "neighbour_list_builds": self.list_builds,
-                "active_set_resolves": self.sets.resolves, "migrations": self.migrations,
+                "skin_resolves": self.skin_resolves, "migrations": self.migrations,
                 "cells_moved": self.cells_moved, "search_s": self.search_time,
                 "wall_s": self.records[-1].wall if self.records else 0.0}

@@ -627,9 +627,7 @@ def set_direct_solver(ksp: PETSc.KSP, defaults: OptionDefaults, serial: bool) ->
 #: hpccell's own solver options (hpccell/solver.py) and what each takes: a type, or the
 #: tuple of its words
 OWN_OPTIONS = {"newton_tangent": ("exact", "projected"), "newton_pc_tangent": ("exact", "projected"),
-               "newton_ksp_ew": bool, "newton_ksp_ew_rtol_max": float, "newton_ksp_ew_finish": float,
-               "newton_max_step_mode": ("scale", "shift", "truncate"), "newton_nonzero_products": bool,
-               "newton_coarse_space": ("rigid", "translations")}
+               "newton_ksp_ew": bool, "newton_ksp_ew_finish": float, "newton_nonzero_products": bool}
 
 
 def check_options(prefixes: tuple[str, ...] = ("", "shift_")) -> str | None:

@@ -116,60 +116,31 @@ class ContactSpec(_PenaltyScale):
     penalty_factor: float = param(100.0, gt=0.0, doc="κ_p = factor · E / h when penalty = 0")
     skin: float = param(0.4, unit="µm", gt=0.0, doc="neighbour-list skin; rebuilt when a node moves skin/2 "
                                                         "beyond a common translation and dilation")
-    quadrature: str = param("edges", choices=("nodes", "edges"),
-                            doc="cluster runs: slave points of the node-to-surface penalty: the surface nodes, "
-                                "or the nodes and every edge midpoint (a coarse edge passing through a face "
-                                "with both end nodes outside is felt; ~4x the contact points)")
-    formulation: str = param("frozen", choices=("smooth", "frozen"),
-                             doc="cluster runs (the growing-cluster scenes set smooth): \"smooth\": every "
-                                 "evaluation measures each slave point "
-                                 "against its closest point afresh, energy κ_p/2 A d² (C¹ where the closest "
-                                 "feature changes; no frozen sets, no re-solves); \"frozen\": each Newton solve "
-                                 "keeps the closest features it started with and the run re-solves until the "
-                                 "set at the solution is that one (freeze_margin, set_tolerance, set_rtol, "
-                                 "cycle_rtol; docs/lifecycle.md#smooth-contact)")
+    formulation: str = param("smooth", choices=("smooth",),
+                             doc="cluster runs: the node-to-surface penalty, its only formulation: every "
+                                 "evaluation measures each slave point (the surface nodes and every edge "
+                                 "midpoint) against its closest point on the other cell's surface afresh, "
+                                 "energy κ_p/2 A d² (C¹ where the closest feature changes)")
     watch_stops: int = param(0, ge=0, le=100,
-                             doc="formulation = smooth: a Newton solve stops up to this many times when a node "
+                             doc="cluster runs: a Newton solve stops up to this many times when a node "
                                  "leaves the neighbour-list skin on the way, and goes on from there with lists "
                                  "rebuilt at its iterate (0: the lists are checked at the solution only, and the "
                                  "solve is repeated)")
     watch_below: float = param(0.0, unit="nN", ge=0.0,
-                               doc="formulation = smooth, with watch_stops: the lists are checked during a solve "
+                               doc="with watch_stops: the lists are checked during a solve "
                                    "only once its residual norm is below this, so that a solve whose nodes left "
                                    "the skin stops before its last, quadratic iterations instead of converging "
                                    "on the stale lists and being repeated (0: after every iteration; "
                                    "docs/lifecycle.md#watch-below)")
     local_solves: int = param(0, ge=0, le=100,
-                              doc="formulation = smooth: a Newton solve whose residual has gathered in a few "
+                              doc="cluster runs: a Newton solve whose residual has gathered in a few "
                                   "cells while it fell by less than half in an iteration stops up to this many "
                                   "times, those cells are solved alone against their neighbours held in place "
                                   "(nonlinear elimination), and the solve goes on from there "
                                   "(docs/lifecycle.md#local-solves); 0 = off")
-    onset: float = param(0.0, unit="µm", ge=0.0,
-                         doc="formulation = smooth: width δ of the penalty's C² onset (energy 2π³/(3δ) − "
-                             "π⁴/(4δ²) below π = δ, κ_p/2 π² less a constant from δ on: the same force beyond δ); "
-                             "0 = κ_p/2 π² throughout, C¹ where a point enters contact")
-    freeze_margin: float = param(0.4, unit="µm", ge=-1.0,
-                                 doc="formulation = frozen: nodes closer than this to the other cell when a Newton "
-                                     "solve starts keep their closest feature for the solve (unilateral penalty); "
-                                     "< 0: only the penetrating nodes, as bilateral springs")
-    set_tolerance: float = param(0.1, unit="nN", ge=0.0,
-                                 doc="formulation = frozen: a solve whose active set changed at the solution is "
-                                     "accepted when no "
-                                     "nodal contact force moves by more than this with the fresh set "
-                                     "(else it is re-solved); 0 = always re-solve")
-    set_rtol: float = param(0.02, ge=0.0,
-                            doc="... or by no more than this fraction of the largest nodal contact force "
-                                "(re-solves that cycle are accepted up to contact.cycle_rtol of it)")
     max_resolves: int = param(6, ge=0, le=100,
                               doc="cluster runs: re-solves of a step whose nodes left the neighbour-list skin "
-                                  "(formulation = frozen: also whose active set changed at the solution; the last "
-                                  "one is accepted within cycle_rtol), else the step is cut")
-    cycle_rtol: float = param(0.3, ge=0.0,
-                              doc="formulation = frozen: a re-solve whose fresh active set was seen before in the "
-                                  "step (a node "
-                                  "flipping between features) is accepted when no nodal contact force moves "
-                                  "by more than this fraction of the largest one")
+                                  "at the solution (each from lists rebuilt there), else the step is cut")
     max_step: float = param(0.4, unit="µm", gt=0.0,
                             doc="cluster runs: Newton steps moving a node farther are shortened by a "
                                 "Levenberg-Marquardt shift (docs/solvers.md); the bound's only setting")
@@ -442,18 +413,70 @@ def load_scene(name_or_path: str, overrides: list[str] = ()) -> Scene:
 
 
 def load_scene_text(text: str, label: str, overrides: list[str] = ()) -> Scene:
-    """A scene from TOML text (e.g. the one a checkpoint stored); as :func:`load_scene`."""
+    """A scene from TOML text; as :func:`load_scene`."""
+    data = _parse(text, label)
+    _apply_overrides(data, overrides)
+    return from_dict(data, label)
+
+
+#: scene keys that hpccell had and no longer has, with the stored value a checkpoint's
+#: scene may carry for each (ANY: whatever value, a setting of a formulation that no
+#: stored scene can have run with now) and what became of it. A scene file or --set that
+#: names one is refused; a checkpoint's stored scene (its version's every key) loads
+#: without them where each holds its value (:func:`load_stored_scene`)
+ANY = object()
+_FROZEN = "a setting of the frozen contact formulation, which was removed (contact.formulation is \"smooth\")"
+REMOVED_KEYS = {
+    "contact.onset": (0.0, "the C² onset of the contact penalty was removed (the penalty is κ_p/2 A d²)"),
+    "contact.quadrature": ("edges", "the contact's slave points are always the surface nodes and every edge "
+                                    "midpoint (the quadrature \"nodes\" was removed)"),
+    "contact.freeze_margin": (ANY, _FROZEN), "contact.set_tolerance": (ANY, _FROZEN),
+    "contact.set_rtol": (ANY, _FROZEN), "contact.cycle_rtol": (ANY, _FROZEN),
+}
+
+
+def load_stored_scene(text: str, label: str, overrides: list[str] = ()) -> tuple[Scene, str | None]:
+    """A scene that a checkpoint stored (TOML text) with ``overrides``, and a note naming
+    the keys it held that were removed since (None when it held none): such a key loads
+    when it holds the value that is now the only behaviour (REMOVED_KEYS), and refuses the
+    scene otherwise (it was run with a behaviour this version does not have). The
+    overrides are checked as a user's: one that names a removed key is refused."""
+    data = _parse(text, label)
+    dropped = []
+    for name, (kept, why) in REMOVED_KEYS.items():
+        sec, key = name.split(".")
+        content = data.get(sec)
+        if not isinstance(content, dict) or key not in content:
+            continue
+        value = content.pop(key)
+        if kept is not ANY and value != kept:
+            raise SceneError(label, name, f"removed from hpccell ({why}); this scene was run with "
+                                          f"{_toml_value(value)}, which this version cannot continue "
+                                          f"(only {_toml_value(kept)})")
+        dropped.append(f"{name} = {_toml_value(value)}")
+    _apply_overrides(data, overrides)
+    scene = from_dict(data, label)
+    note = None
+    if dropped:
+        note = (f"{label} names keys removed from hpccell since, ignored (they select nothing now): "
+                f"{', '.join(dropped)}")
+    return scene, note
+
+
+def _parse(text: str, label: str) -> dict:
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(label, None, f"invalid TOML: {exc}") from None
+
+
+def _apply_overrides(data: dict, overrides) -> None:
     for item in overrides:
         sec, key, value = parse_override(item)
         data.setdefault(sec, {})
         if not isinstance(data[sec], dict):
             raise SceneError("--set", sec, "is not a section")
         data[sec][key] = value
-    return from_dict(data, label)
 
 
 #: what a restart may change (``hpccell run --restart ... --set``): the run's clock and
@@ -520,6 +543,9 @@ def _build_section(cls, content: dict, label: str, sec: str):
     values = {}
     for key, raw in content.items():
         name = _ALIASES.get(key, key)
+        if f"{sec}.{key}" in REMOVED_KEYS:
+            raise SceneError(label, f"{sec}.{key}", f"removed from hpccell ({REMOVED_KEYS[f'{sec}.{key}'][1]}); "
+                                                    "delete it from the scene")
         if name not in fields or key in _REVERSE:
             known = ", ".join(_toml_key(n) for n in fields)
             raise SceneError(label, f"{sec}.{key}", f"unknown key (expected one of: {known})")
@@ -629,13 +655,6 @@ def _check_scene(scene: Scene, label: str) -> None:
         raise SceneError(label, "adhesion.smoothing",
                          f"expected a width <= 0.9 adhesion.delta0 = {0.9 * scene.adhesion.delta0:g} µm "
                          f"(the bond core takes the first 0.1 δ₀), got {scene.adhesion.smoothing}")
-    # options of the smooth formulation only (watch_below only qualifies watch_stops)
-    for key in ("onset", "watch_stops", "local_solves"):
-        value = getattr(scene.contact, key)
-        if value and scene.contact.formulation != "smooth":
-            raise SceneError(label, f"contact.{key}",
-                             f"expected 0 with contact.formulation = {scene.contact.formulation!r} (it acts on the "
-                             f"smooth formulation only), got {value}")
     if scene.contact.local_solves and (scene.confinement.pressure > 0 or scene.confinement.shell_radius > 0):
         raise SceneError(label, "contact.local_solves",
                          "expected 0 with a confining shell (confinement.shell_radius or confinement.pressure: "

@@ -84,7 +84,7 @@ class QuasiStaticRun:
     """
 
     _last = None  # (positions before, Δt) of the last accepted step: the predictor
-    max_resolves = 6  # re-solves of a step whose candidate/active set changed at the solution
+    max_resolves = 6  # re-solves of a step whose candidates changed at the solution
 
     def _scene_constraints(self, target: np.ndarray) -> list[Dirichlet]:
         """The scene's Dirichlet constraints: named node sets held at ``target`` (n, 3),
@@ -184,8 +184,8 @@ class QuasiStaticRun:
         # come from nodes on feature boundaries, not from the step length
         res.max_solve_its = most
         res.solves, res.first_solve_its = solves, first
-        if res.converged and not valid:  # the candidate/active set never settled: cut the step
-            res.converged, res.reason = False, f"active set still changing after {self.max_resolves} re-solves"
+        if res.converged and not valid:  # the candidates never settled: cut the step
+            res.converged, res.reason = False, f"candidates still changing after {self.max_resolves} re-solves"
         return res
 
     def _trial_growth(self) -> np.ndarray:

@@ -89,8 +89,8 @@ def _destroy_live() -> None:
 
 class EisenstatWalker:
     """Inexact Newton for the two-level solver: the linear tolerance of each Newton
-    iteration follows the residual (``-newton_ksp_ew``, on by default; its bounds
-    ``-newton_ksp_ew_rtol_max``, ``-newton_ksp_ew_finish``). PETSc's own -snes_ksp_ew is
+    iteration follows the residual (``-newton_ksp_ew``, on by default; at most
+    EW_RTOL_MAX; exact from ``-newton_ksp_ew_finish`` on). PETSc's own -snes_ksp_ew is
     attached at SNES set-up to a KSP that a pattern rebuild replaces, hence this one."""
 
     def __init__(self, rtol_max: float, finish: float):
@@ -149,8 +149,6 @@ class NonlinearSolver:
         self._init_snes(PETSc.Options(prefix), near_null_space)
         # the line search's precheck: a descent direction of bounded length (hpccell/descent.py)
         self.guard = DescentGuard(self, max_step)
-        if self.cells is not None:
-            self.krylov.radius = self.guard.max_step if self.guard.step_mode == "truncate" else np.inf
 
     @property
     def n_shifted(self) -> int:
@@ -170,13 +168,8 @@ class NonlinearSolver:
                 cells = None  # fine cells: dense blocks would not fit; the direct solver
         if cells is not None:
             self.cells = cellpc.CellLayout(cells, held_cells)
-            # the coarse space: each cell's rigid modes, or its translations alone
-            # (-newton_coarse_space; docs/solvers.md#coarse-space)
-            space = PETSc.Options(self.prefix).getString("newton_coarse_space", cellpc.COARSE_SPACE)
-            words = OWN_OPTIONS["newton_coarse_space"]
-            if space not in words:
-                raise ValueError(f"-{self.prefix}newton_coarse_space: expected {' or '.join(words)}, got {space!r}")
-            self.prolongation = cellpc.Prolongation(self.cells, self.layout.petsc_comm, cellpc.COARSE_SPACES[space])
+            # the coarse space: each cell's rigid modes (docs/solvers.md#coarse-space)
+            self.prolongation = cellpc.Prolongation(self.cells, self.layout.petsc_comm)
             self.krylov = cellpc.TruncatedCG()
             self.blocks = None
             # the Krylov products with copies of the matrices without their zero entries
@@ -236,8 +229,7 @@ class NonlinearSolver:
         # KSP that a pattern rebuild replaces), and the last steps, below EW_FINISH times
         # the absolute tolerance, are exact ones at cellpc.LINEAR_RTOL, so that rank
         # counts end on the same converged state to round-off
-        self.ew = EisenstatWalker(opts.getReal("newton_ksp_ew_rtol_max", EW_RTOL_MAX),
-                                  opts.getReal("newton_ksp_ew_finish", EW_FINISH)) \
+        self.ew = EisenstatWalker(EW_RTOL_MAX, opts.getReal("newton_ksp_ew_finish", EW_FINISH)) \
             if self.cells is not None and opts.getBool("newton_ksp_ew", True) else None
         # the preconditioner rebuilt at every PC_LAG-th Newton iteration of a solve
         # (PETSc's -snes_lag_preconditioner, which overrides it; _jacobian then keeps the

@@ -108,21 +108,13 @@ class TwoCellRun(ClusterRun):
         fc, fa = self.interaction_forces(1)
         pmax = area = 0.0
         xe = self.ext_positions(st.x)
-        if self.smooth and self.contact_term is not None:
+        if self.contact_term is not None:
             t = self.contact_term
             pen = t.penetration(xe)
             if pen.size:
                 pmax = float(self.kappa_p * pen.max())
                 two = self.ext.ids[t.slave_cell] == 1  # points of cell 2 against cell 1
                 area = float(t.areas[two & (pen > 0)].sum())
-        elif self.contacts:
-            rows2 = set(self.cell_rows(1).tolist())
-            for t in self.contacts:
-                pen = t.penetration(xe)
-                if pen.size:
-                    pmax = max(pmax, float(self.kappa_p * pen.max()))
-                    if int(t.nodes[0]) in rows2:  # nodes of cell 2 against cell 1
-                        area += float(t.areas[pen > 0].sum())
         area = self.comm.allreduce(area, op=MPI.SUM)
         pmax = self.comm.allreduce(pmax, op=MPI.MAX)
         return tuple(float(v) + 0.0 for v in (float(fc @ e), float(-(fa @ e)), pmax, area))  # + 0.0: no "-0"
@@ -158,5 +150,5 @@ class TwoCellRun(ClusterRun):
                 "step_cuts": int(sum(r.cuts for r in self.records)),
                 "neighbour_list_builds": self.list_builds,
                 "pattern_builds": self.problem.pattern_builds, "search_s": self.search_time,
-                "active_set_resolves": self.sets.resolves,
+                "skin_resolves": self.skin_resolves,
                 "wall_s": self.records[-1].wall if self.records else 0.0}

@@ -84,8 +84,7 @@ def main():
         linear = ev["KSPSolve"] + ev["PCSetUp"]
         total = ev["SNESSolve"] + search
         pairs = len(getattr(run, "pairs", ()))
-        n_contact = len(run.contact_term.cand_tri) if run.smooth and run.contact_term is not None else sum(
-            len(t.cand_tri) for t in run.contacts)
+        n_contact = len(run.contact_term.cand_tri) if run.contact_term is not None else 0
         rows.append({"cells": len(meshes), "dofs": 3 * run.store.n_nodes, "candidate_pairs": pairs,
                      "node_triangle_candidates": n_contact, "newton_its": its, "setup_s": t_setup, "wall_s": wall,
                      "search_s": ev["ContactSearch"], "pattern_s": ev["PatternRebuild"], "searches": run.list_builds,

@@ -111,10 +111,10 @@ def worker(a):
            "wall_s": wall, "newton_its": int(sum(r[8] for r in rows)), "steps": len(rows),
            "peak_rss_bytes_per_rank": rss, "reached": reached, "stopped": stopped,
            "cells_per_wall_hour": run.n_cells_total / (wall / 3600.0), "bins": bin_table(rows, run.step_stats),
-           "contact": sc.contact.formulation, "skin_resolves": getattr(run, "skin_resolves", 0),
+           "skin_resolves": getattr(run, "skin_resolves", 0),
            "watch_stops": getattr(run, "watch_stops", 0),
            "local_solves": getattr(run, "local_solves", 0), "local_its": getattr(run, "local_its", 0),
-           "active_set_resolves": run.sets.resolves, "step_stats": [list(a) for a in run.step_stats],
+           "step_stats": [list(a) for a in run.step_stats],
            "series": [[r[0], r[1], r[8], r[9]] for r in rows]}
     run.destroy()
     if comm.rank == 0:

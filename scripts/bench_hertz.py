@@ -73,7 +73,7 @@ def main():
     ap.add_argument("--strain", type=float, default=0.02)
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], help="scene overrides of the stack (e.g. "
-                    "contact.formulation=frozen)")
+                    "contact.penalty_factor=1000)")
     ap.add_argument("--json")
     a = ap.parse_args()
     rows = []

@@ -13,7 +13,7 @@ that every cell presses on its neighbours from the start, adhesion on, in its ow
 ``loose30`` (30 % of the cells moved out of the lattice onto a sparse grid, in contact
 with nothing: held only by the drag); ``noadhesion``. Reported per case: Newton
 iterations, step cuts, Krylov iterations per Newton iteration, the Krylov exits
-(converged, negative curvature, bound, projected fallback), blocks clamped, MUMPS'
+(converged, negative curvature, projected fallback), blocks clamped, MUMPS'
 negative pivots per factorisation (direct), time per Newton iteration (SNESSolve / its)
 and per cell, the linear solver's set-up and solve times (PCSetUp, KSPSolve), assembly,
 and the peak resident memory per rank. A case that passes ``--timeout`` is reported as
@@ -114,7 +114,8 @@ def worker(a):
     out = {"cells": len(meshes), "ranks": comm.size, "variant": a.variant, "solver": a.solver,
            "dofs": 3 * int(comm.allreduce(run.store.n_nodes)), "wall_s": wall, "failure": failure,
            "newton_its": total_its, "cuts": cuts, "last_solve_its": its, "ksp_its_per_newton": stats["ksp_its"],
-           "neg_pivots": stats["neg_pivots"], "events_s": ev, "peak_rss_bytes_per_rank": rss, **lin}
+           "neg_pivots": stats["neg_pivots"], "events_s": ev, "peak_rss_bytes_per_rank": rss, **lin,
+           "skin_resolves": run.skin_resolves}
     n = max(total_its, 1)
     out["s_per_newton_it"] = ev["SNESSolve"] / n
     out["ms_per_cell_per_newton_it"] = 1e3 * ev["SNESSolve"] / n / len(meshes)
@@ -328,7 +329,7 @@ def _print_row(r, header=False):
     notes = []
     if r.get("krylov_exits"):
         e = r["krylov_exits"]
-        notes.append(f"neg.curv {e['negative_curvature']} bound {e['bound']} proj {e['projected']}")
+        notes.append(f"neg.curv {e['negative_curvature']} proj {e['projected']}")
     if r["neg_pivots"]:
         notes.append(f"neg. pivots {min(r['neg_pivots'])}-{max(r['neg_pivots'])}")
     if r.get("concurrent"):

@@ -5,7 +5,7 @@ other --set variations), one rank.
     .venv/bin/python scripts/bench_two_cells.py --json docs/data/bench_two_cells.json
 
 For each variant: whether the run finished, total and per-step Newton iterations, step
-cuts, re-solves for changed active sets, neighbour-list builds, wall time, and the step
+cuts, re-solves for nodes that left the neighbour-list skin, neighbour-list builds, wall time, and the step
 at which it stopped if it did.
 """
 import argparse
@@ -48,13 +48,13 @@ def main():
         rows.append({"smoothing_um": w, "finished": stopped is None, "stopped": stopped,
                      "steps_done": len(its), "steps": sc.loading.steps, "newton_its": sum(its),
                      "max_its_per_step": max(its, default=0), "its_per_step": its, "step_cuts": s["step_cuts"],
-                     "active_set_resolves": s["active_set_resolves"], "list_builds": s["neighbour_list_builds"],
+                     "skin_resolves": s["skin_resolves"], "list_builds": s["neighbour_list_builds"],
                      "wall_s": wall})
     print(f"{'w (µm)':>7} {'finished':>8} {'steps':>9} {'Newton its':>10} {'max/step':>8} {'cuts':>5} "
           f"{'re-solves':>9} {'wall s':>7}")
     for r in rows:
         print(f"{r['smoothing_um']:7.2f} {str(r['finished']):>8} {r['steps_done']:4d}/{r['steps']:<4d} "
-              f"{r['newton_its']:10d} {r['max_its_per_step']:8d} {r['step_cuts']:5d} {r['active_set_resolves']:9d} "
+              f"{r['newton_its']:10d} {r['max_its_per_step']:8d} {r['step_cuts']:5d} {r['skin_resolves']:9d} "
               f"{r['wall_s']:7.1f}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)

@@ -89,7 +89,7 @@ def test_a_compressed_growing_cell_is_indefinite_and_its_projection_is_not():
 def test_contact_and_adhesion_psd_tangents_are_positive_semi_definite():
     st = pressed_pair()
     x = st.x + 0.01 * np.random.default_rng(5).standard_normal(st.x.shape)
-    t = contact_of(st, 0, 1)
+    t = contact_of(st, (0, 1))
     assert (t.penetration(x) > 0).sum() >= 3
     K = _dense(t, st.n_nodes, x, psd=True)
     w = np.linalg.eigvalsh(0.5 * (K + K.T))
@@ -115,60 +115,6 @@ def test_rigid_modes_are_orthonormal_per_cell_and_null_for_elasticity():
     term = NeoHookeanGrowth(m.nodes, m.tets, LAM, MU)
     K = _dense(term, m.n_nodes, m.nodes, psd=False)  # stress-free: rigid motions cost nothing
     assert np.abs(K @ R[:n]).max() < 1e-9 * np.abs(K).max()
-
-
-def test_the_translations_coarse_space_is_orthonormal_per_cell_and_inside_the_rigid_one():
-    m = M.ellipsoid_mesh((2.8, 2.4, 2.0), 1, 1)
-    x = np.concatenate([m.nodes, m.nodes * 1.1 + 7.0])
-    ptr = np.array([0, m.n_nodes, 2 * m.n_nodes])
-    T, R = rigid_modes(x, ptr, 3), rigid_modes(x, ptr, 6)
-    n = 3 * m.n_nodes
-    assert T.shape == (2 * n, 3)
-    assert np.allclose(T[:n].T @ T[:n], np.eye(3)) and np.allclose(T[n:].T @ T[n:], np.eye(3))
-    nodes = T[:n].reshape(m.n_nodes, 3, 3)  # a translation moves every node alike
-    assert np.abs(nodes - nodes[0]).max() < 1e-14
-    for rows in (slice(0, n), slice(n, 2 * n)):  # each cell's translations lie in its rigid modes
-        assert np.abs(T[rows] - R[rows] @ (R[rows].T @ T[rows])).max() < 1e-12
-    with pytest.raises(ValueError, match="modes must be 3 or 6"):
-        rigid_modes(x, ptr, 4)
-
-
-def test_the_coarse_space_option_changes_the_preconditioner_not_the_solution():
-    """The two-cell press with each coarse space (-newton_coarse_space): the prolongation
-    has 6 or 3 columns per cell, and the same equilibria: the contact and adhesion forces,
-    the peak pressure and the contact area of every step within 1e-6 relative (they agree
-    to about 1e-8), the positions within 1e-3 µm (measured: 3.5e-4 µm apart, after 38 and
-    25 Newton iterations over the 4 steps: the two preconditioners take different paths
-    to equilibria whose forces agree). A value that is neither is refused, naming the
-    option."""
-    from mpi4py import MPI
-    from hpccell.scene import load_scene
-    from hpccell.twocells import TwoCellRun
-    sc = load_scene("two_cells", ["loading.steps=4", "loading.duration=8.0", "output.every=0"])
-    out = {}
-    opts = PETSc.Options()
-    for space in ("rigid", "translations", "planes"):
-        opts.setValue("newton_coarse_space", space)
-        try:
-            if space == "planes":
-                with pytest.raises(ValueError, match="-newton_coarse_space: expected rigid or translations"):
-                    TwoCellRun(sc, MPI.COMM_SELF)
-                continue
-            run = TwoCellRun(sc, MPI.COMM_SELF)
-            try:
-                recs = run.run(writers=False)
-                forces = np.array([(r.contact, r.adhesion, r.max_pressure, r.area) for r in recs])
-                P = run.solver.prolongation
-                out[space] = (run.store.x.copy(), P.P.getSize()[1] // run.solver.cells.n_cells, forces)
-            finally:
-                run.destroy()
-        finally:
-            opts.delValue("newton_coarse_space")
-    assert out["rigid"][1] == 6 and out["translations"][1] == 3
-    (xr, _, fr), (xt, _, ft) = out["rigid"], out["translations"]
-    assert fr.shape == ft.shape and np.abs(fr).min() > 0
-    assert (np.abs(fr - ft) <= 1e-6 * np.abs(fr)).all()
-    assert np.abs(xr - xt).max() < 1e-3
 
 
 def _petsc_matrix(K):
@@ -278,7 +224,7 @@ def test_cell_blocks_symmetrise_and_clamp_indefinite_blocks():
     assert blocks.clamped == 1
 
 
-def test_truncated_cg_solves_spd_systems_and_bounds_indefinite_ones():
+def test_truncated_cg_solves_spd_systems_and_stops_on_negative_curvature():
     rng = np.random.default_rng(1)
     n = 30
     Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
@@ -291,18 +237,13 @@ def test_truncated_cg_solves_spd_systems_and_bounds_indefinite_ones():
     ksp.solve(b, y)
     assert np.allclose(y.getArray(), np.linalg.solve(K, b_np), rtol=1e-8)
     assert ksp.getConvergedReason() > 0 and kr.exits["converged"] == 1
-    # indefinite: a descent direction (bᵀy > 0), within the box
+    # indefinite: a descent direction (bᵀy > 0), where the curvature turned negative
     K2 = (Q * np.linspace(-5.0, 50.0, n)) @ Q.T
-    kr2 = TruncatedCG(radius=0.05)
+    kr2 = TruncatedCG()
     ksp2, _ = _ksp(_petsc_matrix(K2), krylov=kr2)
     ksp2.solve(b, y)
-    assert b.dot(y) > 0 and np.abs(y.getArray()).max() <= 0.05 + 1e-12
-    assert kr2.exits["negative_curvature"] + kr2.exits["bound"] == 1
-    # a tight bound on the positive definite one: stops on the box
-    kr3 = TruncatedCG(radius=1e-3)
-    ksp3, _ = _ksp(_petsc_matrix(K), krylov=kr3)
-    ksp3.solve(b, y)
-    assert kr3.exits["bound"] == 1 and abs(np.abs(y.getArray()).max() - 1e-3) < 1e-12 and b.dot(y) > 0
+    assert b.dot(y) > 0 and kr2.exits["negative_curvature"] == 1
+    assert ksp2.getConvergedReason() == PETSc.KSP.ConvergedReason.CONVERGED_CG_NEG_CURVE
 
 
 @pytest.mark.parametrize("fallback", [True, False])
@@ -588,11 +529,28 @@ def test_nonzero_copy_multiplies_as_the_matrix_and_refills_in_place_while_the_ze
     _check_nonzero_copy(PETSc.COMM_SELF)
 
 
+def _about_axis(d, x, node_ptr):
+    """d (n, 3) less each cell's best-fit rotation about the z axis through its node
+    centroid (at positions x): (the remainder, the largest angle)."""
+    rem, angle = d.copy(), 0.0
+    for c in range(len(node_ptr) - 1):
+        s = slice(node_ptr[c], node_ptr[c + 1])
+        r = x[s] - x[s].mean(axis=0)
+        t = np.column_stack([-r[:, 1], r[:, 0], np.zeros(len(r))])  # ω ẑ × r
+        w = float((t * d[s]).sum() / (t * t).sum())
+        rem[s] -= w * t
+        angle = max(angle, abs(w))
+    return rem, angle
+
+
 def test_products_without_zeros_leave_the_solves_as_they_were():
     """The two-cell scene's press with the Krylov products on the copies without zeros
     (the default) and on the matrices themselves: the same Newton iterations at every
-    step and the same positions within the solver's tolerance, and the copies were made
-    (none with the option off)."""
+    step, the same forces, and the copies were made (none with the option off). The
+    positions agree to 1e-8 µm but for a rotation of each cell about the centre line
+    (measured: 3.1e-6 rad, 1.3e-5 µm at the surface): the contact is frictionless and
+    the centre nodes are held on that line, so only the weak drag holds the rotation, and
+    a residual within the Newton tolerance leaves it to the solver's path."""
     from mpi4py import MPI
     from hpccell.scene import load_scene
     from hpccell.twocells import TwoCellRun
@@ -605,12 +563,16 @@ def test_products_without_zeros_leave_the_solves_as_they_were():
         run = TwoCellRun(sc, MPI.COMM_SELF)
         try:
             recs = run.run(writers=False)
-            out[on] = (np.array([r.newton_its for r in recs]), run.store.x.copy(), run.solver.nonzero_stats())
+            forces = np.array([(r.contact, r.adhesion, r.max_pressure, r.area) for r in recs])
+            out[on] = (np.array([r.newton_its for r in recs]), run.store.x.copy(), run.solver.nonzero_stats(),
+                       forces, run.store.node_ptr.copy())
         finally:
             run.destroy()
             opts.delValue("newton_nonzero_products")
     assert np.array_equal(out[True][0], out[False][0])
-    assert np.abs(out[True][1] - out[False][1]).max() < 1e-8
+    assert np.allclose(out[True][3], out[False][3], rtol=1e-8, atol=1e-12)
+    rem, angle = _about_axis(out[True][1] - out[False][1], out[True][1], out[True][4])
+    assert np.abs(rem).max() < 1e-8 and angle < 1e-4
     stats = out[True][2]
     assert stats["A"]["builds"] > 0 and out[False][2] == {}
 
@@ -631,23 +593,35 @@ def test_coarse_defaults_by_the_coarse_size():
     assert set(small) == set(mid) == set(large)
 
 
+#: the 27-cell lattice 5 % apart: the cells' adhesion acts across the gaps, and no contact
+#: during its 3 steps, so that its equilibria are unique. Pressed together (spacing 1),
+#: the cells' contact has several equilibria close to each other (two converged states
+#: 0.0055 µm apart after one step, with an energy barrier between them: where a
+#: penetrating point's closest triangle changes inside the other cell, the contact force
+#: turns and the energy has a kink), and the linear solver's path picks one: a GAMG
+#: coarse level's end state there lies up to 0.15 µm from the factorised one's after 3
+#: steps (docs/notebook/2026-12-25-one-contact.md)
+APART = ["lattice.n=3", "lattice.spacing=1.05", "loading.steps=3", "loading.duration=3.0", "output.every=0"]
+
+
 def test_a_gamg_coarse_level_gives_the_factorised_ones_solution(monkeypatch):
-    """The pressed 27-cell lattice (3 steps) on one rank with the coarse level solved by
-    one GAMG V-cycle (COARSE_DIRECT_MAX lowered to 0, as for clusters of more than 3,072
-    cells) instead of its Cholesky factorisation: GAMG was the coarse solver, the run
-    converged at every step (on one rank PCREDUNDANT hands the coarse KSP's shell Amat
-    to GAMG, which applying it crashed), and the positions agree with the factorised
-    coarse level's within the Newton tolerance."""
+    """The 27-cell lattice (3 steps) on one rank with the coarse level solved by one GAMG
+    V-cycle (COARSE_DIRECT_MAX lowered to 0, as for clusters of more than 3,072 cells)
+    instead of its Cholesky factorisation: GAMG was the coarse solver, the run converged
+    at every step (on one rank PCREDUNDANT hands the coarse KSP's shell Amat to GAMG,
+    which applying it crashed), pressed (spacing 1) and apart (APART), and apart, where
+    the equilibrium is unique, the positions agree with the factorised coarse level's
+    within the Newton tolerance."""
     from mpi4py import MPI
     from hpccell import cellpc
     from hpccell.lattice import LatticeRun
     from hpccell.scene import load_scene
-    sc = load_scene("lattice", ["lattice.n=3", "loading.steps=3", "loading.duration=3.0", "output.every=0"])
+    pressed = ["lattice.n=3", "loading.steps=3", "loading.duration=3.0", "output.every=0"]
     out, types = {}, {}
-    for gamg in (False, True):
+    for gamg, overrides in ((False, APART), (True, APART), ("pressed", pressed)):
         if gamg:
             monkeypatch.setattr(cellpc, "COARSE_DIRECT_MAX", 0)
-        run = LatticeRun(sc, MPI.COMM_SELF)
+        run = LatticeRun(load_scene("lattice", overrides), MPI.COMM_SELF)
         try:
             recs = run.run(writers=False)
             types[gamg] = PETSc.Options().getString("mg_coarse_redundant_pc_type")
@@ -656,7 +630,7 @@ def test_a_gamg_coarse_level_gives_the_factorised_ones_solution(monkeypatch):
                          sum(r.cuts for r in recs))
         finally:
             run.destroy()
-    assert types == {False: "cholesky", True: "gamg"}
-    assert (out[True][0] > 0).all() and len(out[True][0]) == len(out[False][0]) == 3
-    assert out[True][2] == out[False][2] == 0  # no step cut: every solve converged
+    assert types == {False: "cholesky", True: "gamg", "pressed": "gamg"}
+    assert all((o[0] > 0).all() and len(o[0]) == 3 for o in out.values())
+    assert all(o[2] == 0 for o in out.values())  # no step cut: every solve converged
     assert np.abs(out[True][1] - out[False][1]).max() < 1e-6

@@ -26,9 +26,8 @@ def _positions(run):
     return out if run.comm.size == 1 else WORLD.bcast(out, root=0)
 
 
-def _two_cells(comm, quadrature="nodes"):
-    run = TwoCellRun(load_scene("two_cells", ["loading.steps=20", "output.every=0",
-                                              f"contact.quadrature={quadrature}"]), comm)
+def _two_cells(comm):
+    run = TwoCellRun(load_scene("two_cells", ["loading.steps=20", "output.every=0"]), comm)
     try:
         recs = run.run(writers=False)
         owners = comm.allgather(run.store.ids.tolist())
@@ -38,17 +37,16 @@ def _two_cells(comm, quadrature="nodes"):
         run.destroy()
 
 
-@pytest.mark.parametrize("quadrature", ["nodes", "edges"])
-def test_pair_split_across_ranks_gives_the_one_rank_forces(quadrature):
-    """The whole 20-step pull-off, on both quadratures. The two aligned icospheres put
-    slave points exactly on features shared by several triangles; the closest feature
-    there is decided by the tie rule (hpccell.physics.contact.TIE), not by round-off,
-    so the 1e-12 differences of parallel MUMPS do not change the active sets."""
-    par, x_par, owners = _two_cells(WORLD, quadrature)
+def test_pair_split_across_ranks_gives_the_one_rank_forces():
+    """The whole 20-step pull-off. The two aligned icospheres put slave points exactly on
+    features shared by several triangles; the closest feature there is decided by the tie
+    rule (hpccell.physics.contact.TIE), not by round-off, so the 1e-12 differences
+    between rank counts do not change the active sets."""
+    par, x_par, owners = _two_cells(WORLD)
     assert owners[0] != owners[1] and all(len(o) <= 1 for o in owners)  # the pair spans two ranks
     if WORLD.size > 2:
         assert any(len(o) == 0 for o in owners)  # and some rank owns no cell
-    ser, x_ser, _ = _serial(lambda comm: _two_cells(comm, quadrature))
+    ser, x_ser, _ = _serial(_two_cells)
     assert (ser[:, 0] > 0).any() and (ser[:, 1] > 0).any()  # contact and adhesion both acted
     assert np.allclose(par[:, :4], ser[:, :4], rtol=1e-8, atol=1e-10)
     assert np.array_equal(par[:, 4], ser[:, 4])
@@ -92,14 +90,20 @@ def test_lattice_same_positions_and_newton_counts_on_any_rank_count():
 
 def test_lattice_with_a_gamg_coarse_level_on_any_rank_count(monkeypatch):
     """The coarse level by GAMG (COARSE_DIRECT_MAX lowered to 0, as for clusters of more
-    than 3,072 cells): converged at every step on this rank count and on one rank, with
-    the same positions within the Newton tolerance. GAMG's aggregates may follow the
-    coarse unknowns' order, which follows the partition, so the iterates, unlike the
-    factorised coarse level's, may differ by more than round-off."""
+    than 3,072 cells): converged at every step on this rank count, pressed and apart; and
+    apart (5 % gaps that adhesion acts across, no contact during the 4 steps: a unique
+    equilibrium) the positions of one rank within the Newton tolerance. GAMG's aggregates
+    may follow the coarse unknowns' order, which follows the partition, so the iterates,
+    unlike the factorised coarse level's, may differ by more than round-off, and the
+    pressed lattice's contact has several equilibria close to each other that another
+    path may reach (tests/test_cellpc.py, APART)."""
     from hpccell import cellpc
     monkeypatch.setattr(cellpc, "COARSE_DIRECT_MAX", 0)
-    its_par, x_par, _ = _lattice(WORLD, ["loading.steps=4", "loading.duration=4.0"])
-    its_ser, x_ser, _ = _serial(lambda comm: _lattice(comm, ["loading.steps=4", "loading.duration=4.0"]))
+    its_pressed, _, _ = _lattice(WORLD, ["loading.steps=4", "loading.duration=4.0"])
+    assert len(its_pressed) == 4 and (its_pressed > 0).all()
+    apart = ["lattice.spacing=1.05", "loading.steps=4", "loading.duration=4.0"]
+    its_par, x_par, _ = _lattice(WORLD, apart)
+    its_ser, x_ser, _ = _serial(lambda comm: _lattice(comm, apart))
     assert len(its_par) == len(its_ser) == 4 and (its_par > 0).all()
     assert np.abs(x_par - x_ser).max() <= 1e-6
 
@@ -140,7 +144,7 @@ def _growing(comm, overrides=GROWING, mechanics=False):
             _, cell_p = run.pressures()
             p = {i: v for d in comm.allgather(dict(zip(run.store.ids.tolist(), cell_p.tolist()))) for i, v in d.items()}
             out += [np.array([r[:-1] for r in run.series_rows]), _positions(run), np.array([p[i] for i in sorted(p)]),
-                    (run.sets.accepted, run.sets.cycle_accepted)]
+                    (run.skin_resolves, run.watch_stops)]
         return out
     finally:
         run.destroy()
@@ -174,7 +178,7 @@ def test_growing_cluster_is_the_same_on_any_rank_count():
     assert_same_series(rows, s_rows)
     assert x.shape == s_x.shape and np.abs(x - s_x).max() <= 1e-6  # µm
     assert np.abs(p - s_p).max() <= SERIES_RTOL * max(np.abs(s_p).max(), PRESSURE_FLOOR / SERIES_RTOL)
-    assert acc == s_acc  # the active-set acceptances: decided on global quantities
+    assert acc == s_acc  # the skin re-solves and stops: decided on global quantities
 
 
 LOCAL = ["time.end=14", "cluster.initial_cells=6", "lifecycle.min_age=5", "growth.duration=5", "output.every=0",
@@ -214,35 +218,26 @@ def test_divisions_deaths_and_apoptotic_removals_are_the_same_on_any_rank_count(
     assert counts[-1] == s_counts[-1]
 
 
-def _pressed(comm, formulation="smooth"):
-    extra = [] if formulation == "smooth" else ["contact.formulation=frozen", "contact.cycle_rtol=1",
-                                                 "contact.max_resolves=3"]  # the scene's frozen settings
+def _pressed(comm):
     sc = load_scene("cluster_pressure", ["confinement.pressure=5", "time.end=4", "cluster.initial_cells=3",
                                          "lifecycle.min_age=2", "growth.duration=2", "output.every=0",
-                                         "checkpoint.every=0"] + extra)
+                                         "checkpoint.every=0"])
     run = GrowingClusterRun(sc, comm)
     try:
         events = run.run(writers=False)
-        return [list(e[:4]) for e in events], [r[:3] for r in run.servo.rows], (run.sets.accepted,
-                                                                                run.sets.cycle_accepted)
+        return [list(e[:4]) for e in events], [r[:3] for r in run.servo.rows], run.skin_resolves
     finally:
         run.destroy()
 
 
-@pytest.mark.parametrize("formulation", ["smooth", "frozen"])
-def test_the_servo_shell_is_the_same_on_any_rank_count(formulation):
+def test_the_servo_shell_is_the_same_on_any_rank_count():
     """The external pressure's shell (collective force sums, extent and centre) on 2-3
-    ranks, some owning one cell or none: the event history, the steps and the pressure
-    held per step as on one rank, to round-off (before the contact's tie rule, alternating
-    contact sets let round-off pick the member from the third step on); with both contact
-    formulations."""
-    events, rows, acc = _pressed(WORLD, formulation)
-    s_events, s_rows, s_acc = _serial(lambda comm: _pressed(comm, formulation))
-    assert events == s_events
-    # changed contact sets accepted (within the set tolerance, or cycling within
-    # contact.cycle_rtol): decided on global maxima and set names, so on any rank count;
-    # the smooth contact has none to accept
-    assert acc == s_acc and (s_acc[0] > 0 if formulation == "frozen" else s_acc == (0, 0))
+    ranks, some owning one cell or none: the event history, the steps, the skin re-solves
+    and the pressure held per step as on one rank, to round-off (before the contact's tie
+    rule, alternating contact sets let round-off pick the member from the third step on)."""
+    events, rows, resolves = _pressed(WORLD)
+    s_events, s_rows, s_resolves = _serial(_pressed)
+    assert events == s_events and resolves == s_resolves
     assert len(rows) == len(s_rows) and rows[-1][1] == 5.0
     r, s_r = np.array(rows), np.array(s_rows)
     assert np.array_equal(r[:, :2], s_r[:, :2])

@@ -1,13 +1,13 @@
 """Node-to-surface contact: signed distance and inside test, gradient and exact tangent
-(FD check), action-reaction, both directions."""
+(FD check), action-reaction, both directions, edge-midpoint slave points, the search."""
 import numpy as np
 import pytest
 
 from hpccell import mesh as M
 from hpccell.cells import CellStore
 from hpccell.neighbours import node_triangle_candidates
-from hpccell.physics.contact import (FACE, TIE, VERT0, NodeSurfaceContact, _signed_distance_grad, closest_feature,
-                                     face_distance_hessian, snap_feature)
+from hpccell.physics.contact import (FACE, TIE, VERT0, SmoothContact, _face_distance_grad, closest_feature,
+                                     edge_topology, face_distance_hessian, snap_feature)
 from tests.test_terms import _check_term
 
 
@@ -18,7 +18,9 @@ def pressed_pair(overlap=0.4, level=2):
     return CellStore.from_meshes([0, 1], [a, b], 40.3, 4.48)
 
 
-def contact_of(st, a, b, reach=0.6, kappa=300.0):
+def _node_candidates(st, a, b, reach):
+    """Cell a's surface nodes as slave points against cell b's triangles within reach:
+    (pts, wts, areas, cand_ptr, cand_tri in b's triangles)."""
     nodes = np.unique(st.tris[st.tri_ptr[a]:st.tri_ptr[a + 1]])
     tris = st.tris[st.tri_ptr[b]:st.tri_ptr[b + 1]]
     ni, ti = node_triangle_candidates(st.x, nodes, tris, reach)
@@ -26,8 +28,62 @@ def contact_of(st, a, b, reach=0.6, kappa=300.0):
     ni, ti = ni[order], ti[order]
     ptr = np.zeros(len(nodes) + 1, dtype=np.int64)
     np.cumsum(np.bincount(ni, minlength=len(nodes)), out=ptr[1:])
-    areas = st.reference_nodal_areas()[nodes]
-    return NodeSurfaceContact(nodes, areas, tris, ptr, ti, kappa)
+    w = np.column_stack([np.ones(len(nodes)), np.zeros(len(nodes))])
+    return np.column_stack([nodes, nodes]), w, st.reference_nodal_areas()[nodes], ptr, ti
+
+
+def _edge_points(st, a):
+    """Slave points of cell a as the cluster builds them: its surface nodes and edge midpoints."""
+    tris = st.tris[st.tri_ptr[a]:st.tri_ptr[a + 1]]
+    nodes = np.unique(tris)
+    edges = np.unique(np.sort(tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    pts = np.vstack([np.column_stack([nodes, nodes]), edges])
+    w = np.vstack([np.column_stack([np.ones(len(nodes)), np.zeros(len(nodes))]), np.full((len(edges), 2), 0.5)])
+    return pts, w
+
+
+def _edge_candidates(st, a, b, reach):
+    """Cell a's nodes and edge midpoints (unit areas) against cell b's triangles within reach."""
+    from scipy.spatial import cKDTree
+    pts, w = _edge_points(st, a)
+    px = w[:, :1] * st.x[pts[:, 0]] + w[:, 1:] * st.x[pts[:, 1]]
+    tris = st.tris[st.tri_ptr[b]:st.tri_ptr[b + 1]]
+    c = st.x[tris].mean(axis=1)
+    circ = np.linalg.norm(st.x[tris] - c[:, None], axis=2).max()
+    near = cKDTree(px).query_ball_point(c, reach + circ)
+    ti = np.concatenate([np.full(len(n), k) for k, n in enumerate(near)]).astype(np.int64)
+    ni = np.concatenate([np.asarray(n, np.int64) for n in near])
+    order = np.lexsort((ti, ni))
+    ni, ti = ni[order], ti[order]
+    ptr = np.zeros(len(pts) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(ni, minlength=len(pts)), out=ptr[1:])
+    return pts, w, np.ones(len(pts)), ptr, ti
+
+
+def contact_of(st, *pairs, reach=0.6, kappa=300.0, points="nodes"):
+    """The contact term of the directed cell pairs (a, b) (slave points of a against the
+    surface of b; ``points`` "nodes": a's surface nodes, "edges": also its edge
+    midpoints), every master surface once, as the cluster builds it."""
+    pairs = pairs or ((0, 1),)
+    make = _node_candidates if points == "nodes" else _edge_candidates
+    masters = sorted({b for _, b in pairs})
+    off, tris, edge_of, local, n_edges, n_verts = {}, [], [], [], 0, 0
+    for b in masters:
+        tb = st.tris[st.tri_ptr[b]:st.tri_ptr[b + 1]]
+        ne, eo, verts, lo = edge_topology(tb)
+        off[b] = sum(len(t) for t in tris)
+        tris.append(tb)
+        edge_of.append(eo + n_edges)
+        local.append(lo + n_verts)
+        n_edges += ne
+        n_verts += len(verts)
+    parts = [make(st, a, b, reach) + (b,) for a, b in pairs]
+    cand_ptr = np.zeros(sum(len(p[0]) for p in parts) + 1, np.int64)
+    np.cumsum(np.concatenate([np.diff(p[3]) for p in parts]), out=cand_ptr[1:])
+    return SmoothContact(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                         np.concatenate([p[2] for p in parts]), cand_ptr,
+                         np.concatenate([p[4] + off[p[5]] for p in parts]), np.concatenate(tris),
+                         (n_edges, np.concatenate(edge_of), np.arange(n_verts), np.concatenate(local)), kappa)
 
 
 def test_closest_feature_regions():
@@ -64,7 +120,8 @@ def test_a_point_equidistant_from_two_faces_takes_the_first_whatever_the_round_o
     found = set()
     for eps in (-1e-13, 0.0, 1e-13):
         x = np.array([[0.0, 0, 0], [2.0, 0, 0], [1.0, 1.0, -0.5], [1.0, -1.0, -0.5], [1.0, eps, -0.2]])
-        t = NodeSurfaceContact([4], [1.0], tris, np.array([0, 2]), np.array([0, 1]), 10.0)
+        t = SmoothContact([[4, 4]], [[1.0, 0.0]], [1.0], np.array([0, 2]), np.array([0, 1]), tris,
+                          edge_topology(tris), 10.0)
         an, at, af = t.active(x)[:3]
         assert len(an) == 1  # inside: penetrating
         found.add((int(at[0]), int(af[0])))
@@ -82,7 +139,7 @@ def test_face_distance_hessian_is_the_complex_step_one():
         for col in range(12):
             pc = p.astype(complex)
             pc[col // 3, col % 3] += 1e-30j
-            _signed_distance_grad(pc, FACE, np.zeros(3), 0.0, g)
+            _face_distance_grad(pc, g)
             Hc[:, col] = g.ravel().imag / 1e-30
         assert np.abs(H - Hc).max() <= 1e-12 * np.abs(Hc).max()
         assert np.allclose(H, H.T, atol=1e-12 * np.abs(H).max())
@@ -90,52 +147,20 @@ def test_face_distance_hessian_is_the_complex_step_one():
 
 def test_penetration_found_and_signed():
     st = pressed_pair()
-    t = contact_of(st, 0, 1)
+    t = contact_of(st, (0, 1))
     pen = t.penetration(st.x)
     assert (pen > 0).sum() >= 3 and pen.max() < 0.4 + 1e-9
     far = pressed_pair(overlap=-0.5)  # a 0.5 µm gap: no contact
-    assert not contact_of(far, 0, 1).penetration(far.x).any()
+    assert not contact_of(far, (0, 1)).penetration(far.x).any()
 
 
 @pytest.mark.parametrize("direction", [(0, 1), (1, 0)])
-@pytest.mark.parametrize("frozen", ["no", "bilateral", "unilateral"])
-def test_contact_gradient_and_tangent(direction, frozen):
+def test_contact_gradient_and_tangent(direction):
     st = pressed_pair()
-    t = contact_of(st, *direction)
+    t = contact_of(st, direction)
     x = st.x + 0.01 * np.random.default_rng(5).standard_normal(st.x.shape)
     assert (t.penetration(x) > 0).sum() >= 3
-    if frozen != "no":  # the active set and features of a nearby state, as in a Newton solve
-        t.freeze(st.x, 0.3 if frozen == "unilateral" else None)
-        assert t.frozen and len(t.active(x)[0]) >= 3
     _check_term(t, x, h=1e-8)
-
-
-def test_unilateral_frozen_set_keeps_near_nodes_and_feels_new_contact():
-    st = pressed_pair(overlap=-0.2)  # a 0.2 µm gap: nothing penetrates yet
-    t = contact_of(st, 0, 1)
-    t.freeze(st.x)  # bilateral: the empty penetrating set
-    x = st.x.copy()
-    x[st.node_ptr[1]:st.node_ptr[2], 0] -= 0.5  # push cell 2 into cell 1
-    r = np.zeros_like(x)
-    t.add_residual(x, r)
-    assert not r.any() and t.active_set_changed(x)  # blind to the new contact
-    t.freeze(st.x, 0.6)  # unilateral: the near nodes keep their features
-    n_near = len(t.active(st.x)[0])
-    assert n_near >= 3 and t.energy(st.x) == 0.0  # near but not in contact: no energy
-    assert not t.active_set_changed(st.x)
-    r = np.zeros_like(x)
-    t.add_residual(x, r)
-    assert np.abs(r).max() > 0 and t.energy(x) > 0  # the contact that started is felt
-
-
-def test_frozen_set_change_is_detected():
-    st = pressed_pair()
-    t = contact_of(st, 0, 1)
-    t.freeze(st.x)
-    assert not t.active_set_changed(st.x)
-    x = st.x.copy()
-    x[st.node_ptr[1]:st.node_ptr[2], 0] += 0.3  # pull cell 2 away: fewer nodes penetrate
-    assert t.active_set_changed(x)
 
 
 def test_contact_action_reaction():
@@ -143,7 +168,7 @@ def test_contact_action_reaction():
     x = st.x
     r = np.zeros_like(x)
     for d in ((0, 1), (1, 0)):
-        contact_of(st, *d).add_residual(x, r)
+        contact_of(st, d).add_residual(x, r)
     fa = -r[st.node_ptr[0]:st.node_ptr[1]].sum(axis=0)
     fb = -r[st.node_ptr[1]:st.node_ptr[2]].sum(axis=0)
     assert np.abs(fa).max() > 0
@@ -151,45 +176,14 @@ def test_contact_action_reaction():
     assert fa[0] < 0 and fb[0] > 0  # pushed apart along x
 
 
-def _edge_points(st, a):
-    """Slave points of cell a as the cluster builds them for contact.quadrature = edges."""
-    tris = st.tris[st.tri_ptr[a]:st.tri_ptr[a + 1]]
-    nodes = np.unique(tris)
-    edges = np.unique(np.sort(tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
-    pts = np.vstack([np.column_stack([nodes, nodes]), edges])
-    w = np.vstack([np.column_stack([np.ones(len(nodes)), np.zeros(len(nodes))]), np.full((len(edges), 2), 0.5)])
-    return pts, w
-
-
-def edge_contact_of(st, a, b, reach=0.6, kappa=300.0):
-    from scipy.spatial import cKDTree
-    pts, w = _edge_points(st, a)
-    px = w[:, :1] * st.x[pts[:, 0]] + w[:, 1:] * st.x[pts[:, 1]]
-    tris = st.tris[st.tri_ptr[b]:st.tri_ptr[b + 1]]
-    c = st.x[tris].mean(axis=1)
-    circ = np.linalg.norm(st.x[tris] - c[:, None], axis=2).max()
-    near = cKDTree(px).query_ball_point(c, reach + circ)
-    ni = np.concatenate([np.full(len(n), k) for k, n in enumerate(near)]).astype(np.int64)
-    ti = np.concatenate([np.asarray(n, np.int64) for n in near])
-    ni, ti = ti, ni  # (point, triangle)
-    order = np.lexsort((ti, ni))
-    ni, ti = ni[order], ti[order]
-    ptr = np.zeros(len(pts) + 1, dtype=np.int64)
-    np.cumsum(np.bincount(ni, minlength=len(pts)), out=ptr[1:])
-    return NodeSurfaceContact(pts, np.ones(len(pts)), tris, ptr, ti, kappa, weights=w)
-
-
-@pytest.mark.parametrize("frozen", ["no", "bilateral", "unilateral"])
-def test_edge_point_contact_gradient_and_tangent(frozen):
+def test_edge_point_contact_gradient_and_tangent():
     """Edge-midpoint slave points: the force splits onto the edge's two nodes; gradient
-    and tangent by finite differences, also with a frozen set."""
+    and tangent by finite differences."""
     st = pressed_pair(overlap=0.8, level=1)
-    t = edge_contact_of(st, 1, 0)
+    t = contact_of(st, (1, 0), points="edges")
     x = st.x + 0.01 * np.random.default_rng(7).standard_normal(st.x.shape)
     pen = t.penetration(x)
     assert (pen[t.pts[:, 0] != t.pts[:, 1]] > 0).sum() >= 3  # edge points in contact
-    if frozen != "no":
-        t.freeze(st.x, 0.3 if frozen == "unilateral" else None)
     _check_term(t, x, h=1e-7)
 
 
@@ -207,7 +201,8 @@ def _rotation(u, v):
 def test_an_edge_through_a_face_is_felt_only_with_edge_points():
     """Two icosahedral cells, an edge of one pushed 0.1 L through the middle of a face of
     the other, parallel to one of its sides: no node of either is inside the other (the
-    node quadrature feels nothing), the edge midpoints do."""
+    nodes alone as slave points feel nothing), the edge midpoints do: why the cluster's
+    slave points include them."""
     R = 3.0
     b = M.ellipsoid_mesh((R, R, R), 0, 1)
     a = M.ellipsoid_mesh((R, R, R), 0, 1)
@@ -230,47 +225,37 @@ def test_an_edge_through_a_face_is_felt_only_with_edge_points():
     xa += (cf - 0.1 * L * n) - Q @ m
     a = M.Mesh(xa, a.tets, a.tris, a.node_sets)
     st = CellStore.from_meshes([0, 1], [a, b], 40.3, 4.48)
-    nodes_only = sum(contact_of(st, i, j, reach=1.0).energy(st.x) for i, j in ((0, 1), (1, 0)))
+    nodes_only = contact_of(st, (0, 1), (1, 0), reach=1.0).energy(st.x)
     assert nodes_only == 0.0
-    t = edge_contact_of(st, 0, 1, reach=1.0)
+    t = contact_of(st, (0, 1), reach=1.0, points="edges")
     pen = t.penetration(st.x)
     assert t.energy(st.x) > 0.0 and pen.max() == pytest.approx(0.1 * L, rel=1e-6)
 
 
-@pytest.mark.parametrize("quadrature", ["nodes", "edges"])
-def test_cluster_slave_points_cover_the_surface(quadrature):
-    """The cluster's slave points carry each cell's whole surface area in either
-    quadrature, edge midpoints sit on their edges, and the two-cell run works with both."""
+def test_cluster_slave_points_cover_the_surface():
+    """The cluster's slave points (surface nodes and edge midpoints) carry each cell's
+    whole surface area, edge midpoints sit on their edges, and the two-cell run works."""
     from mpi4py import MPI
     from hpccell.scene import load_scene
     from hpccell.twocells import TwoCellRun
-    run = TwoCellRun(load_scene("two_cells", ["loading.steps=4", "output.every=0",
-                                              f"contact.quadrature={quadrature}"]), MPI.COMM_SELF)
+    run = TwoCellRun(load_scene("two_cells", ["loading.steps=4", "output.every=0"]), MPI.COMM_SELF)
     try:
         recs = run.run(writers=False)
         assert len(recs) == 4 and recs[0].contact > 0
         from hpccell.interactions import slave_points
-        sp = slave_points(run.ext, quadrature)
+        sp = slave_points(run.ext)
         st = run.store
         for c in range(st.n_cells):
             sel = sp["cell"] == c
             tris = st.tris[st.tri_ptr[c]:st.tri_ptr[c + 1]]
             assert sp["area"][sel].sum() == pytest.approx(M.triangle_areas(st.X, tris).sum(), rel=1e-12)
         edge = sp["i0"] != sp["i1"]
-        assert edge.any() == (quadrature == "edges")
-        if edge.any():
-            assert np.all(sp["w0"][edge] == 0.5) and np.all(sp["w1"][edge] == 0.5)
-            assert len(np.unique(sp["name"][edge])) > 0 and np.all(sp["name"][edge] < 0)
+        assert edge.any() and np.all(sp["w0"][edge] == 0.5) and np.all(sp["w1"][edge] == 0.5)
     finally:
         run.destroy()
 
 
-# -- the smooth formulation (contact.formulation = "smooth") ------------------------------
-
-def _smooth_of(*terms, onset=0.0):
-    from hpccell.physics.contact import SmoothContact
-    return SmoothContact.from_terms(list(terms), onset=onset)
-
+# -- the C¹ energy where the closest feature changes --------------------------------------
 
 def dented_pair():
     """The pressed level-1 pair with a pit in cell 1's surface (its node nearest to cell 2
@@ -293,72 +278,25 @@ def dented_pair():
         if j == k:
             continue
         x[s2] = 0.5 * (x[k] + x[j]) + 0.02 * u
-        act = _smooth_of(contact_of(st, 1, 0)).active(x)
+        act = contact_of(st, (1, 0)).active(x)
         f = act[2][np.isin(act[0], np.flatnonzero(np.unique(st.tris[st.tri_ptr[1]:st.tri_ptr[2]]) == s2))]
         if len(f) and EDGE01 <= f[0] <= EDGE20:
             return st
     raise AssertionError("no reflex edge found")  # pragma: no cover
 
 
-@pytest.mark.parametrize("onset", [0.0, 0.04])
 @pytest.mark.parametrize("points", ["nodes", "edges"])
-def test_smooth_contact_gradient_and_exact_tangent(points, onset):
-    """κ/2 Σ A d² to the closest point (with ``onset``: κ A φ(d), the C² onset), both
-    directions in one term: gradient and exact tangent by finite differences, at a state
-    whose active set has face, edge and vertex features, and with the onset points on
-    both sides of its width."""
+def test_smooth_contact_gradient_and_exact_tangent(points):
+    """κ/2 Σ A d² to the closest point, both directions in one term: gradient and exact
+    tangent by finite differences, at a state whose active set has face, edge and vertex
+    features."""
     from hpccell.physics.contact import EDGE01, EDGE20, FACE, VERT0
     st = dented_pair()
-    make = contact_of if points == "nodes" else edge_contact_of
-    t = _smooth_of(make(st, 0, 1), make(st, 1, 0), onset=onset)
+    t = contact_of(st, (0, 1), (1, 0), points=points)
     x = st.x + 1e-4 * np.random.default_rng(11).standard_normal(st.x.shape)
     af = t.active(x)[2]
     assert (af == FACE).sum() >= 3 and ((af >= EDGE01) & (af <= EDGE20)).any() and (af >= VERT0).any()
-    if onset:
-        pen = t.penetration(x)[t.active(x)[0]]
-        assert (pen < onset).sum() >= 2 and (pen > onset).sum() >= 2
     _check_term(t, x, h=1e-7)
-
-
-def test_onset_law_is_c2_convex_and_keeps_the_force_beyond_its_width():
-    """φ of the C² onset: φ, φ' and φ'' continuous at 0 and at δ (φ'' by finite differences
-    of φ' too), φ'' ≥ 0 and φ'' ≥ φ'/π (what makes the edge and vertex parts semi-definite),
-    and from δ on the force of the law without onset (φ' = π)."""
-    from hpccell.physics.contact import onset_law
-    d = 0.03
-    law = onset_law.py_func
-    pens = np.linspace(0.0, 3 * d, 3001)
-    vals = np.array([law(p, d) for p in pens])
-    assert vals[0].tolist() == [0.0, 0.0, 0.0]
-    below, above = law(d * (1 - 1e-12), d), law(d, d)
-    assert np.allclose(below, above, rtol=1e-9, atol=1e-15)
-    h = pens[1] - pens[0]
-    # central differences: O(h²) from φ''' (and O(h) where it jumps, at δ)
-    assert np.allclose(np.gradient(vals[:, 0], h)[1:-1], vals[1:-1, 1], rtol=1e-4, atol=1e-6 * vals[:, 1].max())
-    assert np.allclose(np.gradient(vals[:, 1], h)[1:-1], vals[1:-1, 2], rtol=1e-3, atol=1e-3)
-    assert vals[:, 2].min() >= 0.0 and vals[:, 2].max() == pytest.approx(4.0 / 3.0, rel=1e-5)
-    assert np.all(vals[1:, 2] >= vals[1:, 1] / pens[1:] - 1e-12)
-    beyond = pens >= d
-    assert np.array_equal(vals[beyond, 1], pens[beyond])
-    with pytest.raises(ValueError, match="onset"):
-        _smooth_of(contact_of(pressed_pair(overlap=0.8, level=1), 1, 0), onset=-0.1)
-
-
-def test_onset_changes_only_the_points_within_its_width():
-    """Where every penetrating point is deeper than δ the onset's forces are those of the
-    law without it, to round-off; points shallower than δ push less (φ' < π)."""
-    st = pressed_pair(overlap=0.8, level=2)
-    base, soft = (_smooth_of(contact_of(st, 1, 0), onset=o) for o in (0.0, 0.04))
-    pen = base.penetration(st.x)
-    r0, r1 = np.zeros_like(st.x), np.zeros_like(st.x)
-    base.add_residual(st.x, r0)
-    soft.add_residual(st.x, r1)
-    deep = pen >= 0.04
-    assert deep.sum() >= 3 and ((pen > 0) & ~deep).sum() >= 2
-    nodes_deep = np.unique(base.pts[deep, 0])
-    only_shallow = np.setdiff1d(np.unique(base.pts[(pen > 0) & ~deep, 0]), nodes_deep)
-    assert np.allclose(r1[nodes_deep], r0[nodes_deep], rtol=1e-12, atol=1e-12 * abs(r0).max())
-    assert np.all(np.linalg.norm(r1[only_shallow], axis=1) < np.linalg.norm(r0[only_shallow], axis=1))
 
 
 def test_smooth_contact_is_c1_where_the_closest_feature_changes():
@@ -371,7 +309,7 @@ def test_smooth_contact_is_c1_where_the_closest_feature_changes():
     import scipy.sparse as sp
     from tests.test_terms import _bind
     st = dented_pair()
-    t = _smooth_of(contact_of(st, 1, 0))
+    t = contact_of(st, (1, 0))
     x = st.x.copy()
     an, at, af, nr, tp = t.active(x)
     s = an[np.argmax(af >= VERT0)]
@@ -433,12 +371,11 @@ def test_smooth_search_finds_what_a_brute_force_search_finds(points):
     point (a 3 µm reach) on the dented pair, jittered: the same penetrating points, the
     same triangles and features."""
     st = dented_pair()
-    make = contact_of if points == "nodes" else edge_contact_of
     for seed in range(3):
         # a fresh term each time: its next search would leave out the points that cannot
         # have touched since this one (test_bounded_search_...), and a 3 µm reach makes
         # points 3 µm from their candidates, farther than the lists' guarantee
-        t = _smooth_of(make(st, 0, 1, reach=3.0), make(st, 1, 0, reach=3.0))
+        t = contact_of(st, (0, 1), (1, 0), reach=3.0, points=points)
         assert np.diff(t.cand_ptr).max() >= 20
         x = st.x + 0.05 * np.random.default_rng(seed).standard_normal(st.x.shape)
         an, at, af = t.active(x)[:3]
@@ -454,8 +391,7 @@ def test_bounded_search_skips_points_that_cannot_touch_and_answers_as_the_full_o
     point searched again after a large one."""
     from hpccell.physics.contact import find_active
     st = pressed_pair(overlap=0.6, level=1)
-    make = contact_of if points == "nodes" else edge_contact_of
-    t = _smooth_of(make(st, 0, 1, reach=1.0), make(st, 1, 0, reach=1.0))
+    t = contact_of(st, (0, 1), (1, 0), reach=1.0, points=points)
     rng = np.random.default_rng(7)
     x = st.x.copy()
     c0, c1 = (st.x[st.node_ptr[i]:st.node_ptr[i + 1]].mean(axis=0) for i in (0, 1))

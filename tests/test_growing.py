@@ -102,40 +102,6 @@ def test_apoptotic_bodies_shrink_then_go():
         run.destroy()
 
 
-def test_smooth_contact_grows_a_cluster_without_active_set_resolves():
-    """The default contact (formulation = "smooth", the closest points afresh at every
-    evaluation) grows the cluster without a single active-set re-solve or accepted
-    cycling set, where the frozen formulation needs them on the same scene; both reach
-    the same cells (the events do not depend on the mechanics here) and the cells'
-    centroids agree within a fraction of a cell's radius (the frozen formulation accepts
-    sets whose forces differ by up to contact.set_tolerance / set_rtol, and the weakly
-    dragged cells drift apart by 0.2 µm over 16 h)."""
-    import numpy as np
-    from mpi4py import MPI
-
-    from hpccell.growing import GrowingClusterRun
-    from hpccell.scene import load_scene
-    base = ["time.end=16", "cluster.initial_cells=2", "lifecycle.min_age=5", "growth.duration=5", "output.every=0"]
-    out = {}
-    for form in ("smooth", "frozen"):
-        run = GrowingClusterRun(load_scene("cluster", base + [f"contact.formulation={form}", "contact.local_solves=0",
-                                                         "contact.watch_stops=0"]),
-                                MPI.COMM_SELF)
-        try:
-            run.run(writers=False)
-            st = run.store
-            centres = {int(i): st.x[st.node_ptr[c]:st.node_ptr[c + 1]].mean(axis=0) for c, i in enumerate(st.ids)}
-            out[form] = (run.sets.resolves, run.sets.accepted + run.sets.cycle_accepted, centres,
-                         sum(r[8] for r in run.series_rows))
-        finally:
-            run.destroy()
-    (res_s, acc_s, c_s, _), (res_f, acc_f, c_f, _) = out["smooth"], out["frozen"]
-    assert res_s == 0 and acc_s == 0
-    assert res_f + acc_f > 0  # the frozen formulation re-solves (or accepts changed sets) here
-    assert sorted(c_s) == sorted(c_f) and len(c_s) >= 6
-    assert max(np.linalg.norm(c_s[i] - c_f[i]) for i in c_s) < 0.5  # µm, against a 2.8 µm radius
-
-
 def test_watched_solves_refresh_the_lists_on_the_way_and_reach_the_same_cluster():
     """contact.watch_stops: a solve that sees a node leave the skin stops, the lists are
     rebuilt at its iterate and it goes on from there. The same scene with and without it:

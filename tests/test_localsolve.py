@@ -109,11 +109,9 @@ def test_local_solves_reach_the_same_cluster(monkeypatch):
     assert max(np.linalg.norm(c0[i] - c4[i]) for i in c0) < 1e-3  # µm
 
 
-def test_local_solves_refuse_a_confining_shell_and_the_frozen_formulation():
+def test_local_solves_refuse_a_confining_shell():
     with pytest.raises(SceneError, match=r"contact\.local_solves.*confining shell"):
         load_scene("cluster", ["contact.local_solves=2", "confinement.shell_radius=6"])
-    with pytest.raises(SceneError, match=r"contact\.local_solves.*smooth formulation only"):
-        load_scene("cluster", ["contact.local_solves=2", "contact.formulation=frozen", "contact.watch_stops=0"])
     assert load_scene("cluster", ["contact.local_solves=2"]).contact.local_solves == 2
 
 

@@ -32,7 +32,7 @@ def option():
     ("shift_ksp_type", "nope", "PETSc option -shift_ksp_type nope: Unable to find requested KSP type nope "
                                "(Unknown type)"),
     ("newton_ksp_ew_finish", "far", "PETSc option -newton_ksp_ew_finish far: expected a number"),
-    ("newton_max_step_mode", "wide", "PETSc option -newton_max_step_mode wide: expected scale or shift or truncate"),
+    ("newton_tangent", "wide", "PETSc option -newton_tangent wide: expected exact or projected"),
 ])
 def test_a_bad_option_is_named_in_one_line(option, name, value, expected):
     option(name, value)

@@ -4,6 +4,7 @@ same event history, seamless outputs, and refusal of bad checkpoints.
 
 These are serial tests that start their own ``hpccell`` processes (also under mpirun).
 """
+import json
 import os
 import random
 import shutil
@@ -247,3 +248,55 @@ def test_info_and_export(uninterrupted, tmp_path):
     assert np.array_equal(z["cell_id"], np.sort(s["/cells/id"]))
     assert z["node_offset"][-1] == len(z["x"]) == len(s["/nodes/x"])
     assert len(z["age"]) == len(z["g"]) == len(z["phase"]) == len(z["cell_id"])
+
+
+def _restore_old_scene(ckpt, **changed):
+    """Rewrite a checkpoint's stored scene as the code before the frozen contact's removal
+    wrote it (the removed keys in [contact] at the values it stored, ``changed`` replacing
+    some), with the metadata's CRC made anew: a checkpoint of that code."""
+    from hpccell.checkpoint.schema import _meta_crc
+    old = {"quadrature": '"edges"', "onset": "0.0", "freeze_margin": "0.4", "set_tolerance": "0.1",
+           "set_rtol": "0.02", "cycle_rtol": "0.3"}
+    old.update(changed)
+    with h5py.File(ckpt, "r+") as f:
+        run = f["run"]
+        text = str(run.attrs["scene"])
+        run.attrs["scene"] = text.replace("[contact]\n", "[contact]\n" + "".join(f"{k} = {v}\n" for k, v in
+                                                                              old.items()), 1)
+        types = json.loads(run.attrs["_types"])
+        enc = {}  # as the reader takes them for the CRC (hpccell.checkpoint.reader._read_run)
+        for k, tag in types.items():
+            if tag == "none":
+                v = None
+            elif k in run.attrs:
+                v = {"int": int, "float": float, "bool": bool, "str": str, "json": str}[tag](run.attrs[k])
+            else:
+                v = np.asarray(run[k][()])
+                v = v.astype(np.uint8).tobytes().decode() if tag in ("str", "json") else v
+            enc[k] = (tag, v)
+        f.attrs["meta_crc32"] = np.uint32(_meta_crc(enc, int(f.attrs["step"]), int(f.attrs["n_cells"])))
+
+
+def test_a_checkpoint_of_the_code_before_the_removal_restarts_with_one_note(uninterrupted, tmp_path):
+    """A checkpoint whose stored scene names the keys removed with the frozen contact (at
+    the values the growing-cluster scenes stored) restarts: one note naming them, and the
+    run goes on bit for bit as the uninterrupted one. With a removed key at a value whose
+    behaviour is gone (contact.onset = 0.02) it is refused, status 2, naming the key; a
+    --set naming a removed key is refused like a user's."""
+    ckpts = sorted((uninterrupted / "checkpoints").glob("ckpt_*.h5"))
+    (tmp_path / "b" / "checkpoints").mkdir(parents=True)
+    ck = Path(shutil.copy(ckpts[len(ckpts) // 2], tmp_path / "b" / "checkpoints"))
+    _restore_old_scene(ck)
+    r = hpccell("run", "--restart", str(ck), "--out", str(tmp_path / "b"), "--set", "contact.onset=0.0", "--quiet")
+    assert r.returncode == 2 and "contact.onset: removed from hpccell" in r.stderr, r.stderr
+    r = hpccell("run", "--restart", str(ck), "--out", str(tmp_path / "b"))
+    assert r.returncode == 0, r.stderr
+    notes = [ln for ln in (r.stdout + r.stderr).splitlines() if "removed from hpccell" in ln]
+    assert len(notes) == 1 and "contact.quadrature = \"edges\"" in notes[0] and "contact.cycle_rtol" in notes[0]
+    assert_same_run(uninterrupted, tmp_path / "b")
+    (tmp_path / "c" / "checkpoints").mkdir(parents=True)
+    ck = Path(shutil.copy(ckpts[len(ckpts) // 2], tmp_path / "c" / "checkpoints"))
+    _restore_old_scene(ck, onset="0.02")
+    r = hpccell("run", "--restart", str(ck), "--out", str(tmp_path / "c"), "--quiet")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "contact.onset: removed from hpccell" in r.stderr and "run with 0.02" in r.stderr

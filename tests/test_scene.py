@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from hpccell.scene import Scene, SceneError, builtin_names, load_scene, parse_override
+from hpccell.scene import Scene, SceneError, builtin_names, load_scene, load_scene_text, parse_override
 
 ROOT = Path(__file__).resolve().parents[1]
 HPCCELL = [sys.executable, "-m", "hpccell.cli"]
@@ -133,11 +133,73 @@ def test_docs_scene_reference_is_current():
     assert doc == reference_markdown(), "regenerate: .venv/bin/python -m hpccell.scene > docs/scenes.md"
 
 
-@pytest.mark.parametrize("key, value", [("onset", "0.01"), ("watch_stops", "2")])
-def test_smooth_contact_options_refuse_the_frozen_formulation(key, value):
-    """contact.onset and contact.watch_stops act on the smooth formulation only: with the
-    frozen one they are refused with the key, not ignored; with the smooth one (the
-    cluster scene's) they load."""
-    with pytest.raises(SceneError, match=rf"contact\.{key}.*smooth formulation only"):
-        load_scene("cluster", [f"contact.{key}={value}", "contact.formulation=frozen"])
-    assert getattr(load_scene("cluster", [f"contact.{key}={value}"]).contact, key) == float(value)
+def test_the_frozen_contact_is_refused_as_an_unknown_value(tmp_path):
+    """contact.formulation has one value left, "smooth" (its default): "frozen" is refused
+    by the scene validation, status 2, naming the key and what it expects."""
+    r = _cli(["run", "two_cells", "--set", "contact.formulation=frozen", "--out", str(tmp_path / "o")], tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "contact.formulation: expected one of smooth, got 'frozen'" in r.stderr
+    assert not (tmp_path / "o").exists()
+    assert load_scene("two_cells").contact.formulation == "smooth"
+
+
+REMOVED = {"contact.onset": "0.01", "contact.quadrature": "nodes", "contact.freeze_margin": "0.4",
+           "contact.set_tolerance": "0.1", "contact.set_rtol": "0.02", "contact.cycle_rtol": "0.3"}
+
+
+@pytest.mark.parametrize("key", sorted(REMOVED))
+def test_a_removed_key_is_refused_naming_it(key):
+    """A --set or a scene file that names a key hpccell removed: refused with the key and
+    the word "removed", at any value (its old default too)."""
+    from hpccell.scene import REMOVED_KEYS
+    assert set(REMOVED_KEYS) == set(REMOVED)
+    with pytest.raises(SceneError, match=rf"{key}: removed from hpccell .*delete it"):
+        load_scene("lattice", [f"{key}={REMOVED[key]}"])
+    sec, name = key.split(".")
+    value = f'"{REMOVED[key]}"' if key == "contact.quadrature" else REMOVED[key]
+    with pytest.raises(SceneError, match=rf"old.toml: {key}: removed from hpccell"):
+        load_scene_text(f"[{sec}]\n{name} = {value}\n", "old.toml")
+
+
+def test_a_removed_key_in_a_scene_file_is_refused_by_the_cli(tmp_path):
+    p = tmp_path / "old.toml"
+    p.write_text('[scene]\nkind = "two_cells"\n\n[contact]\nquadrature = "edges"\n')
+    r = _cli(["run", str(p), "--out", str(tmp_path / "o")], tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert f"{p}: contact.quadrature: removed from hpccell" in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def _old_stored(**changed):
+    """A cluster scene as the code before the removal stored it in a checkpoint: every key,
+    the removed ones at the values it wrote (``changed`` replaces some)."""
+    text = load_scene("cluster").to_toml()
+    old = {"quadrature": '"edges"', "onset": "0.0", "freeze_margin": "0.4", "set_tolerance": "0.1",
+           "set_rtol": "0.02", "cycle_rtol": "0.3"}
+    old.update(changed)
+    return text.replace("[contact]\n", "[contact]\n" + "".join(f"{k} = {v}\n" for k, v in old.items()), 1)
+
+
+def test_a_stored_scene_with_removed_keys_loads_with_one_note():
+    """A checkpoint's stored scene names the removed keys (every key of its version): at the
+    values that are the only behaviour now it loads, the same scene as today's, with one
+    note naming them; a removed key at another value refuses it (it was run with a
+    behaviour this version does not have); an override naming a removed key is refused as
+    a user's is."""
+    from hpccell.scene import load_stored_scene
+    scene, note = load_stored_scene(_old_stored(), "the scene stored in ck.h5")
+    assert scene == load_scene("cluster") or scene.to_toml() == load_scene("cluster").to_toml()
+    assert note.startswith("the scene stored in ck.h5 names keys removed from hpccell since, ignored")
+    for key in REMOVED:
+        assert key in note
+    assert load_stored_scene(load_scene("cluster").to_toml(), "new")[1] is None
+    with pytest.raises(SceneError, match=r"contact\.onset: removed from hpccell .* run with 0\.02"):
+        load_stored_scene(_old_stored(onset="0.02"), "ck")
+    with pytest.raises(SceneError, match=r"contact\.quadrature: removed from hpccell .* run with \"nodes\""):
+        load_stored_scene(_old_stored(quadrature='"nodes"'), "ck")
+    with pytest.raises(SceneError, match=r"contact\.formulation: expected one of smooth, got 'frozen'"):
+        load_stored_scene(_old_stored().replace('formulation = "smooth"', 'formulation = "frozen"'), "ck")
+    with pytest.raises(SceneError, match=r"--set|contact\.onset: removed"):
+        load_stored_scene(_old_stored(), "ck", ["contact.onset=0.0"])
+    scene, _ = load_stored_scene(_old_stored(freeze_margin="-1.0", cycle_rtol="1.0"), "ck")  # inert there
+    assert scene.contact.formulation == "smooth"

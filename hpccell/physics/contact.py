@@ -1,28 +1,26 @@
 """Cell-cell penalty contact, node to surface (docs/model.md §2, chapter eqs. 1.7-1.8).
 
-For a surface node a of one cell and the other cell's deformed triangulated surface, Δ_a
-is the signed distance (positive outside) and π_a = ⟨−Δ_a⟩ the penetration; the energy is
-the nodal quadrature of κ_p/2 ∫ π² dS over both surfaces of every pair:
+For a slave point a of one cell (a surface node, or an edge midpoint) and the other
+cell's deformed triangulated surface, d_a is the Euclidean distance to the closest point
+of the candidate triangles (the plane distance on a face), and the penetrating points
+(inside the other surface) carry the penalty
 
-    E = κ_p/2 Σ_a A_a π_a²     (A_a the node's reference tributary area)
+    E = κ_p/2 Σ_a A_a d_a²     (A_a the point's reference tributary area),
 
-Δ_a is measured to the closest point of the candidate triangles. Its sign comes from the
-angle-weighted pseudo-normal of the closest feature (face, edge or vertex; Bærentzen &
-Aanæs 2005), which is exact for closed triangulations even where a pressed cell is no
-longer convex. With the closest feature fixed, Δ is a smooth function of the node and the
-triangle's three nodes: face Δ = n̂·(x − x₁) (the triangle's own normal), edge or vertex
-Δ = ν·(x − p*) (frozen pseudo-normal ν and edge parameter). Gradient and tangent are
-taken of that function (tangent κ A (∇Δ∇Δᵀ + Δ∇²Δ): the face distance's Hessian
-analytic, :func:`face_distance_hessian`, zero for an edge or vertex). The active set
-(penetrating nodes, closest features) is either recomputed at every evaluation (default)
-or frozen for a whole Newton solve
-(:meth:`NodeSurfaceContact.freeze`), which makes the energy smooth within the solve and
-avoids the 2-cycles Newton falls into when a node's closest feature flips between
-iterations; the run then re-solves until the set at the solution is the frozen one.
+the nodal quadrature of κ_p/2 ∫ π² dS over both surfaces of every pair. The inside
+test is the sign against the angle-weighted pseudo-normal of the closest feature (face,
+edge or vertex; Bærentzen & Aanæs 2005), which is exact for closed triangulations even
+where a pressed cell is no longer convex. Every evaluation measures each point afresh
+(:func:`find_active`), so the energy is continuously differentiable where the closest
+feature changes: the squared distance to a triangle is C¹ across its face, edge and
+vertex regions, and it is zero with a zero gradient where a point enters or leaves
+contact. Its Hessian is exact (:func:`smooth_tangents`): a face's κ A (∇Δ∇Δᵀ + Δ∇²Δ)
+(:func:`face_distance_hessian`), an edge's that of ½ min_τ |x − p_i − τ (p_j − p_i)|²
+with τ eliminated, a vertex's [I −I; −I I]. (The gradient still turns where the closest
+triangle changes inside the other cell, on the bisector of a convex edge: by the
+dihedral angle, times κ_p d, which is small at the penetrations a penalty allows.)
 """
 from __future__ import annotations
-
-from abc import abstractmethod
 
 import numpy as np
 from numba import njit
@@ -71,46 +69,21 @@ def closest_feature(x, a, b, c):
 
 
 @njit(cache=True)
-def _signed_distance_grad(p, feature, nrm, tpar, g):
-    """Δ and its gradient (4, 3) wrt (x, t0, t1, t2) for a fixed closest feature.
-
-    Face: Δ = n̂·(x − t0) with n̂ the triangle's own normal (exact, moves with it).
-    Edge / vertex: Δ = ν·(x − p*) with ν the feature's angle-weighted pseudo-normal and
-    p* = (1 − τ) p_i + τ p_j (τ the edge parameter) both frozen when the active set is
-    taken, so Δ is smooth (linear) while the set is fixed. Complex-safe."""
+def _face_distance_grad(p, g):
+    """Δ = n̂·(x − t0) of the point x = p[0] to the plane of the triangle p[1:4] (its own
+    normal n̂, moving with it) and its gradient (4, 3) wrt (x, t0, t1, t2). Complex-safe."""
     x, a, b, c = p[0], p[1], p[2], p[3]
-    for k in range(4):
-        for j in range(3):
-            g[k, j] = 0.0 * p[0, 0]
-    if feature == FACE:
-        n = np.cross(b - a, c - a)
-        nn = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-        nh = n / nn
-        d = x - a
-        dist = nh[0] * d[0] + nh[1] * d[1] + nh[2] * d[2]
-        # ∂Δ/∂x = n̂; ∂Δ/∂n = (I − n̂n̂ᵀ) d / |n|; n = (b − a) × (c − a)
-        q = (d - dist * nh) / nn
-        g[0] = nh
-        g[2] = np.cross(c - a, q)   # δb × (c − a) · q = δb · ((c − a) × q)
-        g[3] = np.cross(q, b - a)   # (b − a) × δc · q = δc · (q × (b − a))
-        g[1] = -nh - g[2] - g[3]
-        return dist
-    if feature >= VERT0:
-        i, j, tau = 1 + feature - VERT0, 1 + feature - VERT0, 0.0
-    elif feature == EDGE01:
-        i, j, tau = 1, 2, tpar
-    elif feature == EDGE12:
-        i, j, tau = 2, 3, tpar
-    else:
-        i, j, tau = 3, 1, tpar
-    d = x - ((1.0 - tau) * p[i] + tau * p[j])
-    dist = nrm[0] * d[0] + nrm[1] * d[1] + nrm[2] * d[2]
-    g[0] = nrm + 0.0 * p[0, 0]
-    if i == j:
-        g[i] = -nrm + 0.0 * p[0, 0]
-    else:
-        g[i] = -(1.0 - tau) * nrm + 0.0 * p[0, 0]
-        g[j] = -tau * nrm + 0.0 * p[0, 0]
+    n = np.cross(b - a, c - a)
+    nn = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    nh = n / nn
+    d = x - a
+    dist = nh[0] * d[0] + nh[1] * d[1] + nh[2] * d[2]
+    # ∂Δ/∂x = n̂; ∂Δ/∂n = (I − n̂n̂ᵀ) d / |n|; n = (b − a) × (c − a)
+    q = (d - dist * nh) / nn
+    g[0] = nh
+    g[2] = np.cross(c - a, q)   # δb × (c − a) · q = δb · ((c − a) × q)
+    g[3] = np.cross(q, b - a)   # (b − a) × δc · q = δc · (q × (b − a))
+    g[1] = -nh - g[2] - g[3]
     return dist
 
 
@@ -241,34 +214,33 @@ def _dist2(x, t0, t1, t2, px, py, pz):
 
 
 #: a point is left out of a bounded search (:func:`find_active_bounded`) only when its
-#: distance bound exceeds this (µm) besides the margin: a guard against round-off in the
+#: distance bound exceeds this (µm): a guard against round-off in the
 #: bound's arithmetic, far below any penetration the penalty resolves
 BOUND_SLACK = 1e-9
 
 
 @njit(cache=True)
-def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert, edge_of,
-                margin=0.0):
+def find_active(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert, edge_of):
     """For each slave point: closest candidate triangle, feature and sign; returns the
-    active ones (penetrating, or with margin > 0 closer than margin outside) as (point
-    index, triangle, feature, unit pseudo-normal, edge parameter). Ties within
+    active (penetrating) ones as (point index, triangle, feature, unit pseudo-normal,
+    edge parameter). Ties within
     :data:`TIE` are decided by the triangle order and by :func:`snap_feature`, not by
     round-off."""
     return find_active_bounded(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge,
-                               pseudo_vert, edge_of, margin, np.empty(0), np.empty(0))
+                               pseudo_vert, edge_of, np.empty(0), np.empty(0))
 
 
 @njit(cache=True)
 def find_active_bounded(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseudo_face, pseudo_edge, pseudo_vert,
-                        edge_of, margin, lower, moved):
+                        edge_of, lower, moved):
     """:func:`find_active`, skipping the points that cannot be active. ``lower`` (one per
     point, or empty: no skipping): a lower bound on each point's distance to its nearest
     candidate at the positions of the last search, where it was outside (−inf: unknown);
     ``moved`` (one per node): how far each node moved since. Point-triangle distance is
     1-Lipschitz in the point and in each corner (the triangle's points are convex
     combinations of its corners), so a point whose nodes and candidates' corners moved
-    at most δ is still farther than ``lower`` − 2δ from every candidate; above the
-    margin (and BOUND_SLACK) it is not searched and not active. The answer is the full
+    at most δ is still farther than ``lower`` − 2δ from every candidate; above
+    BOUND_SLACK it is not searched and not active. The answer is the full
     search's wherever the candidates hold each point's nearest point of the master
     surface, which the neighbour lists guarantee within their skin: the sign is then
     the surface's inside or outside, and a point outside gets inside only through the
@@ -315,7 +287,7 @@ def find_active_bounded(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseud
                 t = cand_tri[q]
                 d = max(d, moved[tris[t, 0]], moved[tris[t, 1]], moved[tris[t, 2]])
             lb = lower[k] - 2.0 * d * (1.0 + 1e-12)
-            if lb > margin + BOUND_SLACK:
+            if lb > BOUND_SLACK:
                 lower[k] = lb
                 continue
         for q in range(q0, q0 + nq):
@@ -379,7 +351,7 @@ def find_active_bounded(x, pts, wts, cand_ptr, cand_tri, tris, tris_local, pseud
         s = 1.0 if (xa - bp) @ nrm >= 0.0 else -1.0
         if bounded:  # its distance to the nearest candidate, when outside (0 inside)
             lower[k] = min(best, dists[j]) * (1.0 - 1e-12) if s > 0.0 else 0.0
-        if s < 0.0 or (margin > 0.0 and dists[j] < margin):
+        if s < 0.0:
             act_node[m], act_tri[m], act_feat[m] = k, bt, bf
             act_nrm[m] = nrm / np.sqrt(nrm @ nrm)
             if bf >= EDGE01 and bf <= EDGE20:
@@ -412,22 +384,13 @@ def unique_pairs(pairs: np.ndarray, return_inverse: bool = False):
     return (rows, inv) if return_inverse else rows
 
 
-def pseudo_normals(x: np.ndarray, tris: np.ndarray, topology=None):
-    """Angle-weighted pseudo-normals of a closed outward triangulation: per face, per
-    edge (sum of the two face normals) and per vertex (faces weighted by their angle at
-    the vertex). Returns (face (k,3), edge (n_edges,3), vertex (n,3), edge id of each
-    triangle's edges (k,3) ordered 01, 12, 20); ``topology`` = edge_topology(tris).
-    Vertex normals are indexed by the surface's local vertex ids (topology[3])."""
-    n_edges, edge_of, verts, local = topology if topology is not None else edge_topology(tris)
-    fn, en, vn = _pseudo_normals(x, tris, edge_of, local, n_edges, len(verts))
-    return fn, en, vn, edge_of
-
-
 @njit(cache=True)
 def _pseudo_normals(x, tris, edge_of, local, n_edges, n_verts):
-    """The kernel of :func:`pseudo_normals`: unit face normals; edge normals as the sum of
-    their faces' (triangle order); vertex normals as the angle-weighted sum (corner 0 of
-    every triangle, then corner 1, then 2)."""
+    """Angle-weighted pseudo-normals of closed outward triangulations ``tris`` (``edge_of``,
+    ``local``: each triangle's edge ids and vertex-local ids, :func:`edge_topology`): unit
+    face normals (k, 3); edge normals (n_edges, 3) as the sum of their faces' (triangle
+    order); vertex normals (n_verts, 3) as the angle-weighted sum (corner 0 of every
+    triangle, then corner 1, then 2)."""
     k = len(tris)
     fn = np.empty((k, 3))
     for t in range(k):
@@ -488,45 +451,6 @@ def _scatter_weighted(vals, kmap, m, we, blk, h):
                     vals[kmap[m, (3 * p + i) * 15 + 3 * q + j]] += wpq * h[3 * blk[p] + i, 3 * blk[q] + j]
 
 
-@njit(cache=True)
-def contact_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, r, want_grad,
-                        clip=True):
-    p = np.empty((4, 3))
-    g = np.empty((4, 3))
-    e = 0.0
-    for m in range(len(act_node)):
-        s = act_node[m]
-        a0, a1 = pts[s, 0], pts[s, 1]
-        w0, w1 = wts[s, 0], wts[s, 1]
-        t = act_tri[m]
-        _entry_points(x, pts, wts, tris, s, t, p)
-        dist = _signed_distance_grad(p, act_feat[m], act_nrm[m], act_t[m], g)
-        if clip and dist >= 0.0:
-            continue
-        A = areas[act_node[m]]
-        e += 0.5 * kappa * A * dist * dist
-        if want_grad:
-            c = kappa * A * dist
-            r[a0] += (c * w0) * g[0]
-            if w1 != 0.0:
-                r[a1] += (c * w1) * g[0]
-            for k in range(3):
-                r[tris[t, k]] += c * g[1 + k]
-    return e
-
-
-@njit(cache=True)
-def active_distances(x, pts, wts, tris, act_node, act_tri, act_feat, act_nrm, act_t):
-    """Signed distance Δ of every entry of an active set at x, with its features fixed."""
-    p = np.empty((4, 3))
-    g = np.empty((4, 3))
-    out = np.empty(len(act_node))
-    for m in range(len(act_node)):
-        _entry_points(x, pts, wts, tris, act_node[m], act_tri[m], p)
-        out[m] = _signed_distance_grad(p, act_feat[m], act_nrm[m], act_t[m], g)
-    return out
-
-
 @njit(cache=True, inline="always")
 def _cross_matrix(v, M):
     """M = [v]×, the matrix of u ↦ v × u."""
@@ -557,7 +481,7 @@ def face_distance_hessian(p, H, work):
     Q = −(Δ P + n̂ wᵀ + w n̂ᵀ)/|n|² (∂q/∂n; P = I − n̂n̂ᵀ, w = P(x − a)), the rows of x,
     b, c are n̂ = n/|n|, [e₂]× q and −[e₁]× q differentiated; a's row closes each column
     (translation invariance: the four gradients sum to zero). ``work``: (14, 3, 3)
-    scratch (no allocation in the loop of contact_tangent)."""
+    scratch (no allocation in the loop of smooth_tangents)."""
     x, a, b, c = p[0], p[1], p[2], p[3]
     P, Q, E1, E2, CB, Xq, T = work[0], work[1], work[2], work[3], work[4], work[5], work[6]
     PL, QA, QB, QC = work[7], work[8], work[9], work[10]
@@ -641,96 +565,6 @@ def _put(H, bi, bj, T, sign):
             H[3 * bi + r, 3 * bj + k] += sign * T[r, k]
 
 
-@njit(cache=True)
-def contact_tangent(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, kmap, clip=True,
-                    gauss_newton=False):
-    """Hessian of the active entries into ``vals``: the (12 x 12) one of κ A Δ²/2 over
-    (slave point, t0, t1, t2), κ A (∇Δ ∇Δᵀ + Δ ∇²Δ) with ∇²Δ = 0 for an edge or vertex
-    feature and :func:`face_distance_hessian` for a face, expanded onto the element
-    (a0, a1, t0, t1, t2) with the slave point's weights (kmap: (m, 15 * 15)).
-    ``gauss_newton``: κ A ∇Δ ∇Δᵀ only (positive semi-definite: the curvature term
-    κ A Δ ∇²Δ of a face whose normal turns is left out)."""
-    pr = np.empty((4, 3))
-    gr = np.empty((4, 3))
-    h = np.empty((12, 12))
-    hf = np.empty((12, 12))
-    work = np.empty((14, 3, 3))
-    we = np.empty(5)
-    blk = np.array([0, 0, 1, 2, 3])
-    for m in range(len(act_node)):
-        s = act_node[m]
-        we[0], we[1] = wts[s, 0], wts[s, 1]
-        we[2] = we[3] = we[4] = 1.0
-        _entry_points(x, pts, wts, tris, s, act_tri[m], pr)
-        A = areas[s]
-        # an edge or vertex feature's Δ = ν·(x − p*) is linear in the positions (ν and
-        # the edge parameter frozen): its Hessian is κ A ∇Δ ∇Δᵀ exactly
-        linear = gauss_newton or act_feat[m] != FACE
-        if linear:
-            dist = _signed_distance_grad(pr, act_feat[m], act_nrm[m], act_t[m], gr)
-            if clip and dist >= 0.0:
-                continue
-            for row in range(12):
-                for col in range(12):
-                    h[row, col] = kappa * A * gr[row // 3, row % 3] * gr[col // 3, col % 3]
-        else:  # a face: κ A (∇Δ ∇Δᵀ + Δ ∇²Δ), analytic
-            dist = _signed_distance_grad(pr, FACE, act_nrm[m], act_t[m], gr)
-            if clip and dist >= 0.0:
-                continue
-            face_distance_hessian(pr, hf, work)
-            for row in range(12):
-                for col in range(12):
-                    h[row, col] = kappa * A * (gr[row // 3, row % 3] * gr[col // 3, col % 3] + dist * hf[row, col])
-        _scatter_weighted(vals, kmap, m, we, blk, h)
-
-
-class _ActiveSetTerm(Term):
-    """Energy, gradient and tangent of a contact set (slave points against triangles):
-    ``_evaluation_set(x)`` gives (pts, wts, areas, tris, active node, triangle, feature,
-    normal, edge parameter, κ, clip), or None to evaluate ``self.terms`` one by one;
-    ``_kmap(set)`` the set's positions in the tangent's values."""
-
-    terms: list = []
-
-    @abstractmethod
-    def _evaluation_set(self, x):
-        """The set to evaluate at x (the tuple above), or None."""
-
-    @abstractmethod
-    def _kmap(self, st):
-        """The set's positions in the tangent's values ((m, 15 * 15))."""
-
-    def energy(self, x):
-        st = self._evaluation_set(x)
-        if st is None:
-            return sum(t.energy(x) for t in self.terms)
-        return contact_energy_grad(x, *st[:10], np.empty((0, 3)), False, st[10])
-
-    def add_residual(self, x, r):
-        st = self._evaluation_set(x)
-        if st is None:
-            return all([t.add_residual(x, r) for t in self.terms])
-        contact_energy_grad(x, *st[:10], r, True, st[10])
-        return True
-
-    def add_tangent(self, x, vals):
-        self._add_tangent(x, vals, False)
-
-    def add_tangent_psd(self, x, vals):
-        """The Gauss-Newton part κ A ∇Δ ∇Δᵀ of the tangent (positive semi-definite)."""
-        self._add_tangent(x, vals, True)
-
-    def _add_tangent(self, x, vals, gauss_newton: bool):
-        st = self._evaluation_set(x)
-        if st is None:
-            for t in self.terms:
-                t._add_tangent(x, vals, gauss_newton)
-            return
-        if len(st[4]) == 0:
-            return
-        contact_tangent(x, *st[:10], vals, self._kmap(st), st[10], gauss_newton)
-
-
 def _candidate_couplings(pts: np.ndarray, k: np.ndarray, cand_tris: np.ndarray) -> np.ndarray:
     """Node pairs of every (slave point pts[k[q]], triangle cand_tris[q]) candidate: the
     point's first node and the triangle's three among themselves, and an edge point's
@@ -743,235 +577,6 @@ def _candidate_couplings(pts: np.ndarray, k: np.ndarray, cand_tris: np.ndarray) 
         e = np.column_stack([pts[k[edge], 1], elems[edge]])  # (q', 5)
         pairs.append(np.column_stack([np.repeat(e[:, 0], 4), e[:, 1:].ravel()]))
     return np.concatenate(pairs)
-
-
-class NodeSurfaceContact(_ActiveSetTerm):
-    """Penalty contact of slave points (with tributary ``areas``) against surface ``tris``.
-
-    A slave point is a node (``nodes`` (n,)) or a point on an edge of the slave surface,
-    (1 − w) x_i + w x_j (``nodes`` (n, 2) with ``weights`` (n, 2) = (1 − w, w)): the
-    edge midpoints of a coarse surface catch an edge that passes through the other
-    cell's face with both its end nodes outside (:mod:`hpccell.cluster`'s
-    ``contact.quadrature = "edges"``). ``candidates``: for each point, the triangles it
-    may touch (CSR: ``cand_ptr``, ``cand_tri``), from the neighbour search. Both
-    directions of a cell pair are two instances. The pattern covers every candidate
-    (point nodes, triangle) coupling, so the active set may change freely within it.
-    """
-
-    name = "contact"
-    #: freezes of any instance so far (:class:`ContactBatch` rebuilds its arrays when it changes)
-    freezes = 0
-
-    def __init__(self, nodes, areas, tris, cand_ptr, cand_tri, penalty: float, topology=None, weights=None):
-        if penalty <= 0:
-            raise ValueError("contact penalty must be > 0")
-        nodes = np.asarray(nodes, dtype=np.int64)
-        if nodes.ndim == 1:
-            self.pts = np.ascontiguousarray(np.column_stack([nodes, nodes]))
-            self.wts = np.ascontiguousarray(np.column_stack([np.ones(len(nodes)), np.zeros(len(nodes))]))
-        else:
-            if weights is None or np.shape(weights) != nodes.shape or nodes.shape[1] != 2:
-                raise ValueError("contact slave points on edges need nodes (n, 2) and weights (n, 2)")
-            self.pts = np.ascontiguousarray(nodes)
-            self.wts = np.ascontiguousarray(weights, dtype=float)
-        self.nodes = self.pts[:, 0]  # the (first) node of each slave point
-        self.areas = np.asarray(areas, dtype=float)
-        self.tris = np.ascontiguousarray(tris, dtype=np.int64)
-        self.cand_ptr = np.asarray(cand_ptr, dtype=np.int64)
-        self.cand_tri = np.asarray(cand_tri, dtype=np.int64)
-        self.kappa = float(penalty)
-        self._active = None
-        self._frozen_kmap = None
-        self.frozen = False
-        self.unilateral = False
-        self._topology = topology if topology is not None else edge_topology(self.tris)
-        # the positions this term reads (its nodes and the other surface); caches compare
-        # only these, so a term costs O(its size), not O(all nodes), per check
-        self._dep = np.unique(np.concatenate([self.pts.ravel(), self.tris.ravel()]))
-        self._found = (None, None)  # (dependent positions, result) of the last search
-
-    def node_pairs(self):
-        k = np.repeat(np.arange(len(self.pts)), np.diff(self.cand_ptr))
-        return _candidate_couplings(self.pts, k, self.tris[self.cand_tri])
-
-    def bind(self, pattern):
-        self.pattern = pattern
-        self._frozen_kmap = None
-
-    def _find(self, x):
-        """Active set at x (cached for the last positions searched)."""
-        xd = x[self._dep]
-        last_x, last = self._found
-        if last_x is not None and np.array_equal(last_x, xd):
-            return last
-        fn, en, vn, edge_of = pseudo_normals(x, self.tris, self._topology)
-        found = find_active(x, self.pts, self.wts, self.cand_ptr, self.cand_tri, self.tris, self._topology[3],
-                            fn, en, vn, edge_of)
-        self._found = (xd, found)
-        return found
-
-    def freeze(self, x, margin: float | None = None) -> None:
-        """Take the active set at x and keep it until the next freeze.
-
-        ``margin=None``: the penetrating nodes, their closest features and pseudo-normals,
-        as bilateral penalty springs: within a Newton solve the contact energy is smooth
-        (no Macaulay kink, no feature flips). ``margin`` ≥ 0: every node closer than
-        ``margin`` outside (or inside) keeps its closest feature, and the penalty stays
-        unilateral (⟨−Δ⟩ on the frozen features): contact that starts within the solve is
-        felt, which a free cell pulled in by adhesion needs. Either way the run re-solves
-        when the set at the solution differs from the frozen one."""
-        if margin is None:
-            self._active = self._find(x)
-        else:
-            fn, en, vn, edge_of = pseudo_normals(x, self.tris, self._topology)
-            self._active = find_active(x, self.pts, self.wts, self.cand_ptr, self.cand_tri, self.tris,
-                                       self._topology[3], fn, en, vn, edge_of, float(margin))
-        self.frozen = True
-        self.unilateral = margin is not None
-        self._frozen_kmap = None  # built at the first tangent of this set
-        NodeSurfaceContact.freezes += 1
-
-    @property
-    def _clip(self) -> bool:
-        return not self.frozen or self.unilateral
-
-    def active_set_changed(self, x) -> bool:
-        """Whether the penetrating (node, triangle, feature) set at x differs from the
-        frozen one (for a unilateral set: from its entries that penetrate at x)."""
-        new = self._find(x)
-        old = self._active
-        if self.unilateral:
-            d = active_distances(x, self.pts, self.wts, self.tris, *old)
-            old = tuple(a[d < 0.0] for a in old)
-        return not (len(new[0]) == len(old[0]) and all(np.array_equal(a, b) for a, b in zip(new[:3], old[:3])))
-
-    def active(self, x):
-        if self.frozen:
-            return self._active
-        return self._find(x)
-
-    def _evaluation_set(self, x):
-        an, at, af, nr, tp = self.active(x)
-        return self.pts, self.wts, self.areas, self.tris, an, at, af, nr, tp, self.kappa, self._clip
-
-    def _kmap(self, st):
-        if self.frozen and self._frozen_kmap is not None:
-            return self._frozen_kmap
-        kmap = self.pattern.element_map(np.column_stack([st[0][st[4]], st[3][st[5]]]))
-        if self.frozen:
-            self._frozen_kmap = kmap
-        return kmap
-
-    def penetration(self, x) -> np.ndarray:
-        """Penetration π of every slave point (µm; 0 where not in contact), measured afresh."""
-        an, at, af, nr, tp = self._find(x)
-        out = np.zeros(len(self.pts))
-        g = np.empty((4, 3))
-        for m in range(len(an)):
-            s = an[m]
-            xs = self.wts[s, 0] * x[self.pts[s, 0]] + self.wts[s, 1] * x[self.pts[s, 1]]
-            p = np.vstack([xs, x[self.tris[at[m]]]])
-            out[an[m]] = -_signed_distance_grad(p, af[m], nr[m], tp[m], g)
-        return np.maximum(out, 0.0)
-
-
-class ContactBatch(_ActiveSetTerm):
-    """Many :class:`NodeSurfaceContact` terms (a cluster's directed cell pairs, one term
-    each) evaluated as one: while every term is frozen with the same penalty, their active
-    sets are concatenated once per freeze and energy, gradient and tangent are one compiled
-    loop over all entries, instead of one Python call per term (46,000 terms per
-    evaluation at 4,096 cells). The gradient and the tangent add the same values in the
-    same order as the terms one after another (bit for bit); the energy is one sum instead
-    of a sum of the terms' sums (round-off). Unfrozen terms are evaluated one by one.
-    The terms stay the run's handles for freezing and set checks."""
-
-    name = "contact"
-
-    def __init__(self, terms):
-        self.terms = list(terms)
-        self._epoch = None  # NodeSurfaceContact.freezes when the arrays were built
-        self._arrays = None  # the concatenated set, or None (evaluate term by term)
-        self._kmap_cache = None
-
-    def node_pairs(self):
-        """The terms' couplings (:meth:`NodeSurfaceContact.node_pairs`) for all of them in
-        one vectorised pass (the pattern does not depend on their order)."""
-        ts = [t for t in self.terms if len(t.cand_tri)]
-        if not ts:
-            return np.empty((0, 2), np.int64)
-        pts = np.concatenate([t.pts for t in ts])
-        n_tris = np.array([len(t.tris) for t in ts])
-        n_cand = np.array([len(t.cand_tri) for t in ts])
-        tris = np.concatenate([t.tris for t in ts])
-        per_point = np.concatenate([np.diff(t.cand_ptr) for t in ts])
-        k = np.repeat(np.arange(len(pts)), per_point)  # the slave point of every candidate
-        tri_off = np.repeat(np.cumsum(n_tris) - n_tris, n_cand)
-        cand = np.concatenate([t.cand_tri for t in ts]) + tri_off
-        return _candidate_couplings(pts, k, tris[cand])
-
-    def bind(self, pattern):
-        self.pattern = pattern
-        for t in self.terms:
-            t.bind(pattern)
-        self._kmap_cache = None
-
-    def _batch(self):
-        """The concatenated frozen sets (pts, wts, areas, tris, an, at, af, nr, tp, kappa,
-        clip), or None when a term is not frozen or the penalties differ."""
-        if self._epoch == NodeSurfaceContact.freezes and self._arrays is not None:
-            return self._arrays
-        self._epoch = NodeSurfaceContact.freezes
-        self._arrays, self._kmap_cache = None, None
-        ts = self.terms
-        if not ts or not all(t.frozen for t in ts) or len({(t.kappa, t._clip) for t in ts}) != 1:
-            return None
-        live = [t for t in ts if len(t._active[0])]
-        if not live:  # an empty set
-            live = ts[:1]
-        n_pts = np.cumsum([0] + [len(t.pts) for t in live])
-        n_tris = np.cumsum([0] + [len(t.tris) for t in live])
-        pts = np.concatenate([t.pts for t in live])
-        wts = np.concatenate([t.wts for t in live])
-        areas = np.concatenate([t.areas for t in live])
-        tris = np.concatenate([t.tris for t in live])
-        an = np.concatenate([t._active[0] + n_pts[k] for k, t in enumerate(live)])
-        at = np.concatenate([t._active[1] + n_tris[k] for k, t in enumerate(live)])
-        af, nr, tp = (np.concatenate([t._active[q] for t in live]) for q in (2, 3, 4))
-        self._arrays = (pts, wts, areas, tris, an, at, af, nr, tp, ts[0].kappa, ts[0]._clip)
-        return self._arrays
-
-    def _evaluation_set(self, x):
-        return self._batch()
-
-    def penetration(self, x) -> np.ndarray:
-        """Penetration of every term's slave points, measured afresh, term after term."""
-        return np.concatenate([t.penetration(x) for t in self.terms]) if self.terms else np.empty(0)
-
-    def _kmap(self, st):
-        if self._kmap_cache is None:
-            self._kmap_cache = self.pattern.element_map(np.column_stack([st[0][st[4]], st[3][st[5]]]))
-        return self._kmap_cache
-
-
-# -- the smooth formulation -----------------------------------------------------------------
-#
-# The frozen formulation above fixes each node's closest feature (and, for an edge or a
-# vertex, its pseudo-normal ν and edge parameter) for a whole Newton solve, and the run
-# re-solves until the set at the solution is the one it was solved with. The smooth one
-# measures every slave point against its closest point afresh at every evaluation, and
-# its energy is the penalty on the squared Euclidean distance to that point,
-#
-#     E = κ_p/2 Σ_a A_a d_a²   over the penetrating points (sign from the pseudo-normal),
-#
-# which is the same law (π = d) but a function that is continuously differentiable where
-# the closest feature changes: the squared distance to a triangle is C¹ across its face,
-# edge and vertex regions, and it is zero with a zero gradient where a point enters or
-# leaves contact. So one Newton solve sees one C¹ energy, with its exact Hessian; no set
-# is frozen and none is re-solved. (The gradient still turns where the closest triangle
-# changes inside the other cell, on the bisector of a convex edge: by the dihedral angle,
-# times κ_p d, which is small at the penetrations a penalty allows.) Optionally
-# (``contact.onset`` = δ > 0, :func:`onset_law`) the penalty starts C² instead: the same
-# force from π = δ on, a stiffness that rises from 0 at contact.
 
 
 @njit(cache=True)
@@ -990,30 +595,14 @@ def _closest_point(p, feature, tpar):
     return (1.0 - tpar) * p[i] + tpar * p[j], i, j, tpar
 
 
-@njit(cache=True, inline="always")
-def onset_law(pen, delta):
-    """(φ, φ', φ'') at the penetration π ≥ 0 of the penalty κ A φ(π) with a C² onset of
-    width δ > 0 (``contact.onset``): φ = π²/2 − δ²/12 from δ on (the chapter's law π = d:
-    the force κ A π, shifted in energy by a constant), and φ = 2π³/(3δ) − π⁴/(4δ²) below
-    it, where φ'' = s (4 − 3s), s = π/δ, rises from 0 at contact through 4/3 at 2δ/3 to 1
-    at δ. Energy, force and stiffness are continuous at 0 and at δ, and φ is convex
-    (docs/lifecycle.md#c2-onset)."""
-    if pen >= delta:
-        return 0.5 * pen * pen - delta * delta / 12.0, pen, 1.0
-    s = pen / delta
-    return pen * pen * s * (2.0 / 3.0 - 0.25 * s), pen * s * (2.0 - s), s * (4.0 - 3.0 * s)
-
-
 @njit(cache=True)
-def smooth_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, r, want_grad,
-                       onset=0.0):
-    """κ_p/2 Σ A d² over an active set of penetrating points (:func:`find_active` at x,
-    margin 0) and, with ``want_grad``, its gradient into r: a face's d is the plane
-    distance n̂·(x − t0) (its gradient as in :func:`_signed_distance_grad`), an edge's or
-    vertex's the distance to the closest point p*, whose gradient is κ A (x − p*) on the
-    slave point and −κ A (1 − τ)(x − p*), −κ A τ (x − p*) on the edge's ends (τ is optimal,
-    so its own variation does not enter). ``onset`` > 0: κ A φ(d) with :func:`onset_law`
-    instead of κ/2 A d² (the gradients scaled by φ'(d)/d)."""
+def smooth_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, r, want_grad):
+    """κ_p/2 Σ A d² over an active set of penetrating points (:func:`find_active` at x)
+    and, with ``want_grad``, its gradient into r: a face's d is the plane distance
+    n̂·(x − t0) (its gradient as in :func:`_face_distance_grad`), an edge's or vertex's the
+    distance to the closest point p*, whose gradient is κ A (x − p*) on the slave point
+    and −κ A (1 − τ)(x − p*), −κ A τ (x − p*) on the edge's ends (τ is optimal, so its own
+    variation does not enter)."""
     p = np.empty((4, 3))
     g = np.empty((4, 3))
     e = 0.0
@@ -1026,14 +615,9 @@ def smooth_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, ac
         A = areas[s]
         f = act_feat[m]
         if f == FACE:
-            dist = _signed_distance_grad(p, FACE, act_nrm[m], 0.0, g)
-            if onset > 0.0:  # dist = −π
-                ph, dph, _ = onset_law(-dist, onset)
-                e += kappa * A * ph
-                c = -kappa * A * dph
-            else:
-                e += 0.5 * kappa * A * dist * dist
-                c = kappa * A * dist
+            dist = _face_distance_grad(p, g)
+            e += 0.5 * kappa * A * dist * dist
+            c = kappa * A * dist
             if want_grad:
                 r[a0] += (c * w0) * g[0]
                 if w1 != 0.0:
@@ -1043,16 +627,9 @@ def smooth_energy_grad(x, pts, wts, areas, tris, act_node, act_tri, act_feat, ac
             continue
         ps, i, j, tau = _closest_point(p, f, act_t[m])
         d = p[0] - ps
-        if onset > 0.0:
-            pen = np.sqrt(d @ d)
-            ph, dph, _ = onset_law(pen, onset)
-            e += kappa * A * ph
-            scale = dph / pen if pen > 0.0 else 0.0
-        else:
-            e += 0.5 * kappa * A * (d @ d)
-            scale = 1.0
+        e += 0.5 * kappa * A * (d @ d)
         if want_grad:
-            c = (kappa * A * scale) * d if onset > 0.0 else kappa * A * d
+            c = kappa * A * d
             r[a0] += w0 * c
             if w1 != 0.0:
                 r[a1] += w1 * c
@@ -1088,16 +665,13 @@ def _edge_hessian(d, e, tau, h, psd):
 
 @njit(cache=True)
 def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, pvals, kmap,
-                    want_exact, want_psd, onset=0.0):
+                    want_exact, want_psd):
     """The Hessian of :func:`smooth_energy_grad`'s energy into ``vals`` (``want_exact``)
     and its positive semi-definite part into ``pvals`` (``want_psd``), each entry's
     (12 × 12) block over (slave point, t0, t1, t2) expanded onto the element (a0, a1, t0,
     t1, t2) with the slave point's weights (kmap: (m, 15 * 15)). A face: κ A (∇Δ∇Δᵀ +
     Δ ∇²Δ) exactly, κ A ∇Δ∇Δᵀ as its part; an edge: :func:`_edge_hessian`; a vertex:
-    κ A [I −I; −I I] (exact and semi-definite). ``onset`` > 0 (:func:`onset_law`): a face
-    κ A (φ'' ∇Δ∇Δᵀ − φ' ∇²Δ), its part κ A φ'' ∇Δ∇Δᵀ; an edge or a vertex, with
-    q = ½ d², κ A (φ'/d ∇²q + (φ'' − φ'/d) Jᵀ û ûᵀ J), û = (x − p*)/d, J = ∂(x − p*)/∂y,
-    whose second term is semi-definite (φ'' ≥ φ'/d) and in both."""
+    κ A [I −I; −I I] (exact and semi-definite)."""
     pr = np.empty((4, 3))
     gr = np.empty((4, 3))
     h = np.empty((12, 12))
@@ -1108,8 +682,6 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
     we = np.empty(5)
     blk = np.array([0, 0, 1, 2, 3])
     loc = np.empty(3, dtype=np.int64)
-    uu = np.zeros(3)
-    cj = np.empty(3)
     for m in range(len(act_node)):
         s = act_node[m]
         we[0], we[1] = wts[s, 0], wts[s, 1]
@@ -1122,13 +694,10 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
                 h[row, col] = 0.0
                 hp[row, col] = 0.0
         if f == FACE:
-            dist = _signed_distance_grad(pr, FACE, act_nrm[m], 0.0, gr)
+            dist = _face_distance_grad(pr, gr)
             if want_exact:
                 face_distance_hessian(pr, hf, work)
             c1, c2 = kA, kA * dist  # κ A (∇Δ∇Δᵀ + Δ ∇²Δ)
-            if onset > 0.0:
-                _, dph, ddph = onset_law(-dist, onset)
-                c1, c2 = kA * ddph, -kA * dph
             for row in range(12):
                 for col in range(12):
                     gg = c1 * gr[row // 3, row % 3] * gr[col // 3, col % 3]
@@ -1138,32 +707,15 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
         else:
             ps, i, j, tau = _closest_point(pr, f, act_t[m])
             d = pr[0] - ps
-            s1, s2 = 1.0, 0.0  # φ'/d and φ'' − φ'/d (1 and 0 for the law π²/2)
-            if onset > 0.0:
-                pen = np.sqrt(d @ d)
-                _, dph, ddph = onset_law(pen, onset)
-                s1 = dph / pen if pen > 0.0 else 0.0
-                s2 = ddph - s1 if pen > 0.0 else 0.0
-                for k in range(3):
-                    uu[k] = d[k] / pen if pen > 0.0 else 0.0
             if i == j:  # a vertex: ½|x − p_v|²
                 for k in range(3):
-                    h[k, k] = h[3 * i + k, 3 * i + k] = kA * s1
-                    h[k, 3 * i + k] = h[3 * i + k, k] = -kA * s1
-                if s2 != 0.0:
-                    for k in range(3):
-                        for q in range(3):
-                            v = kA * s2 * uu[k] * uu[q]
-                            h[k, q] += v
-                            h[3 * i + k, 3 * i + q] += v
-                            h[k, 3 * i + q] -= v
-                            h[3 * i + k, q] -= v
+                    h[k, k] = h[3 * i + k, 3 * i + k] = kA
+                    h[k, 3 * i + k] = h[3 * i + k, k] = -kA
                 for row in range(12):
                     for col in range(12):
                         hp[row, col] = h[row, col]
             else:
                 loc[0], loc[1], loc[2] = 0, i, j
-                cj[0], cj[1], cj[2] = 1.0, -(1.0 - tau), -tau
                 ev = pr[j] - pr[i]
                 for pass_ in range(2):
                     psd = pass_ == 1
@@ -1175,10 +727,7 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
                         for bj in range(3):
                             for k in range(3):
                                 for q in range(3):
-                                    v = h9[3 * bi + k, 3 * bj + q]
-                                    if onset > 0.0:
-                                        v = s1 * v + s2 * cj[bi] * cj[bj] * uu[k] * uu[q]
-                                    out[3 * loc[bi] + k, 3 * loc[bj] + q] = kA * v
+                                    out[3 * loc[bi] + k, 3 * loc[bj] + q] = kA * h9[3 * bi + k, 3 * bj + q]
         if want_exact:
             _scatter_weighted(vals, kmap, m, we, blk, h)
         if want_psd:
@@ -1186,7 +735,7 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
 
 
 class SmoothContact(Term):
-    """The smooth contact formulation (``contact.formulation = "smooth"``): slave points
+    """The cell-cell contact term (the module's penalty): slave points
     (``pts`` (n, 2) node pairs with ``wts`` (n, 2), tributary ``areas``) against master
     triangles ``tris`` (every master surface once, closed and outward), with each point's
     candidate triangles (CSR ``cand_ptr``, ``cand_tri``) and the surfaces' connectivity
@@ -1195,19 +744,13 @@ class SmoothContact(Term):
     compiled search finds each point's closest feature (:func:`find_active`, with the
     pseudo-normals of every master surface); its penetrating points carry κ_p/2 A d²
     (:func:`smooth_energy_grad`, :func:`smooth_tangents`). ``slave_cell``: the cell of
-    each point (any numbering; for measurements per cell). ``onset``: the width δ (µm) of
-    the penalty's C² onset (:func:`onset_law`; 0: κ_p/2 A d², C¹ where a point enters or
-    leaves contact)."""
+    each point (any numbering; for measurements per cell)."""
 
     name = "contact"
 
-    def __init__(self, pts, wts, areas, cand_ptr, cand_tri, tris, topology, penalty: float, slave_cell=None,
-                 onset: float = 0.0):
+    def __init__(self, pts, wts, areas, cand_ptr, cand_tri, tris, topology, penalty: float, slave_cell=None):
         if penalty <= 0:
             raise ValueError("contact penalty must be > 0")
-        if not onset >= 0.0:
-            raise ValueError(f"contact onset must be >= 0 µm, got {onset}")
-        self.onset = float(onset)
         self.pts = np.ascontiguousarray(pts, dtype=np.int64).reshape(-1, 2)
         self.wts = np.ascontiguousarray(wts, dtype=float).reshape(-1, 2)
         self.areas = np.ascontiguousarray(areas, dtype=float)
@@ -1224,38 +767,6 @@ class SmoothContact(Term):
         self._dep = np.unique(np.concatenate([self.pts.ravel(), self.tris.ravel()]))
         self._found = (None, None)
         self._kmap_cache = (None, None)
-
-    @classmethod
-    def from_terms(cls, terms, onset: float = 0.0):
-        """The points, candidates and master surfaces (each once) of
-        :class:`NodeSurfaceContact` terms, as one smooth term."""
-        ts = [t for t in terms if len(t.cand_tri)]
-        if not ts:
-            raise ValueError("smooth contact: no term with candidates")
-        if len({t.kappa for t in ts}) > 1:
-            raise ValueError("smooth contact: every pair needs the same penalty")
-        surf: dict = {}  # a master surface (its first node, size) -> its triangle offset
-        tris, edge_of, local, verts = [], [], [], []
-        n_tri = n_edge = 0
-        for t in ts:
-            key = (int(t.tris.min()), len(t.tris))
-            if key in surf:
-                continue
-            surf[key] = n_tri
-            ne, eo, vs, lo = t._topology
-            tris.append(t.tris)
-            edge_of.append(eo + n_edge)
-            local.append(lo + sum(len(v) for v in verts))
-            verts.append(vs)
-            n_tri += len(t.tris)
-            n_edge += ne
-        cand_ptr = np.zeros(sum(len(t.pts) for t in ts) + 1, np.int64)
-        np.cumsum(np.concatenate([np.diff(t.cand_ptr) for t in ts]), out=cand_ptr[1:])
-        cand_tri = np.concatenate([t.cand_tri + surf[(int(t.tris.min()), len(t.tris))] for t in ts])
-        return cls(np.concatenate([t.pts for t in ts]), np.concatenate([t.wts for t in ts]),
-                   np.concatenate([t.areas for t in ts]), cand_ptr, cand_tri, np.concatenate(tris),
-                   (n_edge, np.concatenate(edge_of), np.concatenate(verts), np.concatenate(local)), ts[0].kappa,
-                   onset=onset)
 
     def node_pairs(self):
         k = np.repeat(np.arange(len(self.pts)), np.diff(self.cand_ptr))
@@ -1282,7 +793,7 @@ class SmoothContact(Term):
             u = xd - last_x
             moved[self._dep] = np.sqrt(np.einsum("ij,ij->i", u, u))
         found = find_active_bounded(x, self.pts, self.wts, self.cand_ptr, self.cand_tri, self.tris, self.local,
-                                    fn, en, vn, self.edge_of, 0.0, self._lower, moved)
+                                    fn, en, vn, self.edge_of, self._lower, moved)
         self._found = (xd, found)
         return found
 
@@ -1299,12 +810,11 @@ class SmoothContact(Term):
         if not len(self.pts):
             return 0.0
         return smooth_energy_grad(x, self.pts, self.wts, self.areas, self.tris, *self.active(x), self.kappa,
-                                  np.empty((0, 3)), False, self.onset)
+                                  np.empty((0, 3)), False)
 
     def add_residual(self, x, r):
         if len(self.pts):
-            smooth_energy_grad(x, self.pts, self.wts, self.areas, self.tris, *self.active(x), self.kappa, r, True,
-                               self.onset)
+            smooth_energy_grad(x, self.pts, self.wts, self.areas, self.tris, *self.active(x), self.kappa, r, True)
         return True
 
     def _tangents(self, x, vals, pvals, exact, psd):
@@ -1314,7 +824,7 @@ class SmoothContact(Term):
         if not len(act[0]):
             return
         smooth_tangents(x, self.pts, self.wts, self.areas, self.tris, *act, self.kappa, vals, pvals, self._kmap(act),
-                        exact, psd, self.onset)
+                        exact, psd)
 
     def add_tangent(self, x, vals):
         self._tangents(x, vals, vals, True, False)
@@ -1336,7 +846,7 @@ class SmoothContact(Term):
             p[0] = self.wts[s, 0] * x[self.pts[s, 0]] + self.wts[s, 1] * x[self.pts[s, 1]]
             p[1:] = x[self.tris[at[m]]]
             if af[m] == FACE:
-                out[s] = -_signed_distance_grad(p, FACE, nr[m], 0.0, g)
+                out[s] = -_face_distance_grad(p, g)
             else:
                 ps = _closest_point(p, af[m], tp[m])[0]
                 out[s] = np.linalg.norm(p[0] - ps)
