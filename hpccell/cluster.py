@@ -25,7 +25,8 @@ from hpccell import mesh as meshmod
 from hpccell.analytic import young_poisson
 from hpccell.balance import Balancer
 from hpccell.cells import CellStore
-from hpccell.halo import ExtendedCells, GhostExchange, HaloCells, exchange_spheres, owner_pattern_extra, request_halo
+from hpccell.halo import ExtendedCells, GhostExchange, HaloCells, exchange_spheres, request_halo
+from hpccell.linsys import CellView
 from hpccell.interactions import build_interactions
 from hpccell.localsolve import RTOL as LOCAL_RTOL
 from hpccell.localsolve import hot_cells, region_state, solve_region
@@ -158,7 +159,7 @@ class ClusterRun(QuasiStaticRun):
         if self.exchange is not None:
             self.exchange.destroy()
         self.exchange = GhostExchange(self.layout, np.empty(0, np.int64)) if self.comm.size > 1 else None
-        self.problem = Problem(st.n_nodes, self.base_terms, self._constraints(0.0), node_offset=self.layout.start)
+        self.problem = Problem(st.n_nodes, self.base_terms, self._constraints(0.0))
         if self.solver is not None:
             self.solver.destroy()
         # Newton steps longer than contact.max_step are shortened (a Levenberg-Marquardt
@@ -167,7 +168,8 @@ class ClusterRun(QuasiStaticRun):
         # round-off (docs/parallel.md)
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=self.prefix, exchange=self.exchange,
                                       max_step=sc.contact.max_step, cells=st.node_ptr,
-                                      held_cells=self._held_cells(st))
+                                      held_cells=self._held_cells(st),
+                                      view=CellView.own(st.ids, st.node_ptr, self.comm.rank, self.layout.start))
         if self.max_watch_stops > 0:
             self.solver.watch(self._watch)
         self._last = None if x_last is None else (x_last, self._last[1])
@@ -329,55 +331,29 @@ class ClusterRun(QuasiStaticRun):
         xe = self.ext_positions(x)
         built = build_interactions(self.scene, self.ext, xe, mine, self.kappa_p, self._topology)
         self.contact_term, self.adhesions = built.contact_term, built.adhesions
-        batch = [self.contact_term] if self.contact_term is not None else []
-        self.problem.terms = self.base_terms + batch + self.adhesions
-        for t in self.problem.terms:
-            self.problem.counts.setdefault(t.name, {"energy": 0, "residual": 0, "tangent": 0})
+        self._terms = self.base_terms + ([self.contact_term] if self.contact_term is not None else []) + self.adhesions
 
     def _select_pairs(self, pairs: np.ndarray) -> np.ndarray:
         """Hook: the candidate pairs (global ids) that get terms; all of them."""
         return pairs
 
     def _rebuild_pattern(self) -> None:
-        """Collective. The pattern over own + ghost nodes, with the couplings other ranks
-        add into own rows; the ghost DOFs their owners prescribe; a new Jacobian."""
+        """Collective. The problem's terms over own + ghost nodes, the ghost DOFs their
+        owners prescribe, and the solver told (the cells' view for the two-level one)."""
         pb = self.problem
         n_own = self.store.n_nodes
-        # the old pattern's value arrays are refilled at the next Jacobian only, which
-        # the new pattern's replace: freed now, they do not overlap the new ones (a
-        # rebuild is the peak of a step's memory)
-        self.solver.release_values()
-        extra = None
-        if self.comm.size > 1:
-            extra = owner_pattern_extra(self.layout.mpi, self.layout, self._ghost_row_pairs())
         pb.n_own = n_own
-        pb.rebuild_pattern(n_nodes=self.ext.n_nodes, col_map=self.ext.col_map, extra=extra)
+        pb.set_terms(self._terms, n_nodes=self.ext.n_nodes)
         if self.exchange is not None:  # which ghost DOFs their owners prescribe
             mask = np.zeros((n_own, 3))
             mask.reshape(-1)[pb.fixed_dofs] = 1.0
             me = self.exchange.forward(mask)
             ghost_dofs = np.flatnonzero(me[n_own:].reshape(-1) > 0.5) + 3 * n_own
             pb.set_ghost_fixed(ghost_dofs)
-        self.solver.reset_pattern(self.exchange)
-
-    def _ghost_row_pairs(self) -> np.ndarray:
-        """The distinct (global row node, global column node) couplings of this rank's
-        terms in the rows of its ghost nodes (what their owners must hold), as one integer
-        key each while sorting. A function of its own: its temporaries (every term's node
-        pairs, twice) are gone before the new pattern is built."""
-        n_own = self.store.n_nodes
-        pairs = [t.node_pairs() for t in self.problem.terms]
-        pairs = np.concatenate(pairs) if pairs else np.empty((0, 2), np.int64)
-        g = np.arange(n_own, self.ext.n_nodes)
-        rows = np.concatenate([pairs[:, 0], pairs[:, 1], g])
-        cols = np.concatenate([pairs[:, 1], pairs[:, 0], g])
-        ghost = rows >= n_own
-        if not ghost.any():
-            return np.empty((0, 2), np.int64)
-        gr, gc = self.ext.col_map[rows[ghost]], self.ext.col_map[cols[ghost]]
-        width = int(gc.max()) + 1
-        key = np.unique(gr * width + gc)
-        return np.column_stack([key // width, key % width])
+        ext = self.ext
+        owners = np.concatenate([np.full(self.store.n_cells, self.comm.rank, np.int64), self.halo.owners])
+        view = CellView(ext.ids, ext.node_ptr, owners, ext.col_map, self.pairs, self.store.n_cells)
+        self.solver.reset_pattern(self.exchange, view)
 
     def _before_solve(self, x: np.ndarray, guess: np.ndarray) -> None:
         """Collective. The neighbour lists for a solve from ``guess`` (the step's predicted

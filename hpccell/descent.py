@@ -36,7 +36,7 @@ class DescentGuard:
         self.y = solver.x.duplicate()
         self.n_shifted = 0
         self.max_step = float(max_step)
-        krylov = solver.cells is not None and solver.snes.getKSP().getType() == PETSc.KSP.Type.PYTHON
+        krylov = solver.system.kind == "two-level"
         self.step_mode = "scale" if krylov else "shift"
         self.n_scaled = 0
         self.last_tau = 1e-3
@@ -55,6 +55,8 @@ class DescentGuard:
             Y.scale(self.max_step / longest)
             self.n_scaled += 1
             return True
+        if s.system.kind != "assembled":  # truncated CG returns descent directions: none to shift
+            return exact_rows
         A = s.A
         if self.shifted is None:
             self.shifted = A.duplicate(copy=False)

@@ -179,17 +179,20 @@ class GhostExchange:
     """Collective (construction, forward, reverse). Own DOFs plus ghost DOFs as one local
     array: ``forward`` fills the ghosts from their owners, ``reverse`` adds the ghost rows
     into the owners' rows. Both on a PETSc ghosted vector (VecGhostUpdate), in
-    begin/end halves. With no ghost on any rank both are copies."""
+    begin/end halves. With no ghost on any rank both are copies. ``width``: the numbers
+    per node (3: positions, DOF vectors; 18: a node's rows of the coarse space)."""
 
-    def __init__(self, layout, ghost_nodes: np.ndarray):
+    def __init__(self, layout, ghost_nodes: np.ndarray, width: int = 3):
         self.layout = layout
         self.n_own = layout.n_local
         self.n_ghost = len(ghost_nodes)
-        self.bytes_forward = 24 * self.n_ghost  # per forward exchange, received by this rank
+        self.ghost_nodes = np.asarray(ghost_nodes, dtype=np.int64)
+        self.width = int(width)
+        self.bytes_forward = 8 * self.width * self.n_ghost  # per forward exchange, received by this rank
         self.vec = PETSc.Vec().createGhost(np.asarray(ghost_nodes, dtype=PETSc.IntType),
-                                           size=(3 * layout.n_local, 3 * layout.n_global), bsize=3,
-                                           comm=layout.petsc_comm)
-        self._ext = np.empty((self.n_own + self.n_ghost, 3))
+                                           size=(self.width * layout.n_local, self.width * layout.n_global),
+                                           bsize=self.width, comm=layout.petsc_comm)
+        self._ext = np.empty((self.n_own + self.n_ghost, self.width))
         self.n_forward = 0  # exchanges so far (ghost positions in)
         self.n_reverse = 0  # (ghost rows out)
 
@@ -200,7 +203,7 @@ class GhostExchange:
         self.vec.ghostUpdateBegin(PETSc.InsertMode.INSERT_VALUES, PETSc.ScatterMode.FORWARD)
 
     def forward_end(self) -> np.ndarray:
-        """(n_own + n_ghost, 3) positions; valid until the next exchange."""
+        """(n_own + n_ghost, width) values; valid until the next exchange."""
         self.vec.ghostUpdateEnd(PETSc.InsertMode.INSERT_VALUES, PETSc.ScatterMode.FORWARD)
         with self.vec.localForm() as loc:
             self._ext.reshape(-1)[:] = loc.getArray(readonly=True)

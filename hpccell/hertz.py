@@ -67,9 +67,7 @@ class PlateStackRun(TwoCellRun):
         self.plates = Plates(surf, self._areas[surf], [(0, 0, -1), (0, 0, 1)], self._plate_points(0.0),
                              self.kappa_p)
         self.base_terms.append(self.plates)
-        self.problem.terms = self.base_terms + self.adhesions
-        self.problem.counts.setdefault(self.plates.name, {"energy": 0, "residual": 0, "tangent": 0})
-        self.problem.rebuild_pattern()
+        self.problem.set_terms(self.base_terms + self.adhesions)
         self.solver.reset_pattern()
         self._weights = st.reference_nodal_volumes()
 

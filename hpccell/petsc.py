@@ -15,9 +15,9 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc  # the CLI calls petsc4py.init(argv) before this import
 
+from numba import njit
+
 from hpccell.parallel import alltoall_rows
-from hpccell.sparsity import (nonzero_counts, nonzero_split, own_column_segments, scatter_add, search_sorted_rows,
-                              split_rows)
 
 MPI_DOUBLE = MPI.DOUBLE
 
@@ -141,56 +141,6 @@ class Layout:
         v.setUp()
         return v
 
-    def create_matrix(self, pattern) -> PETSc.Mat:
-        """Collective. An AIJ matrix with block size 3 on ``pattern``'s own rows (the first
-        ``n_local`` row nodes; ghost rows are added into their owners at assembly)."""
-        n = 3 * self.n_local
-        N = 3 * self.n_global
-        ensure_petsc_arrays(pattern, self.n_local)
-        A = PETSc.Mat().createAIJ(size=((n, N), (n, N)), bsize=3,
-                                  csr=(pattern.indptr_petsc, pattern.indices_petsc,
-                                       np.zeros(len(pattern.indices_petsc))),
-                                  comm=self.petsc_comm)
-        A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-        A.assemble()
-        return A
-
-    def set_matrix_values(self, A: PETSc.Mat, pattern, vals: np.ndarray) -> None:
-        """Collective. The own rows' values on the fixed pattern plus the ghost rows'
-        values other ranks computed for them, inserted and assembled.
-
-        The ghost rows travel by :class:`GhostRowPlan` and are added in a fixed order
-        (the owner's own values, then each sender's in rank order), not through PETSc's
-        assembly stash, which adds messages in their order of arrival: with three or more
-        ranks that made two runs differ in the last bits. With ghost rows, ``vals``' own
-        part is left holding the summed values (no copy)."""
-        ensure_petsc_arrays(pattern, self.n_local)
-        own = len(pattern.indices_petsc)
-        if self.mpi.size > 1:
-            plan = getattr(pattern, "ghost_plan", None)
-            if plan is None or plan.layout is not self:
-                plan = pattern.ghost_plan = GhostRowPlan(self, pattern)
-            # in place: the values are refilled from zero at every assembly
-            local = plan.add_into(vals[:own], vals[own:], inplace=True)
-        else:
-            local = vals[:own]
-        writer = _direct_writer(A, pattern)
-        if writer is not None:
-            writer.write(local)
-        else:
-            A.setValuesCSR(pattern.indptr_petsc, pattern.indices_petsc, local)
-        A.assemble()
-
-    def diagonal_csr(self, A: PETSc.Mat, pattern):
-        """(indptr, local columns, values) of A's own rows and own columns without a
-        copy, for a matrix filled by :meth:`set_matrix_values` on ``pattern`` through
-        :class:`DirectValues`; None otherwise (then ``getDiagonalBlock().getValuesCSR()``)."""
-        w = pattern.__dict__.get("_direct_writers", {}).get(A.handle)
-        if w is None or w.A.handle != A.handle:
-            return None
-        indptr, cols = w.diagonal_csr(pattern)
-        return indptr, cols, w.values_of_diagonal()
-
     def rigid_body_modes(self, x_local: np.ndarray) -> PETSc.NullSpace:
         """Collective. The six rigid-body modes at positions x (for GAMG's near-null space)."""
         c = self.create_vec()
@@ -198,320 +148,128 @@ class Layout:
         return PETSc.NullSpace().createRigidBody(c)
 
 
-class GhostRowPlan:
-    """Collective (construction, :meth:`add_into`). Where each ghost-row value of this
-    rank's pattern lands in its owner's CSR values: built once per pattern from the
-    (row, column) lists, then one Alltoallv of values per assembly."""
+class OwnerMatrix:
+    """Collective (construction, :meth:`fill`). The PETSc AIJ matrix of the rank's own
+    rows, assembled from the block values of its local nodes (:mod:`hpccell.assembly`):
+    the own rows' blocks as they are, the ghost rows' blocks (what this rank's pairs add
+    to other ranks' nodes) sent to their owners and added there in rank order
+    (deterministic, unlike PETSc's assembly stash, whose messages are added in their
+    order of arrival). Its structure is that of the local structure it was made for
+    (``pattern``, over local nodes whose global ids are ``col_map``), its values refilled
+    in place at each :meth:`fill` (the matrix's arrays are this object's:
+    MatCreate*AIJWithArrays), so a factorisation's symbolic part is reused while it
+    lives."""
 
-    def __init__(self, layout: "Layout", pattern):
+    def __init__(self, layout: "Layout", pattern, col_map: np.ndarray):
         mpi = layout.mpi
         self.layout = layout
-        rows = pattern.ghost_rows_petsc.ravel().astype(np.int64) if pattern.ghost_rows_petsc is not None else \
-            np.empty(0, np.int64)
-        cols = pattern.ghost_cols_petsc.ravel().astype(np.int64) if pattern.ghost_cols_petsc is not None else \
-            np.empty(0, np.int64)
-        starts = 3 * np.concatenate([[0], np.cumsum(layout.counts)])
-        owner = np.searchsorted(starts, rows, side="right") - 1
-        # the ghost values travel as their (row, column) pairs did: grouped by owner
-        pairs, self.order, self.send_counts, self.recv_counts = alltoall_rows(
-            mpi, np.column_stack([rows, cols]), owner, with_plan=True)
-        ip = pattern.indptr_petsc.astype(np.int64)
-        ix = pattern.indices_petsc  # PETSc's integers as they are (search_sorted_rows takes them)
-        # each coupling's column in its own row (the rows' columns are sorted)
-        r = pairs[:, 0] - 3 * layout.start
-        if len(r) and (r.min() < 0 or r.max() >= len(ip) - 1):
-            raise RuntimeError("a ghost-row coupling is not in its owner's rows")
-        pos = search_sorted_rows(ix, ip[r], ip[r + 1], np.ascontiguousarray(pairs[:, 1]))
-        if len(pos) and pos.min() < 0:
-            raise RuntimeError("a ghost-row coupling is not in its owner's pattern")
-        self.positions = pos
-        self._recv = np.empty(len(pairs))
+        n_own = layout.n_local
+        col_map = np.asarray(col_map, np.int64)
+        rows = np.repeat(np.arange(pattern.n), np.diff(pattern.ptr))
+        gc = col_map[pattern.cols]
+        ghost = rows >= n_own
+        self._own_q, self._ghost_q = np.flatnonzero(~ghost), np.flatnonzero(ghost)
+        starts = np.concatenate([[0], np.cumsum(layout.counts)])
+        owner = np.searchsorted(starts, col_map[rows[ghost]], side="right") - 1
+        got, self._order, self._send, self._recv = alltoall_rows(
+            mpi, np.column_stack([col_map[rows[ghost]], gc[ghost]]), owner, with_plan=True)
+        width = int(layout.n_global) + 1
+        own_keys = rows[~ghost] * width + gc[~ghost]
+        got_keys = (got[:, 0] - layout.start) * width + got[:, 1]
+        keys = np.unique(np.concatenate([own_keys, got_keys]))
+        self.rows, self.gcols = keys // width, keys % width
+        self._own_pos = np.searchsorted(keys, own_keys)
+        self._ghost_pos = np.searchsorted(keys, got_keys)
+        self.blocks = np.zeros((len(keys), 3, 3))
+        self._recv_vals = np.empty((len(got), 3, 3))
+        self._make()
 
-    def add_into(self, own_vals: np.ndarray, ghost_vals: np.ndarray, inplace: bool = False) -> np.ndarray:
-        """The own rows' values plus the ghost values other ranks computed for them (into
-        ``own_vals`` itself with ``inplace``: no copy of the matrix's values)."""
-        mpi = self.layout.mpi
-        send = np.ascontiguousarray(ghost_vals[self.order])
-        mpi.Alltoallv([send, (self.send_counts, None), MPI_DOUBLE],
-                      [self._recv, (self.recv_counts, None), MPI_DOUBLE])
-        out = own_vals if inplace else np.array(own_vals, dtype=float)
-        scatter_add(out, self.positions, self._recv)  # np.add.at's order, compiled
-        return out
-
-
-class DirectValues:
-    """Writes a pattern's own-row CSR values straight into an assembled (MPI)AIJ
-    matrix's value arrays (MatSeqAIJGetArray of the matrix, or of the diagonal and
-    off-diagonal parts of an MPIAIJ one): a copy of the values instead of
-    ``setValuesCSR``'s search of every entry's column, which took 0.2 s per assembly at
-    4,096 cells. The order is checked once per (matrix, pattern) by writing test values
-    and reading them back with ``getValuesCSR`` (:func:`_direct_writer`); a matrix of
-    another type or another order keeps ``setValuesCSR``."""
-
-    def __init__(self, A: PETSc.Mat, pattern):
-        lib = _libpetsc()
-        self.lib = lib
-        self.A = A
-        self._segments = None  # MPIAIJ: per own row, the own columns' segment
-        cols = np.asarray(pattern.indices_petsc)
-        if A.getType() == PETSc.Mat.Type.SEQAIJ:
-            self.parts = [A.handle]
-            self.masks = [None]
-            counts = [len(cols)]
-        else:  # MPIAIJ: the own-column entries in the diagonal part, the rest off it
-            c0, c1 = A.getOwnershipRangeColumn()
-            ip = np.asarray(pattern.indptr_petsc, dtype=np.int64)
-            lo, hi, own, contiguous = own_column_segments(ip, cols, c0, c1)
-            ad, ao = ctypes.c_void_p(), ctypes.c_void_p()
-            colmap = ctypes.c_void_p()
-            fn = lib.MatMPIAIJGetSeqAIJ
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-            fn.restype = ctypes.c_int
-            if fn(ctypes.c_void_p(A.handle), ctypes.byref(ad), ctypes.byref(ao), ctypes.byref(colmap)):
-                raise RuntimeError("MatMPIAIJGetSeqAIJ failed")
-            self.parts = [ad.value, ao.value]
-            self.masks = [own, ~own]
-            counts = [int(own.sum()), int((~own).sum())]
-            # the own columns of a sorted row are one segment [lo, hi) of it: one pass
-            # over the values fills both parts (split_rows) instead of two compresses
-            if contiguous:
-                self._segments = (ip, lo, hi)
-        total = int(A.getInfo(PETSc.Mat.InfoType.LOCAL)["nz_used"])
-        if total != len(cols):
-            raise ValueError("the matrix's nonzeros are not the pattern's")
-        if len(self.parts) == 2:
-            d = int(A.getDiagonalBlock().getInfo(PETSc.Mat.InfoType.LOCAL)["nz_used"])
-            if d != counts[0]:
-                raise ValueError("the diagonal part's nonzeros are not the pattern's own columns")
-        self.counts = counts
-        for name in ("MatSeqAIJGetArray", "MatSeqAIJRestoreArray", "MatSeqAIJGetArrayRead",
-                     "MatSeqAIJRestoreArrayRead"):
-            f = getattr(lib, name)
-            f.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
-            f.restype = ctypes.c_int
-
-    def diagonal_csr(self, pattern):
-        """(indptr, local columns) of the own rows' own-column part (the diagonal part),
-        computed once; with :meth:`values_of_diagonal`, what
-        :class:`hpccell.cellpc.CellBlocks` gathers its blocks from."""
-        if getattr(self, "_diag_structure", None) is None:
-            # PETSc's integers as they are (no int64 copy of the whole pattern: 18 MB at
-            # 244 cells on one rank, held as long as the pattern)
-            ip = np.asarray(pattern.indptr_petsc)
-            cols = np.asarray(pattern.indices_petsc)
-            if self.masks[0] is None:
-                self._diag_structure = (ip, cols)
-            else:
-                own = self.masks[0]
-                c0 = self.A.getOwnershipRangeColumn()[0]
-                kept = np.concatenate([[0], np.cumsum(own)])
-                self._diag_structure = (kept[ip], (cols[own] - c0).astype(cols.dtype, copy=False))
-        return self._diag_structure
-
-    def values_of_diagonal(self) -> np.ndarray:
-        """A read-only copy-free view of the diagonal part's values (the array the matrix
-        holds; valid until its next write)."""
-        handle, n = self.parts[0], self.counts[0]
-        ptr = ctypes.POINTER(ctypes.c_double)()
-        if n == 0:
-            return np.empty(0)
-        # the Read variants: GetArray/RestoreArray would raise the matrix's state, and
-        # every PC on it would set itself up again at its next apply
-        get, restore = self.lib.MatSeqAIJGetArrayRead, self.lib.MatSeqAIJRestoreArrayRead
-        if get(ctypes.c_void_p(handle), ctypes.byref(ptr)):
-            raise RuntimeError("MatSeqAIJGetArrayRead failed")
-        arr = np.ctypeslib.as_array(ptr, shape=(n,))
-        restore(ctypes.c_void_p(handle), ctypes.byref(ptr))
-        arr.flags.writeable = False
-        return arr
-
-    def write(self, local: np.ndarray) -> None:
-        if self._segments is not None and all(self.counts):
-            self._write_split(local)
-            return
-        for handle, mask, n in zip(self.parts, self.masks, self.counts):
-            if handle is None or n == 0:
-                continue
-            ptr = ctypes.POINTER(ctypes.c_double)()
-            if self.lib.MatSeqAIJGetArray(ctypes.c_void_p(handle), ctypes.byref(ptr)):
-                raise RuntimeError("MatSeqAIJGetArray failed")
-            try:
-                arr = np.ctypeslib.as_array(ptr, shape=(n,))
-                if mask is None:
-                    arr[:] = local
-                else:
-                    np.compress(mask, local, out=arr)
-            finally:
-                self.lib.MatSeqAIJRestoreArray(ctypes.c_void_p(handle), ctypes.byref(ptr))
-
-
-    def _write_split(self, local: np.ndarray) -> None:
-        ptrs = [ctypes.POINTER(ctypes.c_double)() for _ in self.parts]
-        got = []
-        try:
-            for handle, ptr in zip(self.parts, ptrs):
-                if self.lib.MatSeqAIJGetArray(ctypes.c_void_p(handle), ctypes.byref(ptr)):
-                    raise RuntimeError("MatSeqAIJGetArray failed")
-                got.append((handle, ptr))
-            a, b = (np.ctypeslib.as_array(ptr, shape=(n,)) for ptr, n in zip(ptrs, self.counts))
-            ip, lo, hi = self._segments
-            split_rows(local, ip, lo, hi, a, b)
-        finally:
-            for handle, ptr in got:
-                self.lib.MatSeqAIJRestoreArray(ctypes.c_void_p(handle), ctypes.byref(ptr))
-
-
-def _direct_writer(A: PETSc.Mat, pattern) -> DirectValues | None:
-    """Collective (on the first call per matrix and pattern). The matrix's
-    :class:`DirectValues`, checked by a write-and-read-back of test values on every rank
-    for the first matrix of its type, or None (then ``setValuesCSR``)."""
-    cache = pattern.__dict__.setdefault("_direct_writers", {})
-    key = A.handle
-    if key in cache:
-        return cache[key]
-    writer, ok = None, False
-    if PETSc.ScalarType == np.float64 and A.getType() in (PETSc.Mat.Type.SEQAIJ, PETSc.Mat.Type.MPIAIJ):
-        try:
-            writer = DirectValues(A, pattern)
-            ok = True
-        except (ValueError, RuntimeError, AttributeError):
-            writer = None
-    mpi = A.getComm().tompi4py()
-    ok = mpi.allreduce(ok, op=MPI.LAND)
-    if ok and A.getType() not in _DIRECT_VERIFIED:
-        # once per matrix type and process: the layout DirectValues assumes is PETSc's,
-        # not the pattern's (a probe per pattern rebuild cost 15 ms at 250 cells)
-        probe = np.arange(1, len(pattern.indices_petsc) + 1, dtype=float)
-        writer.write(probe)
-        A.assemble()
-        indptr, indices, back = A.getValuesCSR()
-        same = np.array_equal(indptr, pattern.indptr_petsc) and np.array_equal(indices, pattern.indices_petsc) \
-            and np.array_equal(back, probe)
-        ok = mpi.allreduce(same, op=MPI.LAND)
-        if ok:
-            _DIRECT_VERIFIED.add(A.getType())
-    cache[key] = writer if ok else None
-    return cache[key]
-
-
-#: matrix types whose in-place writes a probe has verified in this process
-_DIRECT_VERIFIED: set = set()
-
-
-def release_writers(pattern) -> None:
-    """Collective (where the pattern's matrices are destroyed, on every rank alike). The
-    handles the pattern's :class:`DirectValues` hold (those the Jacobian callback passed)
-    are destroyed here, explicitly: dropped with the pattern, each would be its matrix's
-    last reference, which petsc4py defers to a collective clean-up (two matrices per
-    pattern rebuild piled up)."""
-    cache = pattern.__dict__.pop("_direct_writers", {}) if pattern is not None else {}
-    for w in cache.values():
-        if w is not None:
-            w.A.destroy()
-
-
-class NonzeroCopy:
-    """A copy of a matrix filled by :meth:`Layout.set_matrix_values` without the entries
-    that are exactly zero (each row's diagonal kept), for the Krylov method's products
-    (docs/solvers.md#nonzero-products). The pattern holds every coupling the neighbour
-    lists allow, so that contacts may open and close within its lifetime, and most of
-    them are zero at any one state (63 % of the stored entries at 217 cells, 58 % at
-    930): a product with the copy is the same sum without its zero terms, at a quarter
-    of the time on the growing cluster. Made from the own rows' values in the pattern's
-    order (what :class:`DirectValues` writes), in one compiled pass
-    (:func:`hpccell.sparsity.nonzero_split`), as the two parts of an MPIAIJ matrix (or
-    one SeqAIJ) on arrays this object keeps and PETSc uses as they are; where the kept
-    entries are those of the last copy (no contact opened or closed), only their values
-    change, in place, instead of a new matrix being made. ``builds`` and ``reuses``
-    count both."""
-
-    #: headroom of the arrays over the entries kept when they were sized
-    HEADROOM = 1.25
-
-    def __init__(self, comm: PETSc.Comm):
-        self.comm = comm
-        self.mat = None
-        self._arrays = None  # (dptr, dcols, dvals, optr, ocols (global), ovals), with headroom
-        self._in_place = False  # whether PETSc's value arrays are ours (petsc4py kept them)
-        self.builds = 0
-        self.reuses = 0
-
-    def _sized(self, ip, cols, own_vals, r0, c0, c1) -> tuple:
-        n = len(ip) - 1
-        kd, ko = nonzero_counts(ip, cols, own_vals, r0, c0, c1)
-        nd = int(self.HEADROOM * kd) + 16
-        no = int(self.HEADROOM * ko) + 16
-        return (np.zeros(n + 1, dtype=IntType), np.full(nd, -1, dtype=IntType), np.empty(nd),
-                np.zeros(n + 1, dtype=IntType), np.full(no, -1, dtype=IntType), np.empty(no))
-
-    def update(self, like: PETSc.Mat, pattern, own_vals: np.ndarray) -> PETSc.Mat:
-        """Collective. The copy of ``like`` (sizes, ownership) whose own rows have the
-        values ``own_vals`` on ``pattern``'s own-row CSR (global columns)."""
-        ip = np.asarray(pattern.indptr_petsc)
-        cols = np.asarray(pattern.indices_petsc)
-        r0 = like.getOwnershipRange()[0]
-        c0, c1 = like.getOwnershipRangeColumn()
-        arrays = self._arrays
-        if arrays is None or len(arrays[0]) != len(ip):
-            arrays = self._sized(ip, cols, own_vals, r0, c0, c1)
-        nd, no, same = nonzero_split(ip, cols, own_vals, r0, c0, c1, *arrays)
-        if nd < 0:  # more entries than the arrays hold: sized anew
-            arrays = self._sized(ip, cols, own_vals, r0, c0, c1)
-            nd, no, same = nonzero_split(ip, cols, own_vals, r0, c0, c1, *arrays)
-        same = same and self._in_place and arrays is self._arrays
-        if self.comm.getSize() > 1:  # a new matrix is made on every rank or on none
-            same = bool(self.comm.tompi4py().allreduce(int(same), op=MPI.MIN))
-        self._arrays = arrays
-        if same:
-            self.reuses += 1
-            self.mat.assemble()  # the values changed in place: a new state for PETSc
-            return self.mat
-        if self.mat is not None:
-            self.mat.destroy()
-        dptr, dcols, dvals, optr, ocols, ovals = arrays
-        diag = (dptr, dcols[:nd], dvals[:nd])
-        if self.comm.getSize() > 1:
+    def _make(self) -> None:
+        """The AIJ arrays (on more than one rank the own columns' part and the others',
+        each row's columns sorted) and the matrix on them."""
+        layout = self.layout
+        n_own = layout.n_local
+        own = (self.gcols >= layout.start) & (self.gcols < layout.start + n_own)
+        parts = [(own, layout.start)] + ([(~own, 0)] if layout.mpi.size > 1 else [])
+        self._parts, arrays = [], []
+        for mask, offset in parts:
+            q = np.flatnonzero(mask)
+            bptr = np.zeros(n_own + 1, np.int64)
+            np.cumsum(np.bincount(self.rows[q], minlength=n_own), out=bptr[1:])
+            indptr = np.zeros(3 * n_own + 1, IntType)
+            np.cumsum(np.repeat(3 * np.diff(bptr), 3), out=indptr[1:])
+            cols = np.empty(indptr[-1], IntType)
+            _scalar_columns(bptr, self.gcols[q] - offset, indptr, cols)
+            vals = np.zeros(indptr[-1])
+            self._parts.append((q, bptr, vals))
+            arrays.append((indptr, cols, vals))
+        n, N = 3 * n_own, 3 * layout.n_global
+        if layout.mpi.size == 1:
+            self.mat = PETSc.Mat().createAIJWithArrays(((n, N), (n, N)), arrays[0], comm=layout.petsc_comm)
+        else:
             # PETSc renumbers the off-diagonal part's columns in place: it gets a copy
-            offd = (optr, ocols[:no].copy(), ovals[:no])
-            self.mat = PETSc.Mat().createAIJWithArrays(like.getSizes(), (diag, offd), comm=self.comm)
-        else:
-            self.mat = PETSc.Mat().createAIJWithArrays(like.getSizes(), diag, comm=self.comm)
-        # the values in place later only where PETSc's arrays are ours (petsc4py keeps
-        # the arrays it was given, converted only where their types differ)
+            offd = (arrays[1][0], arrays[1][1].copy(), arrays[1][2])
+            self.mat = PETSc.Mat().createAIJWithArrays(((n, N), (n, N)), (arrays[0], offd), comm=layout.petsc_comm)
+        self.mat.setBlockSize(3)  # (the WithArrays constructors take none; MUMPS' analysis reads it)
         kept = self.mat.getAttr("__csr__")
-        if kept is None:
-            self._in_place = False
-        elif self.comm.getSize() == 1:
-            self._in_place = np.shares_memory(kept[2], dvals) and kept[0] is dptr
-        else:
-            self._in_place = (np.shares_memory(kept[0][2], dvals) and np.shares_memory(kept[1][2], ovals)
-                              and kept[0][0] is dptr and kept[1][0] is optr)
-        self.builds += 1
-        return self.mat
+        values = [kept[2]] if layout.mpi.size == 1 else [kept[0][2], kept[1][2]] if kept is not None else []
+        if kept is None or not all(len(a[2]) == 0 or np.shares_memory(k, a[2]) for k, a in zip(values, arrays)):
+            raise RuntimeError("petsc4py copied the matrix's arrays: its values cannot be refilled in place")
+        self.mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        self.mat.assemble()
+
+    def fill(self, vals: np.ndarray) -> None:
+        """Collective. The own rows' values from the local block values ``vals`` (nnz, 3,
+        3) of the structure it was made for, plus the ghost rows' from their senders."""
+        mpi = self.layout.mpi
+        b = self.blocks
+        b[:] = 0.0
+        add_rows_at(b, self._own_pos, vals[self._own_q])
+        if mpi.size > 1:
+            send = np.ascontiguousarray(vals[self._ghost_q][self._order])
+            mpi.Alltoallv([send, (self._send * 9, None), MPI_DOUBLE],
+                          [self._recv_vals, (self._recv * 9, None), MPI_DOUBLE])
+            add_rows_at(b, self._ghost_pos, self._recv_vals)
+        for q, bptr, out in self._parts:
+            _scalar_values(bptr, b[q], out)
+        self.mat.assemble()
 
     def destroy(self) -> None:
-        if self.mat is not None:
-            self.mat.destroy()
-        self.mat = self._arrays = None
+        self.mat.destroy()
 
 
-def ensure_petsc_arrays(pattern, n_own: int | None = None) -> None:
-    """Cache PETSc-integer copies of a pattern's CSR arrays: the own rows (the first
-    ``n_own`` row nodes, all by default) as CSR, the ghost rows as (row, column) lists."""
-    if hasattr(pattern, "petsc_own") and pattern.petsc_own == n_own:
-        return
-    n = pattern.n_nodes if n_own is None else n_own
-    indptr, indices = pattern.rows_of(n)
-    pattern.indptr_petsc = indptr.astype(IntType)
-    pattern.indices_petsc = indices.astype(IntType, copy=False)  # a view where the types agree
-    if n < pattern.n_nodes:
-        rows = np.repeat(np.arange(3 * n, 3 * pattern.n_nodes), np.diff(pattern.indptr[3 * n:]))
-        dof = 3 * pattern.col_map[rows // 3] + rows % 3
-        pattern.ghost_rows_petsc = dof.astype(IntType).reshape(-1, 1)
-        pattern.ghost_cols_petsc = pattern.indices[len(indices):].astype(IntType).reshape(-1, 1)
-    else:
-        pattern.ghost_rows_petsc = pattern.ghost_cols_petsc = None
-    pattern.petsc_own = n_own
+@njit(cache=True)
+def add_rows_at(out, pos, vals):
+    """out[pos[t]] += vals[t], in order."""
+    for t in range(len(pos)):
+        B = out[pos[t]]
+        V = vals[t]
+        for i in range(3):
+            for j in range(3):
+                B[i, j] += V[i, j]
+
+
+@njit(cache=True)
+def _scalar_columns(bptr, bcols, indptr, cols):
+    for r in range(len(bptr) - 1):
+        deg = bptr[r + 1] - bptr[r]
+        for i in range(3):
+            p = indptr[3 * r + i]
+            for t in range(deg):
+                base = 3 * bcols[bptr[r] + t]
+                for j in range(3):
+                    cols[p + 3 * t + j] = base + j
+
+
+@njit(cache=True)
+def _scalar_values(bptr, blocks, out):
+    p = 0
+    for r in range(len(bptr) - 1):
+        for i in range(3):
+            for t in range(bptr[r], bptr[r + 1]):
+                for j in range(3):
+                    out[p] = blocks[t, i, j]
+                    p += 1
 
 
 @lru_cache(maxsize=1)

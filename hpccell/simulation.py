@@ -448,7 +448,7 @@ class CompressionRun(QuasiStaticRun):
         areas = st.reference_nodal_areas()[surf]
         self.plates = Plates(surf, areas, [(0, 0, -1), (0, 0, 1)], self._plate_points(0.0), self.kappa)
         terms.append(self.plates)
-        self.problem = Problem(st.n_nodes, terms, self._scene_constraints(st.X), node_offset=self.layout.start)
+        self.problem = Problem(st.n_nodes, terms, self._scene_constraints(st.X))
         self.solver = NonlinearSolver(self.problem, self.layout, prefix=prefix)
         self.records: list[StepRecord] = []
         self.quality = meshmod.quality(self.mesh.nodes, self.mesh.tets)

@@ -21,9 +21,9 @@ from mpi4py import MPI
 
 
 from hpccell.descent import DescentGuard
-from hpccell.petsc import (OWN_OPTIONS, PETSc, Layout, NonzeroCopy, ensure_petsc_arrays, OptionDefaults, event,
-                           get_lag_preconditioner, release_writers, set_direct_solver, set_function_domain_error,
-                           set_lag_preconditioner, snes_converged_default)
+from hpccell.linsys import AssembledSystem, CellView, TwoLevelSystem, wants_assembled
+from hpccell.petsc import (OWN_OPTIONS, PETSc, Layout, OptionDefaults, event, get_lag_preconditioner,
+                           set_function_domain_error, set_lag_preconditioner, snes_converged_default)
 from hpccell.problem import Problem
 
 _MPI_MAX = MPI.MAX
@@ -124,18 +124,20 @@ class EisenstatWalker:
 
 
 class NonlinearSolver:
-    """Owns the SNES, its KSP/PC and the Jacobian; ``problem`` supplies local physics.
+    """Owns the SNES, its KSP/PC and the Newton system (:mod:`hpccell.linsys`);
+    ``problem`` supplies local physics.
 
     Collective (construction and :meth:`solve`).
     """
 
     def __init__(self, problem: Problem, layout: Layout, prefix: str = "", near_null_space: bool = True,
                  exchange=None, max_step: float = np.inf, cells: np.ndarray | None = None,
-                 held_cells: np.ndarray | None = None):
+                 held_cells: np.ndarray | None = None, view: CellView | None = None):
         """``cells``: the own cells' node ranges (``node_ptr``, own-node numbering) of a
         problem made of cells; it makes the two-level cell-block preconditioner with
-        truncated CG the default linear solver (:mod:`hpccell.cellpc`). ``held_cells``:
-        a mask of those whose DOFs are all prescribed (:class:`hpccell.cellpc.CellLayout`)."""
+        truncated CG the default linear solver (:mod:`hpccell.cellpc`), on the cells of
+        ``view`` (the own cells alone by default). ``held_cells``: a mask of those whose
+        DOFs are all prescribed (:class:`hpccell.cellpc.CellLayout`)."""
         self.problem = problem
         self.layout = layout
         self.exchange = exchange  # hpccell.halo.GhostExchange when the problem has ghost nodes
@@ -144,9 +146,17 @@ class NonlinearSolver:
         self.defaults = OptionDefaults()  # the option defaults it put into the database
         self._destroyed = False
         _LIVE.add(self)
-        self._init_cells(cells, held_cells)
-        self._init_matrices(PETSc.Options(prefix))
-        self._init_snes(PETSc.Options(prefix), near_null_space)
+        opts = PETSc.Options(prefix)
+        self._init_modes(opts, cells is not None)
+        self.x = layout.create_vec()
+        self.r = layout.create_vec()
+        self._x_loc = np.empty((problem.n_nodes, 3))
+        self._r_loc = np.empty((problem.n_nodes, 3))
+        self._domain_error = False
+        self._energy_cache = None
+        self.system = self._make_system(cells, held_cells, view)
+        self.cells = getattr(self.system, "cells", None)
+        self._init_snes(opts, near_null_space)
         # the line search's precheck: a descent direction of bounded length (hpccell/descent.py)
         self.guard = DescentGuard(self, max_step)
 
@@ -155,59 +165,42 @@ class NonlinearSolver:
         """Newton directions replaced by a shifted solve so far."""
         return self.guard.n_shifted
 
-    def _init_cells(self, cells, held_cells=None) -> None:
-        """Collective. The two-level solver's cell layout and coarse space, for a problem
-        of cells whose blocks fit (else the direct solver)."""
-        self.cells = None
-        self.prolongation = None
-        self._nonzero = None  # matrix name -> [NonzeroCopy, up to date]
-        if cells is not None:
-            from hpccell import cellpc
-            largest = int(np.diff(cells).max()) if len(cells) > 1 else 0
-            if 3 * self.mpi.allreduce(largest, op=_MPI_MAX) > cellpc.MAX_BLOCK:
-                cells = None  # fine cells: dense blocks would not fit; the direct solver
-        if cells is not None:
-            self.cells = cellpc.CellLayout(cells, held_cells)
-            # the coarse space: each cell's rigid modes (docs/solvers.md#coarse-space)
-            self.prolongation = cellpc.Prolongation(self.cells, self.layout.petsc_comm)
-            self.krylov = cellpc.TruncatedCG()
-            self.blocks = None
-            # the Krylov products with copies of the matrices without their zero entries
-            # (-newton_nonzero_products, on by default; docs/solvers.md#nonzero-products),
-            # made on first use after each Jacobian
-            if PETSc.Options(self.prefix).getBool("newton_nonzero_products", True):
-                self._nonzero = {}
-                self.krylov.products = self._products
+    @property
+    def A(self) -> PETSc.Mat:
+        """The Newton matrix SNES holds (a shell for the two-level system)."""
+        return self.system.J
 
-    def _init_matrices(self, opts) -> None:
+    def _init_modes(self, opts, of_cells: bool) -> None:
         """The Newton matrix (the exact tangent, or its element-wise positive
-        semi-definite projection: -newton_tangent), the preconditioner's (a second one
-        when -newton_pc_tangent differs), the vectors."""
-        problem, layout, prefix, cells = self.problem, self.layout, self.prefix, self.cells
-        pat = problem.pattern
-        ensure_petsc_arrays(pat, layout.n_local)
-        self.vals = np.zeros(pat.nnz)
-        self._pattern = pat  # its matrices are written in place (release_writers on reset)
-        self.A = layout.create_matrix(pat)
+        semi-definite projection: -newton_tangent) and the preconditioner's
+        (-newton_pc_tangent; projected by default for the two-level solver)."""
         self.tangent_mode = opts.getString("newton_tangent", "exact")
         self._pc_tangent_set = opts.hasName("newton_pc_tangent")
-        self.pc_tangent = opts.getString("newton_pc_tangent", "projected" if cells is not None else "exact")
+        self.pc_tangent = opts.getString("newton_pc_tangent", "projected" if of_cells else "exact")
         for key, v in (("newton_tangent", self.tangent_mode), ("newton_pc_tangent", self.pc_tangent)):
             if v not in OWN_OPTIONS[key]:
-                raise ValueError(f"-{prefix}{key}: expected exact or projected, got {v!r}")
-        self.Pm = self.A.duplicate(copy=False) if self.pc_tangent != self.tangent_mode else None
-        self.pvals = np.zeros(pat.nnz) if self.Pm is not None else None
-        self.x = layout.create_vec()
-        self.r = layout.create_vec()
-        self._x_loc = np.empty((problem.n_nodes, 3))
-        self._r_loc = np.empty((problem.n_nodes, 3))
-        self._domain_error = False
-        self._energy_cache = None
+                raise ValueError(f"-{self.prefix}{key}: expected exact or projected, got {v!r}")
+
+    def _make_system(self, cells, held_cells, view):
+        """Collective. The two-level system for a problem of cells whose blocks fit and
+        whose options choose no other solver, else the assembled one."""
+        from hpccell import cellpc
+        if cells is not None:
+            largest = int(np.diff(cells).max()) if len(cells) > 1 else 0
+            if 3 * self.mpi.allreduce(largest, op=_MPI_MAX) > cellpc.MAX_BLOCK or wants_assembled(self.prefix):
+                cells = None  # fine cells (dense blocks would not fit), or a solver by option
+        if cells is None:
+            if not self._pc_tangent_set:
+                self.pc_tangent = self.tangent_mode
+            return AssembledSystem(self)
+        if view is None:
+            st = self.layout
+            view = CellView.own(np.arange(len(cells) - 1), cells, self.mpi.rank, st.start)
+        return TwoLevelSystem(self, cells, held_cells, view)
 
     def _init_snes(self, opts, near_null_space: bool) -> None:
         """Collective. SNES (newtonls, backtracking on the energy, the descent precheck),
-        its linear solver, Eisenstat-Walker, the preconditioner lag, the options; the
-        shifted solve's own KSP."""
+        its linear solver, Eisenstat-Walker, the preconditioner lag, the options."""
         layout, prefix = self.layout, self.prefix
         self.snes = PETSc.SNES().create(comm=layout.petsc_comm)
         self.snes.setOptionsPrefix(prefix)
@@ -215,56 +208,40 @@ class NonlinearSolver:
         self.snes.setTolerances(rtol=1e-10, atol=ATOL, stol=1e-12, max_it=40)
         self.snes.setObjective(self._objective)
         self.snes.setFunction(self._function, self.r)
-        self.snes.setJacobian(self._jacobian, self.A, self.Pm if self.Pm is not None else self.A)
+        self.snes.setJacobian(self._jacobian, self.system.J, self.system.P)
         # backtracking on the objective (energy); newtonls' default, made explicit
         if hasattr(self.snes, "getLineSearch"):  # petsc4py >= 3.19
             self.snes.getLineSearch().setType("bt")
         else:
             self.defaults.set(prefix, {"snes_linesearch_type": "bt"})
-        ksp = self.snes.getKSP()
-        self._configure_ksp(ksp)
+        self.system.configure(self.snes.getKSP())
+        two_level = self.system.kind == "two-level"
         # inexact Newton for the two-level solver (-newton_ksp_ew, on by default): the
         # linear tolerance follows the residual (Eisenstat-Walker, set per Newton
-        # iteration in _jacobian; PETSc's own -snes_ksp_ew is attached at SNES set-up to a
-        # KSP that a pattern rebuild replaces), and the last steps, below EW_FINISH times
-        # the absolute tolerance, are exact ones at cellpc.LINEAR_RTOL, so that rank
-        # counts end on the same converged state to round-off
+        # iteration in _jacobian), and the last steps, below EW_FINISH times the absolute
+        # tolerance, are exact ones at cellpc.LINEAR_RTOL, so that rank counts end on the
+        # same converged state to round-off
         self.ew = EisenstatWalker(EW_RTOL_MAX, opts.getReal("newton_ksp_ew_finish", EW_FINISH)) \
-            if self.cells is not None and opts.getBool("newton_ksp_ew", True) else None
+            if two_level and opts.getBool("newton_ksp_ew", True) else None
         # the preconditioner rebuilt at every PC_LAG-th Newton iteration of a solve
-        # (PETSc's -snes_lag_preconditioner, which overrides it; _jacobian then keeps the
-        # two-level solver's coarse space with the set-up it belongs to)
-        if self.cells is not None:
+        # (PETSc's -snes_lag_preconditioner, which overrides it)
+        if two_level:
             set_lag_preconditioner(self.snes, PC_LAG)
         self.pc_setups = 0
         self._near_null = near_null_space
         self.snes.setLineSearchPreCheck(self._precheck)  # DescentGuard.precheck, made in __init__
         self.snes.setFromOptions()
-        if self.Pm is not None and not self._pc_tangent_set and self.snes.getKSP().getType() != PETSc.KSP.Type.PYTHON:
-            # another linear solver chosen by option (e.g. the direct one): it solves with
-            # the preconditioner's matrix, which must then be the Newton matrix
-            self.Pm.destroy()
-            self.Pm, self.pvals, self.pc_tangent = None, None, self.tangent_mode
-            self.snes.setJacobian(self._jacobian, self.A, self.A)
+        if not two_level and self.system.Pm is not None and not self._pc_tangent_set \
+                and self.snes.getKSP().getType() != PETSc.KSP.Type.PYTHON:
+            self.system.drop_preconditioner_matrix()
+            self.pc_tangent = self.tangent_mode
+            self.snes.setJacobian(self._jacobian, self.system.J, self.system.J)
         self._line_energies: list[float] = []
-
-    def _configure_ksp(self, ksp: PETSc.KSP) -> None:
-        """The default linear solver on ksp: the two-level cell-block preconditioner with
-        truncated CG for a problem of cells, else the direct solver (options may change
-        either before setFromOptions)."""
-        set_direct_solver(ksp, self.defaults, self.mpi.size == 1)
-        if self.cells is not None:
-            from hpccell import cellpc
-            self.blocks = cellpc.configure_two_level(ksp, self.cells, self.prolongation, self.krylov, self.defaults)
-            self.blocks.source = lambda P: self.layout.diagonal_csr(P, self.problem.pattern)
 
     def linear_stats(self) -> dict:
         """Counts of the Krylov solver's exits and the cell blocks clamped (two-level
         solver only; empty otherwise)."""
-        if self.cells is None:
-            return {}
-        return {"krylov_exits": dict(self.krylov.exits),
-                "blocks_clamped": 0 if self.blocks is None else self.blocks.clamped}
+        return self.system.stats()
 
     # -- callbacks (collective) -------------------------------------------------------
     def _local(self, X: PETSc.Vec) -> np.ndarray:
@@ -306,105 +283,48 @@ class NonlinearSolver:
             set_function_domain_error(snes)
 
     def _jacobian(self, snes, X, J, P) -> None:
-        with _Event("Assembly"):
-            x = self._local(X)
-            if P != J and self.tangent_mode == "exact" and self.pc_tangent == "projected":
-                self.problem.tangents(x, self.vals, self.pvals)  # both in one pass
-            else:
-                self.problem.tangent(x, self.vals, psd=self.tangent_mode == "projected")
-                if P != J:
-                    self.problem.tangent(x, self.pvals, psd=self.pc_tangent == "projected")
-            self.layout.set_matrix_values(J, self.problem.pattern, self.vals)
-            if P != J:
-                self.layout.set_matrix_values(P, self.problem.pattern, self.pvals)
-        if self.cells is not None:
-            # a lagged iteration keeps the last set-up (blocks, coarse space and its
-            # factorisation: additive, B⁻¹ + P A_c⁻¹ Pᵀ stays SPD whatever the lag)
+        lagged = False
+        if self.system.kind == "two-level":
+            # a lagged iteration keeps the last preconditioner (cell blocks, coarse space
+            # and its factorisation: additive, B⁻¹ + Q A_c⁻¹ Qᵀ stays SPD whatever the lag)
             lag = get_lag_preconditioner(snes)
             lagged = self.pc_setups > 0 and (lag == -1 or (lag > 1 and snes.getIterationNumber() % lag != 0))
-            if not lagged:  # the coarse space: each cell's rigid modes at X
-                x_own = X.getArray(readonly=True).reshape(-1, 3)
-                self.cells.x = x_own
-                self.prolongation.update(x_own)
-                self.pc_setups += 1
-        if self._nonzero:
-            for entry in self._nonzero.values():
-                entry[1] = False
+        with _Event("Assembly"):
+            x = self._local(X)
+            self.system.fill(x, X.getArray(readonly=True).reshape(-1, 3), lagged)
+        if not lagged and self.system.kind == "two-level":
+            self.pc_setups += 1
         if self.ew is not None:
             self.ew.set_tolerance(snes)
-
-    def _products(self, M: PETSc.Mat) -> PETSc.Mat:
-        """Collective. The matrix the Krylov method multiplies by in M's place: the copy
-        of the Newton matrix (or of the preconditioner's) without its zero entries, made
-        from the values of the last Jacobian on first use (:class:`NonzeroCopy`)."""
-        if M.handle == self.A.handle:
-            key, vals = "A", self.vals
-        elif self.Pm is not None and M.handle == self.Pm.handle:
-            key, vals = "P", self.pvals
-        else:
-            return M
-        entry = self._nonzero.get(key)
-        if entry is None:
-            entry = self._nonzero[key] = [NonzeroCopy(self.layout.petsc_comm), False]
-        if not entry[1]:
-            entry[0].update(M, self._pattern, vals[:len(self._pattern.indices_petsc)])
-            entry[1] = True
-        return entry[0].mat
-
-    def nonzero_stats(self) -> dict:
-        """Copies without zeros made and refilled in place, per matrix (empty when off)."""
-        return {k: {"builds": e[0].builds, "reuses": e[0].reuses} for k, e in (self._nonzero or {}).items()}
 
     def _precheck(self, X, Y, *args) -> bool:
         self._line_energies = []  # the line search that follows evaluates E(X), then trials
         return self.guard.precheck(Y)
 
-    def release_values(self) -> None:
-        """Drop the tangents' value arrays before a pattern rebuild (:meth:`reset_pattern`
-        allocates them for the new pattern); no Jacobian may be evaluated in between."""
-        self.vals = self.pvals = None
-
-    def reset_pattern(self, exchange=None) -> None:
-        """Collective. A new Jacobian matrix for the problem's rebuilt pattern (and the
-        ghost exchange that goes with its ghost nodes, when they changed)."""
+    def reset_pattern(self, exchange=None, view: CellView | None = None) -> None:
+        """Collective. After the problem's terms changed (a list rebuild): the ghost
+        exchange that goes with its ghost nodes, when they changed, and the cells' view
+        (two-level); an assembled system makes matrices for the new structure."""
         if exchange is not None:
             self.exchange = exchange
         self._x_loc = np.empty((self.problem.n_nodes, 3))
         self._r_loc = np.empty((self.problem.n_nodes, 3))
-        pat = self.problem.pattern
-        ensure_petsc_arrays(pat, self.layout.n_local)
-        self.vals = np.zeros(pat.nnz)
-        release_writers(self._pattern)  # the old matrices' in-place writers (petsc.DirectValues)
-        self._drop_nonzero_copies()
-        self._pattern = pat
-        old = self.A
-        self.A = self.layout.create_matrix(pat)
-        old_p = self.Pm
-        if old_p is not None:
-            self.Pm = self.A.duplicate(copy=False)  # the same structure, a copy of it (not a rebuild)
-            self.pvals = np.zeros(pat.nnz)
-            old_p.destroy()
-        self.snes.setJacobian(self._jacobian, self.A, self.Pm if self.Pm is not None else self.A)
-        if self.cells is not None:  # a fresh two-level solver on the new pattern
-            ksp = PETSc.KSP().create(comm=self.layout.petsc_comm)
-            ksp.setOptionsPrefix(self.prefix)
-            self._configure_ksp(ksp)
-            ksp.setFromOptions()
-            old_ksp = self.snes.getKSP()
-            self.snes.setKSP(ksp)
-            old_ksp.destroy()
-            ksp.destroy()  # the SNES holds its reference
-        else:
-            self.snes.getKSP().reset()
+        if self.system.kind == "two-level":
+            if view is not None:
+                self.system.set_view(view)
+            self.guard.reset()
+            return
+        self.system.rebuild()
+        self.snes.setJacobian(self._jacobian, self.system.J, self.system.P)
+        self.snes.getKSP().reset()
         self.guard.reset()
-        old.destroy()
 
     # -- solve --------------------------------------------------------------------------
     def set_near_null_space(self, x_local: np.ndarray) -> None:
         """Collective. Rigid-body modes at x for GAMG (used only when the PC is gamg)."""
         pc = self.snes.getKSP().getPC()
-        if self._near_null and pc.getType() == "gamg":
-            self.A.setNearNullSpace(self.layout.rigid_body_modes(x_local))
+        if self._near_null and self.system.kind == "assembled" and pc.getType() == "gamg":
+            self.system.J.setNearNullSpace(self.layout.rigid_body_modes(x_local))
 
     def watch(self, stale) -> None:
         """Collective. Check ``stale(x)`` (collective, x the own positions (n, 3), the same
@@ -489,30 +409,21 @@ class NonlinearSolver:
         _LIVE.discard(self)
         if getattr(self, "defaults", None) is not None:
             self.defaults.release()
-        release_writers(getattr(self, "_pattern", None))
-        if getattr(self, "prolongation", None) is not None:
-            self.prolongation.destroy()
-        self._drop_nonzero_copies()
         # (getattr: also a solver whose construction failed half-way)
         if getattr(self, "guard", None) is not None:
             self.guard.destroy()
-        for name in ("snes", "A", "Pm", "x", "r"):
+        for name in ("snes", "x", "r"):
             obj = getattr(self, name, None)
             if obj is not None:
                 obj.destroy()
+        if getattr(self, "system", None) is not None:
+            self.system.destroy()
         # a destroyed SNES keeps its callbacks (bound methods: a reference cycle), so drop
         # every large attribute now (docs/incidents.md#solver-cycle)
-        for name in ("problem", "layout", "exchange", "cells", "prolongation", "krylov", "blocks", "vals",
-                     "pvals", "_pattern", "_x_loc", "_r_loc", "_energy_cache", "_stale", "snes", "guard", "A", "Pm",
-                     "x", "r", "_nonzero"):
+        for name in ("problem", "layout", "exchange", "cells", "system", "_x_loc", "_r_loc", "_energy_cache",
+                     "_stale", "snes", "guard", "x", "r"):
             if name in self.__dict__:
                 setattr(self, name, None)
-
-    def _drop_nonzero_copies(self) -> None:
-        """Collective. The copies without zeros (a pattern rebuild or the end)."""
-        for entry in (getattr(self, "_nonzero", None) or {}).values():
-            entry[0].destroy()
-            entry[1] = False
 
 
 class _Event:

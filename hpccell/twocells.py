@@ -149,6 +149,6 @@ class TwoCellRun(ClusterRun):
                 "newton_its": int(sum(r.newton_its for r in self.records)),
                 "step_cuts": int(sum(r.cuts for r in self.records)),
                 "neighbour_list_builds": self.list_builds,
-                "pattern_builds": self.problem.pattern_builds, "search_s": self.search_time,
+                "structure_builds": self.problem.structure_builds, "search_s": self.search_time,
                 "skin_resolves": self.skin_resolves,
                 "wall_s": self.records[-1].wall if self.records else 0.0}

@@ -3,10 +3,10 @@
 
 (a) the elastic residual + tangent kernel: ``NeoHookeanGrowth.add_residual_tangent``
     (numba ``residual_tangent_kernel``), which adds the residual into r (n, 3) and the
-    tangent straight into the CSR values array through the precomputed element map;
-(b) assembly of a reused pattern into PETSc: ``Layout.set_matrix_values`` (one
-    ``MatSetValuesCSR`` + ``MatAssemblyBegin/End``) on a matrix created once with
-    ``Layout.create_matrix``.
+    tangent straight into the block values (nnz, 3, 3) through the precomputed block map
+    (:mod:`hpccell.assembly`);
+(b) assembly into PETSc: ``OwnerMatrix.fill`` (the blocks into the scalar AIJ arrays the
+    matrix holds, in place, + ``MatAssemblyBegin/End``) on a matrix created once.
 
 A plain-numpy (einsum + bincount) residual + tangent is timed beside the numba kernel on
 the smaller meshes as a reference, and checked against it. Meshes are
@@ -38,10 +38,11 @@ petsc4py.init(sys.argv)  # before hpccell.petsc is imported (PETSc options such 
 import numpy as np  # noqa: E402
 from petsc4py import PETSc  # noqa: E402
 
+from hpccell import assembly as asm  # noqa: E402
 from hpccell import mesh as meshmod  # noqa: E402
-from hpccell.petsc import Layout, ensure_petsc_arrays  # noqa: E402
+from hpccell.petsc import Layout, OwnerMatrix  # noqa: E402
+from hpccell.physics.base import Maps  # noqa: E402
 from hpccell.physics.elastic import NeoHookeanGrowth  # noqa: E402
-from hpccell.sparsity import Pattern  # noqa: E402
 from _benchlib import machine  # noqa: E402
 
 #: targets the kernels are held to (one core)
@@ -52,10 +53,11 @@ RADIUS = 8.44  # µm
 
 
 # -- the numpy reference --------------------------------------------------------------------
-def numpy_residual_tangent(x, tets, G, vol, g, lam, mu, r, vals, kmap):
+def numpy_residual_tangent(x, tets, G, vol, g, lam, mu, r, vals, bmap):
     """Residual + tangent with einsum (same formulas as elastic.py's docstring).
 
-    Adds into r (n, 3) and vals (nnz,); returns the number of tets with J <= 0.
+    Adds into r (n, 3) and the blocks vals (nnz, 3, 3) at the block map bmap (m, 16);
+    returns the number of tets with J <= 0.
     """
     n = r.shape[0]
     Gd = G / g[:, None, None]  # (m, 4, 3)
@@ -81,7 +83,10 @@ def numpy_residual_tangent(x, tets, G, vol, g, lam, mu, r, vals, kmap):
          + c3[:, None, None, None, None] * np.einsum("mai,mbj->maibj", B, B))
     eye = np.eye(3)
     K += (c1[:, None, None] * gg)[:, :, None, :, None] * eye[None, None, :, None, :]
-    vals += np.bincount(kmap.ravel(), weights=K.reshape(-1), minlength=len(vals))
+    blocks = K.transpose(0, 1, 3, 2, 4).reshape(-1, 9)  # (m, a, b, i, j): block (a, b) row-major
+    flat = vals.reshape(-1, 9)
+    for c in range(9):
+        flat[:, c] += np.bincount(bmap.ravel(), weights=blocks[:, c], minlength=len(flat))
     return 0
 
 
@@ -137,16 +142,16 @@ def bench_size(target: float, args) -> dict:
     el = NeoHookeanGrowth(X, tets, LAM, MU)
     el.set_growth(np.full(m, 1.02))  # exercise the growth scaling too
     t0 = time.perf_counter()
-    pattern = Pattern(n, el.node_pairs())
-    el.bind(pattern)
+    pattern, _ = asm.union(n, [el.elements()])
+    maps = Maps(pattern.block_map(el.elements()), np.empty(0, np.int64))
     t_pattern = time.perf_counter() - t0
     x = deformed_state(X)
     r_arr = np.zeros((n, 3))
-    vals = np.zeros(pattern.nnz)
+    vals = np.zeros((pattern.nnz, 3, 3))
 
     # (a) numba residual + tangent (vals accumulate across calls: harmless for timing)
     def rt():
-        if not el.add_residual_tangent(x, r_arr, vals):
+        if not el.add_residual_tangent(x, r_arr, vals, maps):
             raise RuntimeError("benchmark state left the domain")
 
     t_rt = timeit(rt, args.repeats, args.min_time)
@@ -162,7 +167,7 @@ def bench_size(target: float, args) -> dict:
     zero()
     rt()
     row = {"target_tets": target, "surface_level": s, "layers": r, "nodes": n, "tets": m, "dofs": 3 * n,
-           "nnz": int(pattern.nnz), "nnz_per_tet": pattern.nnz / m, "mesh_build_s": t_mesh,
+           "nnz": 9 * int(pattern.nnz), "nnz_per_tet": 9 * pattern.nnz / m, "mesh_build_s": t_mesh,
            "pattern_and_element_map_s": t_pattern,
            "residual_tangent_us_per_tet": t_rt["best_s"] / m * 1e6,
            "residual_tangent_median_us_per_tet": t_rt["median_s"] / m * 1e6,
@@ -172,57 +177,61 @@ def bench_size(target: float, args) -> dict:
     # the numpy reference (and a check that both agree)
     if m <= args.numpy_max_tets:
         r_np = np.zeros((n, 3))
-        v_np = np.zeros(pattern.nnz)
-        numpy_residual_tangent(x, el.tets, el.G, el.vol, el.g, el.lam, el.mu, r_np, v_np, el.kmap)
+        v_np = np.zeros((pattern.nnz, 3, 3))
+        numpy_residual_tangent(x, el.tets, el.G, el.vol, el.g, el.lam, el.mu, r_np, v_np, maps.bmap)
         row["numpy_max_rel_diff"] = float(max(np.abs(r_np - r_arr).max() / np.abs(r_arr).max(),
                                               np.abs(v_np - vals).max() / np.abs(vals).max()))
         r2 = np.zeros((n, 3))
-        v2 = np.zeros(pattern.nnz)
+        v2 = np.zeros((pattern.nnz, 3, 3))
 
         def rt_np():
-            numpy_residual_tangent(x, el.tets, el.G, el.vol, el.g, el.lam, el.mu, r2, v2, el.kmap)
+            numpy_residual_tangent(x, el.tets, el.G, el.vol, el.g, el.lam, el.mu, r2, v2, maps.bmap)
 
         t_np = timeit(rt_np, max(3, args.repeats // 2), args.min_time)
         row["numpy_residual_tangent_us_per_tet"] = t_np["best_s"] / m * 1e6
         row["numpy_residual_tangent_median_us_per_tet"] = t_np["median_s"] / m * 1e6
         row["numpy_timing"] = t_np
 
-    # (b) assembly into PETSc on the reused pattern
+    # (b) assembly into PETSc on the reused structure
     layout = Layout(PETSc.COMM_SELF, n)
-    ensure_petsc_arrays(pattern)
     t0 = time.perf_counter()
-    A = layout.create_matrix(pattern)
+    A = OwnerMatrix(layout, pattern, np.arange(n))
     t_create = time.perf_counter() - t0
 
-    def asm():
-        layout.set_matrix_values(A, pattern, vals)
+    def fill():
+        A.fill(vals)
 
-    t_asm = timeit(asm, args.repeats, args.min_time)
-    # the two halves of set_matrix_values, separately
-    ip, ix = pattern.indptr_petsc, pattern.indices_petsc
-
-    def set_only():
-        A.setValuesCSR(ip, ix, vals)
-
-    t_set = timeit(set_only, args.repeats, args.min_time)
-    A.assemble()
+    t_asm = timeit(fill, args.repeats, args.min_time)
+    # the two halves of fill, separately: the blocks into the AIJ arrays, and the assembly
+    t_set = timeit(lambda: [asm_values(A, vals)], args.repeats, args.min_time)
 
     def assemble_only():
-        A.assemblyBegin()
-        A.assemblyEnd()
+        A.mat.assemblyBegin()
+        A.mat.assemblyEnd()
 
     t_ass = timeit(assemble_only, args.repeats, args.min_time)
-    # check: the PETSc matrix holds exactly vals
-    ai, aj, av = A.getValuesCSR()
-    row["assembly_exact"] = bool(np.array_equal(ai, ip) and np.array_equal(aj, ix) and np.array_equal(av, vals))
+    # check: the PETSc matrix holds exactly the blocks
+    fill()
+    ai, aj, av = A.mat.getValuesCSR()
+    ip, ix, v = asm.scalar_csr(pattern, vals, n, 3 * np.arange(n))
+    row["assembly_exact"] = bool(np.array_equal(ai, ip) and np.array_equal(aj, ix) and np.array_equal(av, v))
     A.destroy()
     row.update({"create_matrix_s": t_create,
                 "assembly_us_per_tet": t_asm["best_s"] / m * 1e6,
                 "assembly_median_us_per_tet": t_asm["median_s"] / m * 1e6,
-                "set_values_csr_us_per_tet": t_set["best_s"] / m * 1e6,
+                "fill_values_us_per_tet": t_set["best_s"] / m * 1e6,
                 "assembly_begin_end_us_per_tet": t_ass["best_s"] / m * 1e6,
                 "assembly_timing": t_asm})
     return row
+
+
+def asm_values(A: OwnerMatrix, vals) -> None:
+    """OwnerMatrix.fill without the assembly: the own blocks into the AIJ arrays."""
+    from hpccell.petsc import _scalar_values, add_rows_at
+    A.blocks[:] = 0.0
+    add_rows_at(A.blocks, A._own_pos, vals[A._own_q])
+    for q, bptr, out in A._parts:
+        _scalar_values(bptr, A.blocks[q], out)
 
 
 def fmt(v, w=8, p=3):
@@ -253,9 +262,9 @@ def main(argv=None) -> int:
         print(f"  {rows[-1]['tets']:>8d} tets done", file=sys.stderr, flush=True)
 
     hdr = (f"{'s':>2} {'r':>3} {'nodes':>7} {'tets':>8} {'nnz/tet':>7} | {'res+tan':>8} {'(med)':>7} {'numpy':>8} "
-           f"{'speedup':>7} | {'assembly':>8} {'(med)':>7} {'setCSR':>8} {'asmB/E':>8} | {'zero':>6}")
+           f"{'speedup':>7} | {'assembly':>8} {'(med)':>7} {'to AIJ':>8} {'asmB/E':>8} | {'zero':>6}")
     print("µs per tet (best of repeats, (med) = median; one core). res+tan = NeoHookeanGrowth.add_residual_tangent,")
-    print("assembly = Layout.set_matrix_values (setValuesCSR + assemble) on a reused pattern.")
+    print("assembly = OwnerMatrix.fill (the blocks into the AIJ arrays in place + assemble) on a reused structure.")
     print(f"targets: residual+tangent <= {TARGET_RT_US} µs/tet, assembly <= {TARGET_ASM_US} µs/tet")
     print(hdr)
     print("-" * len(hdr))
@@ -266,7 +275,7 @@ def main(argv=None) -> int:
               f"{fmt(rw['residual_tangent_us_per_tet'])} {fmt(rw['residual_tangent_median_us_per_tet'], 7)} "
               f"{fmt(npv)} {fmt(sp, 7, 1)} | "
               f"{fmt(rw['assembly_us_per_tet'])} {fmt(rw['assembly_median_us_per_tet'], 7)} "
-              f"{fmt(rw['set_values_csr_us_per_tet'])} "
+              f"{fmt(rw['fill_values_us_per_tet'])} "
               f"{fmt(rw['assembly_begin_end_us_per_tet'])} | {fmt(rw['zero_arrays_us_per_tet'], 6)}")
     big = rows[-1]
     ok_rt = big["residual_tangent_us_per_tet"] <= TARGET_RT_US

@@ -53,17 +53,18 @@ sys.path.insert(0, str(HERE.parent))
 #: matches (the paths are those of the run object's attributes: a structure that is
 #: renamed falls into "other", which the table lists by path)
 CATEGORIES = [
-    ("Newton matrix", r"solver\.(A\b|vals\b|jac\w*)"),
-    ("preconditioner matrix", r"solver\.(Pm\b|pvals\b|pjac\w*)"),
+    ("Newton matrix", r"solver\.(A\b|vals\b)|system\.(A\b|vals\b|A_op\b)|buffers\._bufs\['A'\]"),
+    ("preconditioner matrix", r"solver\.(Pm\b|pvals\b)|system\.(Pm\b|pvals\b|P_op\b)|buffers\._bufs\['P'\]"),
     ("matrix copies without zeros", r"solver\._nonzero"),
-    ("cell-block factors", r"blocks\.(factors|_buffers)|\.factors\b"),
-    ("coarse space", r"prolongation|coarse"),
-    ("pattern", r"\.pattern\b|pattern\.|ghost_plan|_zero_pos|_diag_pos|fixed_dofs"),
-    ("terms' maps", r"kmap|_map\b|_maps\b|bmap"),
-    ("contact candidates and lists", r"terms\[\d+\]\.(cand_|pts|wts|areas|tris|edge_of|local|slave|_dep|_found|_lower)|"
-                                     r"\.pairs\b|contact"),
-    ("terms' other arrays", r"terms\[\d+\]"),
-    ("halo and ghost exchange", r"\.halo\b|\.ext\b|exchange|_topology"),
+    ("cell-block factors", r"blocks\.(factors|_buffers)|\.fine\.|\.factors\b"),
+    ("coarse space", r"prolongation|coarse|_qex|\.Q\b"),
+    ("pattern", r"\.pattern\b|pattern\.|ghost_plan|_zero_pos|_diag_pos|fixed_dofs|problem\.static|_candidates|"
+                r"_fixed_mask"),
+    ("terms' maps", r"kmap|_maps\b|_static_maps|bmap"),
+    ("contact candidates and lists", r"terms\[\d+\]\.(cand_|pts|wts|areas|tris|edge_of|local|slave|_dep|_found|"
+                                     r"_lower)|\.pairs\b|contact"),
+    ("terms' other arrays", r"terms\[\d+\]|_terms\["),
+    ("halo and ghost exchange", r"\.halo\b|\.ext\b|exchange|_topology|\.view\b|cell_of_ext"),
     ("cell store", r"\.store\b"),
     ("series, lineage and statistics", r"series_rows|\.pop\b|step_stats|records"),
     ("solver vectors and work", r"solver\.|krylov|guard"),
@@ -123,11 +124,13 @@ def mat_bytes(A) -> int:
 
 def walk(obj, PETSc, np):
     """Every numpy array (by its base buffer, once) and PETSc matrix reachable from obj
-    through attributes, dicts, lists and tuples: [(path, bytes)]."""
+    through attributes, dicts, lists and tuples: [(path, bytes)], each under its
+    shortest path (breadth first)."""
+    from collections import deque
     out, seen = [], set()
-    stack = [(obj, "run", 0)]
+    stack = deque([(obj, "run", 0)])
     while stack:
-        o, path, depth = stack.pop()
+        o, path, depth = stack.popleft()
         if depth > 12 or isinstance(o, (int, float, str, bytes, bool, type(None), type)):
             continue
         if isinstance(o, np.ndarray):
@@ -224,19 +227,23 @@ class Probe:
 
 
 def instrument(probe: Probe) -> None:
-    """Wrap the phases of a step (those that exist in this tree) and take the snapshot
-    by structure after each Krylov solve."""
-    import hpccell.cluster as C
-    import hpccell.solver as S
-    import hpccell.cellpc as P
-    probe.wrap(C.ClusterRun, "_refresh", "neighbour lists and pattern")
-    probe.wrap(S.NonlinearSolver, "_jacobian", "Jacobian")
-    probe.wrap(P.CellBlocks, "setUp", "cell-block set-up")
-    probe.wrap(C, "solve_region", "local solve")
-    for mod in ("hpccell.growing",):
-        m = __import__(mod, fromlist=["GrowingClusterRun"])
-        probe.wrap(m.GrowingClusterRun, "_events", "life-cycle events")
-        probe.wrap(m.GrowingClusterRun, "write_checkpoint", "checkpoint")
+    """Wrap the phases of a step (those that exist in this tree: the benchmark measures
+    trees before and after a change) and take the snapshot by structure after each
+    Krylov solve."""
+    import importlib
+    phases = [("hpccell.cluster", "ClusterRun", "_refresh", "neighbour lists and pattern"),
+              ("hpccell.solver", "NonlinearSolver", "_jacobian", "Jacobian"),
+              ("hpccell.cellpc", "CellBlocks", "setUp", "cell-block set-up"),
+              ("hpccell.cellpc", "TwoLevelPC", "setUp", "preconditioner set-up"),
+              ("hpccell.cluster", None, "solve_region", "local solve"),
+              ("hpccell.growing", "GrowingClusterRun", "_events", "life-cycle events"),
+              ("hpccell.growing", "GrowingClusterRun", "write_checkpoint", "checkpoint")]
+    for mod, cls, name, label in phases:
+        m = importlib.import_module(mod)
+        owner = m if cls is None else getattr(m, cls, None)
+        if owner is not None:
+            probe.wrap(owner, name, label)
+    P = importlib.import_module("hpccell.cellpc")
     krylov = getattr(P, "TruncatedCG", None)
     if krylov is not None:
         orig = krylov.solve
@@ -250,6 +257,10 @@ def instrument(probe: Probe) -> None:
 
 
 def worker(a) -> None:
+    if a.mmap_threshold:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, int(a.mmap_threshold))  # M_MMAP_THRESHOLD (fixed: no dynamic growth)
+        libc.mallopt(-1, int(a.mmap_threshold))  # M_TRIM_THRESHOLD
     import tracemalloc
     tracemalloc.start()
     import petsc4py
@@ -274,11 +285,12 @@ def worker(a) -> None:
             run.step()
     else:
         from hpccell.growing import GrowingClusterRun
-        from hpccell.scene import load_scene, load_scene_text
+        from hpccell.scene import load_scene
         if a.checkpoint:
             from hpccell import checkpoint as ckpt
+            from hpccell.scene import load_stored_scene
             meta = ckpt.read_meta(a.checkpoint, comm)
-            sc = load_scene_text(meta["scene"], str(a.checkpoint), sets)
+            sc, _ = load_stored_scene(meta["scene"], str(a.checkpoint), sets)
             run = GrowingClusterRun.from_checkpoint(sc, comm, a.checkpoint)
         else:
             sc = load_scene(a.scene, sets + ([f"time.end={a.end}"] if a.end else []))
@@ -369,6 +381,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ranks", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], help="scene overrides section.key=value")
     ap.add_argument("--timeout", type=int, default=7200)
+    ap.add_argument("--mmap-threshold", type=int, default=0,
+                    help="glibc's M_MMAP_THRESHOLD and M_TRIM_THRESHOLD (bytes) set in each rank first (0: glibc's)")
     ap.add_argument("--json")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -380,7 +394,8 @@ def main(argv=None) -> int:
     load0 = os.getloadavg()[0]
     with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
         tmp = f.name
-    args = [x for s in a.set for x in ("--set", s)] + ["--steps", str(a.steps)]
+    args = [x for s in a.set for x in ("--set", s)] + ["--steps", str(a.steps),
+                                                       "--mmap-threshold", str(a.mmap_threshold)]
     if a.checkpoint:
         args += ["--checkpoint", a.checkpoint]
         case = f"checkpoint {a.checkpoint}, {a.steps} step(s)"

@@ -59,7 +59,7 @@ def main(argv=None) -> int:
         self.snes.cancelMonitor()
         self.snes.setMonitor(monitor)
         if self.cells is not None:
-            self.krylov.probe_record = rec
+            self.system.krylov.probe_record = rec
         res = solve.inner(self, x_local, watch)
         rec["global"] = whole
         rec["reason"] = res.reason
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     cellpc.TruncatedCG.solve = ksolve
 
     def precheck(self, Y):
-        rec = getattr(self.solver.krylov, "probe_record", None) if self.solver.cells is not None else None
+        rec = getattr(self.solver.system.krylov, "probe_record", None) if self.solver.cells is not None else None
         if rec is not None:
             rec["step"].append(float(Y.norm(PETSc.NormType.NORM_INFINITY)))
         return precheck.inner(self, Y)

@@ -55,16 +55,21 @@ def test_analytic_hessian_is_the_complex_step_one(w):
     rng = np.random.default_rng(11)
     d0 = 0.5
     ti, tj = np.array([[0, 1, 2]]), np.array([[3, 4, 5]])
-    kmap = np.arange(18 * 18).reshape(1, -1)
+    bmap = np.arange(36, dtype=np.int32).reshape(1, -1)  # the pair's 6 x 6 node blocks, in order
+    remap = np.empty(0, np.int64)
+
+    def dense(blocks):
+        return blocks.reshape(6, 6, 3, 3).transpose(0, 2, 1, 3).reshape(-1)
     seen = set()
     for r_target in np.concatenate([rng.uniform(0.0, CORE * d0, 8), rng.uniform(CORE * d0, d0 - w, 8),
                                     rng.uniform(d0 - w, d0, 8 if w else 0), [1.2 * d0]]):
         x = 0.3 * rng.standard_normal((6, 3))
         u = rng.standard_normal(3)
         x[3:] += r_target * u / np.linalg.norm(u) - (x[3:].mean(axis=0) - x[:3].mean(axis=0))
-        exact, cs = np.zeros(18 * 18), np.zeros(18 * 18)
-        adhesion_tangent(x, ti, tj, 2.0, d0, w, exact, kmap)
-        adhesion_tangent_cs(x, ti, tj, 2.0, d0, w, cs, kmap)
+        exact, cs = np.zeros((36, 3, 3)), np.zeros((36, 3, 3))
+        adhesion_tangent(x, ti, tj, 2.0, d0, w, exact, bmap, remap)
+        adhesion_tangent_cs(x, ti, tj, 2.0, d0, w, cs, bmap, remap)
+        exact, cs = dense(exact), dense(cs)
         r = np.linalg.norm(x[3:].mean(axis=0) - x[:3].mean(axis=0))
         seen.add("core" if r < CORE * d0 else "linear" if r < d0 - w else "cutoff" if r < d0 else "beyond")
         np.testing.assert_allclose(exact, cs, rtol=0, atol=1e-12 * max(np.abs(cs).max(), 1.0))

@@ -1,30 +1,41 @@
-"""The cluster's linear solver (hpccell.cellpc) and the positive semi-definite tangents it
-preconditions with: the analytic projection of the elastic stress derivative, the
-contact's Gauss-Newton part, adhesion's central-force part; the cell blocks, the rigid
-modes, the truncated CG."""
+"""The cluster's linear solver (hpccell.cellpc, hpccell.coarse) and the positive
+semi-definite tangents it preconditions with: the analytic projection of the elastic
+stress derivative, the contact's Gauss-Newton part, adhesion's central-force part; the
+cell blocks, the rigid modes, the coarse level, the block operator, the truncated CG."""
 import numpy as np
 import pytest
 from petsc4py import PETSc
 
+from hpccell import assembly as asm
+from hpccell import coarse
 from hpccell import mesh as M
-from hpccell.cellpc import CellBlocks, CellLayout, TruncatedCG, rigid_modes
+from hpccell.cellpc import CellBlockSolver, CellLayout, TruncatedCG
 from hpccell.physics.adhesion import Adhesion
 from hpccell.physics.elastic import NeoHookeanGrowth, reference_gradients
-from hpccell.sparsity import Pattern
 from tests.test_contact import contact_of, pressed_pair
+from tests.test_terms import _tangent_matrix
 
 LAM, MU = 40.3, 4.48
 
 
 def _dense(term, n_nodes, x, psd):
-    pat = Pattern(n_nodes, term.node_pairs())
-    term.bind(pat)
-    vals = np.zeros(pat.nnz)
-    (term.add_tangent_psd if psd else term.add_tangent)(x, vals)
-    K = np.zeros((3 * n_nodes, 3 * n_nodes))
-    rows = np.repeat(np.arange(3 * n_nodes), np.diff(pat.indptr))
-    K[rows, pat.indices] = vals
+    K = _tangent_matrix(term, x, psd=psd).toarray()
+    assert K.shape == (3 * n_nodes, 3 * n_nodes)
     return K
+
+
+def _blocks_of(K):
+    """K (dense, 3n × 3n) as a block structure holding its nonzero 3x3 blocks and their
+    values."""
+    n = len(K) // 3
+    B = K.reshape(n, 3, n, 3).transpose(0, 2, 1, 3)
+    r, c = np.nonzero(np.abs(B).sum(axis=(2, 3)) > 0)
+    pat, _ = asm.union(n, [np.column_stack([r, c])])
+    vals = np.zeros((pat.nnz, 3, 3))
+    for a in range(n):
+        for q in range(pat.ptr[a], pat.ptr[a + 1]):
+            vals[q] = B[a, pat.cols[q]]
+    return pat, vals
 
 
 def _projected_reference(x, X, g):
@@ -109,7 +120,7 @@ def test_rigid_modes_are_orthonormal_per_cell_and_null_for_elasticity():
     m = M.ellipsoid_mesh((2.8, 2.4, 2.0), 1, 1)
     x = np.concatenate([m.nodes, m.nodes + 7.0])
     ptr = np.array([0, m.n_nodes, 2 * m.n_nodes])
-    R = rigid_modes(x, ptr)
+    R = coarse.rigid_modes(x, ptr).reshape(len(x) * 3, 6)
     n = 3 * m.n_nodes
     assert np.allclose(R[:n].T @ R[:n], np.eye(6)) and np.allclose(R[n:].T @ R[n:], np.eye(6))
     term = NeoHookeanGrowth(m.nodes, m.tets, LAM, MU)
@@ -138,21 +149,26 @@ def _ksp(A, pc_type="jacobi", krylov=None):
     return ksp, krylov
 
 
+class _Vec:
+    """The array a cell-block solve reads and writes (what a PETSc Vec's getArray gives)."""
+
+    def __init__(self, a):
+        self.a = a
+
+    def getArray(self, readonly=False):
+        return self.a
+
+
 def _apply_cell_blocks(K, node_ptr, rng, held=None):
-    """CellBlocks set up on the matrix K (cells by node_ptr, ``held`` a mask of cells
-    with prescribed DOFs) and applied to a random b: (blocks, b, y)."""
-    A = _petsc_matrix(K)
-    pc = PETSc.PC().create(comm=PETSc.COMM_SELF)
-    pc.setOperators(A)
-    blocks = CellBlocks(CellLayout(node_ptr, held))
-    pc.setType(PETSc.PC.Type.PYTHON)
-    pc.setPythonContext(blocks)
-    pc.setUp()
-    b = A.createVecLeft()
-    b.setArray(rng.standard_normal(len(K)))
-    y = b.duplicate()
-    pc.apply(b, y)
-    return blocks, b, y
+    """The cell-block solver set up on the matrix K (cells by node_ptr, ``held`` a mask
+    of cells with prescribed DOFs) and applied to a random b: (blocks, b, y)."""
+    pat, vals = _blocks_of(K)
+    blocks = CellBlockSolver(CellLayout(node_ptr, held))
+    blocks.setup(pat, vals)
+    b = rng.standard_normal(len(K))
+    y = np.zeros(len(K))
+    blocks.apply(b, y)
+    return blocks, _Vec(b), _Vec(y)
 
 
 def test_cell_blocks_invert_each_cells_diagonal_block():
@@ -197,7 +213,7 @@ def test_held_cells_blocks_are_applied_as_the_identity_and_the_others_as_before(
     assert np.array_equal(y.getArray()[s1:e1], b.getArray()[s1:e1])
     keep = np.r_[0:s1, e1:n]
     assert np.array_equal(y.getArray()[keep], y0.getArray()[keep])
-    assert [(m, i.tolist()) for m, i in CellLayout(ptr, np.array([False, True, False])).groups] == [(6, [0, 2])]
+    assert [(m, i.tolist()) for m, i in CellLayout(ptr, np.array([False, True, False])).groups] == [(2, [0, 2])]
 
 
 def test_cell_blocks_symmetrise_and_clamp_indefinite_blocks():
@@ -295,35 +311,25 @@ def test_constrained_dofs_stay_exactly_where_the_two_level_solver_is_told():
         run.destroy()
 
 
-def test_cell_blocks_set_up_once_per_jacobian_and_read_the_matrix_in_place(monkeypatch):
-    """The matrices are filled in place (DirectValues) and the cell blocks read the
-    preconditioning matrix's values without a copy; reading must not raise the matrix's
-    state (a read through MatSeqAIJGetArray did: every PC apply then set the blocks up
-    again, 26 set-ups instead of 10)."""
+def test_the_two_level_preconditioner_is_set_up_once_per_jacobian(monkeypatch):
+    """The two-level preconditioner is set up once per Jacobian (PETSc asks for it when
+    the shell operators' state changed, and only then): a state raised elsewhere, e.g.
+    by reading a matrix, would set it up again at every apply."""
     from mpi4py import MPI
+    from hpccell.cellpc import TwoLevelPC
     from hpccell.scene import load_scene
     from hpccell.twocells import TwoCellRun
-    from hpccell.cellpc import CellBlocks
     calls = []
-    setup = CellBlocks.setUp
-    monkeypatch.setattr(CellBlocks, "setUp", lambda self, pc: (calls.append(1), setup(self, pc)))
+    setup = TwoLevelPC.setUp
+    monkeypatch.setattr(TwoLevelPC, "setUp", lambda self, pc: (calls.append(1), setup(self, pc)))
     sc = load_scene("two_cells", ["loading.steps=3", "loading.duration=6.0", "output.every=0"])
     run = TwoCellRun(sc, MPI.COMM_SELF)
     try:
-        solver = run.solver
-        assert solver.blocks is not None and solver.Pm is not None
+        assert run.solver.system.kind == "two-level" and run.solver.system.P_op is not None
         run.run(writers=False)
         jacobians = run.problem.counts["elastic"]["tangent"] // 2  # the exact and the projected tangent
         assert jacobians > 3
         assert len(calls) == jacobians
-        state = solver.Pm.stateGet()
-        src = solver.layout.diagonal_csr(solver.Pm, run.problem.pattern)
-        assert solver.Pm.stateGet() == state
-        assert src is not None
-        indptr, cols, vals = src
-        ref = solver.Pm.getValuesCSR()
-        assert np.array_equal(indptr, ref[0]) and np.array_equal(cols, ref[1]) and np.array_equal(vals, ref[2])
-        assert not vals.flags.writeable
     finally:
         run.destroy()
 
@@ -398,198 +404,69 @@ def test_a_destroyed_solver_leaves_no_option_in_the_global_database(solver):
 def test_no_parallel_object_is_left_to_petscs_deferred_destruction():
     """Objects a run drops must be destroyed, not left to petsc4py's deferred list
     (which only a collective clean-up empties; it grew by five Vecs and two Mats per
-    pattern rebuild, 2.8 GB per rank at 300 cells): the in-place writer's handle of the
-    matrix it fills (the one the Jacobian callback passed) is destroyed with the pattern's
-    writers (release_writers, where the solver destroys its matrices), and the truncated
-    CG destroys its work vectors when its KSP is reset."""
-    from petsc4py import PETSc
-    from hpccell.cellpc import TruncatedCG
-    from hpccell.petsc import Layout, ensure_petsc_arrays, release_writers
-    from hpccell.sparsity import Pattern
+    pattern rebuild, 2.8 GB per rank at 300 cells): the truncated CG destroys its work
+    vectors when its KSP is reset, and an assembled matrix its Mat."""
     from mpi4py import MPI
-    pat = Pattern(4, np.array([[0, 1], [1, 2], [2, 3]]))
+    from hpccell.petsc import Layout, OwnerMatrix
+    pat, _ = asm.union(4, [np.array([[0, 1], [1, 2], [2, 3]])])
     layout = Layout(MPI.COMM_SELF, 4)
-    ensure_petsc_arrays(pat, layout.n_local)
-    A = layout.create_matrix(pat)
+    A = OwnerMatrix(layout, pat, np.arange(4))
+    A.fill(np.ones((pat.nnz, 3, 3)))
     ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
-    ksp.setOperators(A)
-    base = A.getRefCount()
-    J, P2 = ksp.getOperators()  # other handles, as the Jacobian callback gets
-    del P2
-    layout.set_matrix_values(J, pat, np.arange(1.0, pat.nnz + 1))
-    assert layout.diagonal_csr(A, pat) is not None
-    del J
-    assert A.getRefCount() == base + 1  # the writer's handle
-    release_writers(pat)
-    assert A.getRefCount() == base and not pat.__dict__.get("_direct_writers")
+    ksp.setOperators(A.mat)
     cg = TruncatedCG()
-    b = A.createVecs()[0]
+    b = A.mat.createVecs()[0]
     work = cg._vecs(b)
     assert all(v.handle for v in work)
     cg.reset(ksp)
     assert not any(v.handle for v in work)
     ksp.destroy()
     A.destroy()
+    assert not A.mat.handle
 
 
-class _OwnRows:
-    """The own-row CSR (global columns) a NonzeroCopy reads, as a pattern holds it."""
-
-    def __init__(self, indptr, indices):
-        from hpccell.petsc import IntType
-        self.indptr_petsc = np.asarray(indptr, dtype=IntType)
-        self.indices_petsc = np.asarray(indices, dtype=IntType)
-
-
-def _full_and_copy(comm, dense, rows, vals_of):
-    """The AIJ matrix of ``dense``'s rows ``rows`` (this rank's, all columns stored) with
-    the values vals_of(stored) and its NonzeroCopy's matrix."""
-    from hpccell.petsc import NonzeroCopy
-    n = dense.shape[0]
-    sub = dense[rows[0]:rows[-1] + 1] if len(rows) else dense[:0]
-    indptr = np.concatenate([[0], np.cumsum(np.count_nonzero(sub, axis=1))])
-    indices = np.nonzero(sub)[1]
-    pat = _OwnRows(indptr, indices)
-    vals = vals_of(sub[sub != 0])
-    A = PETSc.Mat().createAIJ(size=((len(rows), n), (len(rows), n)),
-                              csr=(pat.indptr_petsc, pat.indices_petsc, vals), comm=comm)
-    A.assemble()
-    return A, pat, vals, NonzeroCopy(comm)
-
-
-def _products_agree(A, C, seed=0):
-    x, y = A.createVecs()
-    y2 = y.duplicate()
-    rng = np.random.default_rng(seed + A.getOwnershipRange()[0])
-    x.getArray()[:] = rng.standard_normal(x.getLocalSize())
-    A.mult(x, y)
-    C.mult(x, y2)
-    d = y2.copy()
-    d.axpy(-1.0, y)
-    return d.norm() <= 1e-13 * max(y.norm(), 1.0)
-
-
-def _check_nonzero_copy(comm):
-    """A copy without zeros multiplies as the matrix, holds only the nonzeros and the
-    diagonal, refills itself in place while the same entries are zero, and is made anew
-    (on every rank alike) when another entry becomes zero or nonzero, or when more are
-    kept than its arrays hold."""
-    rank, size = comm.getRank(), comm.getSize()
-    n = 24
-    rng = np.random.default_rng(7)
-    dense = (rng.random((n, n)) < 0.35) * rng.standard_normal((n, n)) + 3.0 * np.eye(n)
-    rows = np.array_split(np.arange(n), size)[rank]
-    mask = rng.random(int(np.count_nonzero(dense[rows[0]:rows[-1] + 1]))) < 0.5  # the zero stored entries
-
-    def with_zeros(v):
-        out = v.copy()
-        out[mask[:len(out)]] = 0.0
-        return out
-
-    A, pat, vals, cc = _full_and_copy(comm, dense, rows, with_zeros)
-    try:
-        C = cc.update(A, pat, vals)
-        assert _products_agree(A, C)
-        r0 = rows[0] if len(rows) else 0
-        kept = sum(1 for r in range(len(rows)) for q in range(pat.indptr_petsc[r], pat.indptr_petsc[r + 1])
-                   if vals[q] != 0.0 or pat.indices_petsc[q] == r0 + r)
-        assert C.getInfo(PETSc.Mat.InfoType.LOCAL)["nz_used"] == kept < len(vals)
-        assert (cc.builds, cc.reuses) == (1, 0)
-        # the same zeros, other values: in place
-        vals *= 1.5
-        A.setValuesCSR(pat.indptr_petsc, pat.indices_petsc, vals)
-        A.assemble()
-        assert cc.update(A, pat, vals) is C
-        assert (cc.builds, cc.reuses) == (1, 1)
-        assert _products_agree(A, C, 1)
-        # one entry on the last rank turns nonzero: a new copy on every rank
-        if rank == size - 1:
-            row = np.repeat(np.arange(len(rows)), np.diff(pat.indptr_petsc)) + r0
-            q = int(np.flatnonzero((vals == 0.0) & (pat.indices_petsc != row))[0])
-            vals[q] = 0.25
-        A.setValuesCSR(pat.indptr_petsc, pat.indices_petsc, vals)
-        A.assemble()
-        C2 = cc.update(A, pat, vals)
-        assert (cc.builds, cc.reuses) == (2, 1)
-        assert _products_agree(A, C2, 2)
-        # every stored entry nonzero: more than the arrays' headroom holds
-        vals[vals == 0.0] = -0.5
-        A.setValuesCSR(pat.indptr_petsc, pat.indices_petsc, vals)
-        A.assemble()
-        C3 = cc.update(A, pat, vals)
-        assert (cc.builds, cc.reuses) == (3, 1)
-        assert C3.getInfo(PETSc.Mat.InfoType.LOCAL)["nz_used"] == len(vals)
-        assert _products_agree(A, C3, 3)
-    finally:
-        cc.destroy()
-        A.destroy()
-
-
-def test_nonzero_copy_multiplies_as_the_matrix_and_refills_in_place_while_the_zeros_stay():
-    _check_nonzero_copy(PETSc.COMM_SELF)
-
-
-def _about_axis(d, x, node_ptr):
-    """d (n, 3) less each cell's best-fit rotation about the z axis through its node
-    centroid (at positions x): (the remainder, the largest angle)."""
-    rem, angle = d.copy(), 0.0
-    for c in range(len(node_ptr) - 1):
-        s = slice(node_ptr[c], node_ptr[c + 1])
-        r = x[s] - x[s].mean(axis=0)
-        t = np.column_stack([-r[:, 1], r[:, 0], np.zeros(len(r))])  # ω ẑ × r
-        w = float((t * d[s]).sum() / (t * t).sum())
-        rem[s] -= w * t
-        angle = max(angle, abs(w))
-    return rem, angle
-
-
-def test_products_without_zeros_leave_the_solves_as_they_were():
-    """The two-cell scene's press with the Krylov products on the copies without zeros
-    (the default) and on the matrices themselves: the same Newton iterations at every
-    step, the same forces, and the copies were made (none with the option off). The
-    positions agree to 1e-8 µm but for a rotation of each cell about the centre line
-    (measured: 3.1e-6 rad, 1.3e-5 µm at the surface): the contact is frictionless and
-    the centre nodes are held on that line, so only the weak drag holds the rotation, and
-    a residual within the Newton tolerance leaves it to the solver's path."""
+def test_the_assembled_matrix_is_the_local_blocks_and_the_block_operator_its_products():
+    """On one rank: the AIJ matrix of the block values is their dense matrix, refilled
+    in place; the block operator multiplies as it does."""
     from mpi4py import MPI
-    from hpccell.scene import load_scene
-    from hpccell.twocells import TwoCellRun
-    sc = load_scene("two_cells", ["loading.steps=4", "loading.duration=8.0", "output.every=0"])
-    out = {}
-    opts = PETSc.Options()
-    for on in (True, False):
-        if not on:
-            opts.setValue("newton_nonzero_products", "0")
-        run = TwoCellRun(sc, MPI.COMM_SELF)
-        try:
-            recs = run.run(writers=False)
-            forces = np.array([(r.contact, r.adhesion, r.max_pressure, r.area) for r in recs])
-            out[on] = (np.array([r.newton_its for r in recs]), run.store.x.copy(), run.solver.nonzero_stats(),
-                       forces, run.store.node_ptr.copy())
-        finally:
-            run.destroy()
-            opts.delValue("newton_nonzero_products")
-    assert np.array_equal(out[True][0], out[False][0])
-    assert np.allclose(out[True][3], out[False][3], rtol=1e-8, atol=1e-12)
-    rem, angle = _about_axis(out[True][1] - out[False][1], out[True][1], out[True][4])
-    assert np.abs(rem).max() < 1e-8 and angle < 1e-4
-    stats = out[True][2]
-    assert stats["A"]["builds"] > 0 and out[False][2] == {}
+    from hpccell.cellpc import BlockOperator
+    from hpccell.petsc import Layout, OwnerMatrix
+    rng = np.random.default_rng(9)
+    n = 10
+    K = np.zeros((3 * n, 3 * n))
+    for e in rng.choice(n, size=(12, 3)):
+        d = (3 * e[:, None] + np.arange(3)).ravel()
+        K[np.ix_(d, d)] += rng.standard_normal((9, 9))
+    pat, vals = _blocks_of(K)
+    A = OwnerMatrix(Layout(MPI.COMM_SELF, n), pat, np.arange(n))
+    try:
+        for scale in (1.0, 2.5):
+            A.fill(scale * vals)
+            ip, ix, v = A.mat.getValuesCSR()
+            D = np.zeros_like(K)
+            D[np.repeat(np.arange(3 * n), np.diff(ip)), ix] = v
+            assert np.array_equal(D, scale * K)
+        op = BlockOperator(n)
+        op.set(pat, vals)
+        x, y = A.mat.createVecs()
+        x.getArray()[:] = rng.standard_normal(3 * n)
+        op.mult(x, y)
+        np.testing.assert_allclose(y.getArray(), K @ x.getArray(), rtol=1e-13, atol=1e-12)
+    finally:
+        A.destroy()
 
 
 def test_coarse_defaults_by_the_coarse_size():
     """PETSc's Cholesky up to COARSE_NATIVE_MAX coarse unknowns (or where PETSc has no
     MUMPS), MUMPS up to COARSE_DIRECT_MAX, GAMG beyond; each regime takes back the
     options of the others (a value None), so a cluster that grows changes regime."""
-    from hpccell import cellpc
-    small = cellpc.coarse_defaults(cellpc.COARSE_NATIVE_MAX, True)
-    mid = cellpc.coarse_defaults(cellpc.COARSE_NATIVE_MAX + 6, True)
-    large = cellpc.coarse_defaults(cellpc.COARSE_DIRECT_MAX + 6, True)
+    small = coarse.coarse_defaults(coarse.COARSE_NATIVE_MAX, True)
+    mid = coarse.coarse_defaults(coarse.COARSE_NATIVE_MAX + 6, True)
+    large = coarse.coarse_defaults(coarse.COARSE_DIRECT_MAX + 6, True)
     assert small["pc_type"] == mid["pc_type"] == "cholesky" and large["pc_type"] == "gamg"
     assert small["pc_factor_mat_solver_type"] == "petsc" and mid["pc_factor_mat_solver_type"] == "mumps"
-    assert cellpc.coarse_defaults(cellpc.COARSE_NATIVE_MAX + 6, False)["pc_factor_mat_solver_type"] == "petsc"
+    assert coarse.coarse_defaults(coarse.COARSE_NATIVE_MAX + 6, False)["pc_factor_mat_solver_type"] == "petsc"
     assert large["pc_factor_mat_solver_type"] is None and large["pc_factor_mat_ordering_type"] is None
-    assert small["pc_use_amat"] == mid["pc_use_amat"] == large["pc_use_amat"] == "false"  # not the shell
     assert set(small) == set(mid) == set(large)
 
 
@@ -608,23 +485,21 @@ def test_a_gamg_coarse_level_gives_the_factorised_ones_solution(monkeypatch):
     """The 27-cell lattice (3 steps) on one rank with the coarse level solved by one GAMG
     V-cycle (COARSE_DIRECT_MAX lowered to 0, as for clusters of more than 3,072 cells)
     instead of its Cholesky factorisation: GAMG was the coarse solver, the run converged
-    at every step (on one rank PCREDUNDANT hands the coarse KSP's shell Amat to GAMG,
-    which applying it crashed), pressed (spacing 1) and apart (APART), and apart, where
-    the equilibrium is unique, the positions agree with the factorised coarse level's
-    within the Newton tolerance."""
+    at every step, pressed (spacing 1) and apart (APART), and apart, where the
+    equilibrium is unique, the positions agree with the factorised coarse level's within
+    the Newton tolerance."""
     from mpi4py import MPI
-    from hpccell import cellpc
     from hpccell.lattice import LatticeRun
     from hpccell.scene import load_scene
     pressed = ["lattice.n=3", "loading.steps=3", "loading.duration=3.0", "output.every=0"]
     out, types = {}, {}
     for gamg, overrides in ((False, APART), (True, APART), ("pressed", pressed)):
         if gamg:
-            monkeypatch.setattr(cellpc, "COARSE_DIRECT_MAX", 0)
+            monkeypatch.setattr(coarse, "COARSE_DIRECT_MAX", 0)
         run = LatticeRun(load_scene("lattice", overrides), MPI.COMM_SELF)
         try:
             recs = run.run(writers=False)
-            types[gamg] = PETSc.Options().getString("mg_coarse_redundant_pc_type")
+            types[gamg] = PETSc.Options().getString("coarse_pc_type")
             pos = run.gather_positions()
             out[gamg] = (np.array([r.newton_its for r in recs]), np.concatenate([pos[i] for i in sorted(pos)]),
                          sum(r.cuts for r in recs))

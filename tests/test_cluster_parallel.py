@@ -92,13 +92,11 @@ def test_lattice_with_a_gamg_coarse_level_on_any_rank_count(monkeypatch):
     """The coarse level by GAMG (COARSE_DIRECT_MAX lowered to 0, as for clusters of more
     than 3,072 cells): converged at every step on this rank count, pressed and apart; and
     apart (5 % gaps that adhesion acts across, no contact during the 4 steps: a unique
-    equilibrium) the positions of one rank within the Newton tolerance. GAMG's aggregates
-    may follow the coarse unknowns' order, which follows the partition, so the iterates,
-    unlike the factorised coarse level's, may differ by more than round-off, and the
-    pressed lattice's contact has several equilibria close to each other that another
-    path may reach (tests/test_cellpc.py, APART)."""
-    from hpccell import cellpc
-    monkeypatch.setattr(cellpc, "COARSE_DIRECT_MAX", 0)
+    equilibrium) the positions of one rank within the Newton tolerance. The pressed
+    lattice's contact has several equilibria close to each other that another path may
+    reach (tests/test_cellpc.py, APART)."""
+    from hpccell import coarse
+    monkeypatch.setattr(coarse, "COARSE_DIRECT_MAX", 0)
     its_pressed, _, _ = _lattice(WORLD, ["loading.steps=4", "loading.duration=4.0"])
     assert len(its_pressed) == 4 and (its_pressed > 0).all()
     apart = ["lattice.spacing=1.05", "loading.steps=4", "loading.duration=4.0"]

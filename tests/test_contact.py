@@ -306,8 +306,7 @@ def test_smooth_contact_is_c1_where_the_closest_feature_changes():
     position): no step of the path changes it by more than κ A times the step, as a
     feature change would if the energy had a kink there; the positive semi-definite
     part is semi-definite."""
-    import scipy.sparse as sp
-    from tests.test_terms import _bind
+    from tests.test_terms import _tangent_matrix
     st = dented_pair()
     t = contact_of(st, (1, 0))
     x = st.x.copy()
@@ -331,10 +330,7 @@ def test_smooth_contact_is_c1_where_the_closest_feature_changes():
     jumps = np.linalg.norm(np.diff(np.array(forces), axis=0), axis=1)
     bound = t.kappa * t.areas[s] * (path[1] - path[0])
     assert jumps.min() > 0 and jumps.max() <= bound * (1 + 1e-9)
-    pat = _bind(t, len(x))
-    vals = np.zeros(pat.nnz)
-    t.add_tangent_psd(x, vals)
-    K = sp.csr_matrix((vals, pat.indices, pat.indptr), shape=(3 * len(x),) * 2).toarray()
+    K = _tangent_matrix(t, x, psd=True).toarray()
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()
     assert np.linalg.eigvalsh(K).min() >= -1e-9 * abs(K).max()
 

@@ -118,10 +118,47 @@ def test_alltoall_rows_is_the_pickled_alltoall():
     assert got.dtype == np.int64
 
 
-def test_nonzero_copy_across_ranks():
-    """The copy without zeros on rows split over the ranks (tests/test_cellpc.py's check):
-    the products agree, and a change on one rank makes every rank build anew."""
-    from tests.test_cellpc import _check_nonzero_copy
-    from petsc4py import PETSc
-    assert MPI.COMM_WORLD.size >= 2, "run me under mpirun -n 2 or 3"
-    _check_nonzero_copy(PETSc.COMM_WORLD)
+def test_assembled_matrix_and_block_operator_agree_across_ranks():
+    """Random local blocks over own and ghost nodes on every rank (the ghost rows are what
+    a rank's pairs add to other ranks' nodes): the matrix assembled by the owners
+    (OwnerMatrix: ghost rows sent to their owners) and the block operator (products with
+    the ghost exchange, no assembly) multiply alike, and twice the same values give the
+    same matrix bit for bit."""
+    from hpccell import assembly as asm
+    from hpccell.cellpc import BlockOperator
+    from hpccell.halo import GhostExchange
+    from hpccell.petsc import Layout, OwnerMatrix
+    world = MPI.COMM_WORLD
+    assert world.size >= 2, "run me under mpirun -n 2 or 3"
+    rng = np.random.default_rng(17 + world.rank)
+    n_own = 6 + world.rank
+    layout = Layout(world, n_own)
+    others = np.setdiff1d(np.arange(layout.n_global), np.arange(layout.start, layout.start + n_own))
+    ghosts = np.sort(rng.choice(others, size=min(4, len(others)), replace=False))
+    n = n_own + len(ghosts)
+    el = np.array([rng.choice(n, size=3, replace=False) for _ in range(10)])
+    pat, _ = asm.union(n, [el])
+    vals = rng.standard_normal((pat.nnz, 3, 3))
+    col_map = np.concatenate([layout.start + np.arange(n_own), ghosts])
+    A = OwnerMatrix(layout, pat, col_map)
+    ex = GhostExchange(layout, ghosts)
+    try:
+        A.fill(vals)
+        x, y = A.mat.createVecs()
+        x.getArray()[:] = rng.standard_normal(3 * n_own)
+        y2 = y.duplicate()
+        A.mat.mult(x, y)
+        op = BlockOperator(n_own, ex)
+        op.set(pat, vals)
+        op.mult(x, y2)
+        d = y2.copy()
+        d.axpy(-1.0, y)
+        assert d.norm() <= 1e-12 * max(y.norm(), 1.0)
+        first = A.mat.getValuesCSR()[2].copy()
+        A.fill(vals)
+        assert np.array_equal(A.mat.getValuesCSR()[2], first)
+        for v in (x, y, y2, d):
+            v.destroy()
+    finally:
+        ex.destroy()
+        A.destroy()

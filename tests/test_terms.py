@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from hpccell import assembly as asm
 from hpccell import mesh as M
-from hpccell.physics.base import TermContext
+from hpccell.physics.base import Maps, TermContext
 from hpccell.physics.drag import Drag
 from hpccell.physics.elastic import NeoHookeanGrowth, min_jacobian
 from hpccell.physics.growth import LAWS, growth_factor
 from hpccell.physics.plates import Plates
-from hpccell.sparsity import Pattern
 
 #: the seed of each check's random directions: every check draws its own, so that a
 #: check does not depend on which tests ran before it (a shared generator made the
@@ -20,25 +20,28 @@ SEED = 12345
 RNG = np.random.default_rng(SEED)
 
 
-def _bind(term, n):
-    pat = Pattern(n, term.node_pairs())
-    term.bind(pat)
-    return pat
+def _maps(term, x):
+    """The block structure of the term's elements at x (a dynamic term's active ones)
+    and its maps into it."""
+    el = term.active_elements(x) if term.dynamic else term.elements()
+    pat, _ = asm.union(len(x), [el])
+    return pat, Maps(pat.block_map(el), np.empty(0, np.int64))
 
 
-def _tangent_matrix(term, pat, x):
-    vals = np.zeros(pat.nnz)
-    term.add_tangent(x, vals)
-    n = 3 * pat.n_nodes
-    return sp.csr_matrix((vals, pat.indices, pat.indptr), shape=(n, n))
+def _tangent_matrix(term, x, psd=False):
+    """The term's tangent (its semi-definite version with ``psd``) at x, scalar CSR."""
+    pat, maps = _maps(term, x)
+    vals = np.zeros((pat.nnz, 3, 3))
+    (term.add_tangent_psd if psd else term.add_tangent)(x, vals, maps)
+    indptr, cols, v = asm.scalar_csr(pat, vals, pat.n, 3 * np.arange(pat.n))
+    n = 3 * pat.n
+    return sp.csr_matrix((v, cols, indptr), shape=(n, n))
 
 
 def _check_term(term, x, h=1e-6, n_dirs=3):
-    n = len(x)
-    pat = _bind(term, n)
     r = np.zeros_like(x)
     assert term.add_residual(x, r)
-    K = _tangent_matrix(term, pat, x)
+    K = _tangent_matrix(term, x)
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()  # Hessian of an energy
     scale = np.abs(x).max()
     rng = np.random.default_rng(SEED)
@@ -109,7 +112,6 @@ def test_plates_tangent_away_from_the_kink():
 def test_inverted_tet_is_a_domain_error_not_a_nan():
     m = _cell(1, 1)
     t = NeoHookeanGrowth(m.nodes, m.tets, 40.3, 4.48)
-    _bind(t, m.n_nodes)
     x = m.nodes.copy()
     x[m.node_sets["centre"][0]] = m.nodes[m.node_sets["top"][0]] * 1.5  # push the centre out
     assert t.energy(x) == np.inf
@@ -117,8 +119,9 @@ def test_inverted_tet_is_a_domain_error_not_a_nan():
     assert t.add_residual(x, r) is False
     assert np.isfinite(r).all()
     assert min_jacobian(x, t.tets, t.G, t.g) <= 0
+    pat, maps = _maps(t, x)
     with pytest.raises(FloatingPointError):
-        t.add_tangent(x, np.zeros(t.pattern.nnz))
+        t.add_tangent(x, np.zeros((pat.nnz, 3, 3)), maps)
 
 
 @pytest.mark.parametrize("law", LAWS)
@@ -134,21 +137,20 @@ def test_growth_laws_are_monotone_from_1_to_G(law):
         growth_factor("exponential", a, 1.2, 1.0)
 
 
-def test_pattern_element_map_places_blocks():
+def test_block_map_places_each_tets_node_blocks():
     m = _cell(0, 1)
     t = NeoHookeanGrowth(m.nodes, m.tets, 40.3, 4.48)
-    pat = _bind(t, m.n_nodes)
+    pat, maps = _maps(t, m.nodes)
     e = 3
     for p in range(4):
         for q in range(4):
-            for i in range(3):
-                for j in range(3):
-                    pos = t.kmap[e, (3 * p + i) * 12 + 3 * q + j]
-                    row = 3 * m.tets[e, p] + i
-                    assert pat.indptr[row] <= pos < pat.indptr[row + 1]
-                    assert pat.indices[pos] == 3 * m.tets[e, q] + j
+            pos = maps.bmap[e, 4 * p + q]
+            row = m.tets[e, p]
+            assert pat.ptr[row] <= pos < pat.ptr[row + 1]
+            assert pat.cols[pos] == m.tets[e, q]
+    lone, _ = asm.union(3, [np.array([[0, 1]])])
     with pytest.raises(ValueError):
-        Pattern(3, np.array([[0, 1]])).element_map(np.array([[0, 2]]))
+        lone.block_map(np.array([[0, 2]]))
 
 
 def test_shell_gradient_tangent_and_pressure():
@@ -163,42 +165,3 @@ def test_shell_gradient_tangent_and_pressure():
     _check_term(sh, x, h=1e-7)
     assert sh.pressure(x) == pytest.approx(sh.force(x) / (4 * np.pi * 36.0))
     assert Shell(surf, areas, (0, 0, 0), 100.0, 50.0).energy(x) == 0.0  # a wide shell: no contact
-
-
-def test_unique_by_row_matches_numpy():
-    """The pattern's row buckets (sparsity._unique_by_row: a marker per column, insertion
-    sort) against numpy's unique of the (row, col) keys: repeated couplings, empty rows,
-    rows in any order."""
-    from hpccell.sparsity import _unique_by_row
-    rng = np.random.default_rng(3)
-    n_rows = 50
-    rows = rng.integers(0, n_rows, size=2000)
-    rows = rows[rows % 7 != 3]  # some rows without any entry
-    cols = rng.integers(0, 90, size=len(rows))
-    ptr, got = _unique_by_row(rows, cols, n_rows)
-    key = np.unique(rows * 1000 + cols)
-    assert np.array_equal(got, key % 1000)
-    assert np.array_equal(ptr, np.searchsorted(key // 1000, np.arange(n_rows + 1)))
-    assert np.all(np.diff(ptr)[np.arange(n_rows) % 7 == 3] == 0)
-
-
-def test_own_column_segments_match_numpy():
-    """sparsity.own_column_segments (the MPIAIJ writer's split, one pass) against the
-    numpy formulation it replaced, and its contiguity flag on a row whose own columns
-    are not one segment."""
-    from hpccell.sparsity import own_column_segments
-    rng = np.random.default_rng(4)
-    lens = rng.integers(0, 12, size=40)
-    ip = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
-    cols = np.concatenate([np.sort(rng.choice(60, size=k, replace=False)) for k in lens]).astype(np.int32)
-    c0, c1 = 20, 41
-    lo, hi, own, contiguous = own_column_segments(ip, cols, c0, c1)
-    row = np.repeat(np.arange(len(lens)), lens)
-    assert np.array_equal(own, (cols >= c0) & (cols < c1))
-    assert np.array_equal(lo, np.bincount(row[cols < c0], minlength=len(lens)))
-    assert np.array_equal(hi - lo, np.bincount(row[own], minlength=len(lens)))
-    assert contiguous  # sorted rows: the own columns are one segment of each
-    unsorted = cols.copy()
-    r = int(np.flatnonzero(lens >= 4)[0])
-    unsorted[ip[r]:ip[r + 1]] = np.array([c0, 0, c0 + 1] + [59] * (lens[r] - 3), dtype=np.int32)
-    assert not own_column_segments(ip, unsorted, c0, c1)[3]

@@ -33,7 +33,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from hpccell.physics.base import Term
+from hpccell.assembly import add_element
+from hpccell.physics.base import Maps, Term
 from hpccell.physics.contact import _cross_matrix
 
 _H = 1e-30  # complex step
@@ -178,7 +179,7 @@ def _area_parts(p, o, gA, HA, X, T):
 
 
 @njit(cache=True)
-def adhesion_tangent(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
+def adhesion_tangent(x, tri_i, tri_j, kappa, d0, w, vals, bmap, remap):
     """The exact Hessian (18 × 18) of each pair's energy U = κ A_i A_j φ(r), analytic:
     κ [φ (A_j ∇²A_i + A_i ∇²A_j + ∇A_i ∇A_jᵀ + ∇A_j ∇A_iᵀ) + (A_j ∇A_i + A_i ∇A_j) vᵀ
     + v (A_j ∇A_i + A_i ∇A_j)ᵀ + A_i A_j ((φ'' − φ'/r) u uᵀ + (φ'/r) I) ⊗ s sᵀ/9],
@@ -238,17 +239,16 @@ def adhesion_tangent(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
                         elif a >= 3 and b >= 3:
                             h += ph * A1 * HA2[row - 9, col - 9]
                         H[row, col] = kappa * h
-        for row in range(18):
-            for col in range(18):
-                vals[kmap[k, row * 18 + col]] += H[row, col]
+        add_element(vals, bmap, k, remap, H, 6)
 
 
 @njit(cache=True)
-def adhesion_tangent_cs(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
+def adhesion_tangent_cs(x, tri_i, tri_j, kappa, d0, w, vals, bmap, remap):
     """The Hessian by complex-step differentiation of the analytic gradient (18 complex
     gradients per pair, exact to round-off): the check of :func:`adhesion_tangent`."""
     pc = np.empty((6, 3), dtype=np.complex128)
     gc = np.empty((6, 3), dtype=np.complex128)
+    H = np.empty((18, 18))
     for k in range(len(tri_i)):
         for a in range(3):
             for c in range(3):
@@ -267,11 +267,12 @@ def adhesion_tangent_cs(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
             _pair_grad(pc, kappa, d0, w, gc)
             pc[q, c] -= 1j * _H
             for row in range(18):
-                vals[kmap[k, row * 18 + col]] += gc[row // 3, row % 3].imag / _H
+                H[row, col] = gc[row // 3, row % 3].imag / _H
+        add_element(vals, bmap, k, remap, H, 6)
 
 
 @njit(cache=True)
-def adhesion_tangent_psd(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
+def adhesion_tangent_psd(x, tri_i, tri_j, kappa, d0, w, vals, bmap, remap):
     """A positive semi-definite part of each pair's Hessian (for the preconditioner):
     the central force between the two triangle centres at fixed areas,
     κ A_i A_j [⟨φ''⟩ u uᵀ + ⟨φ'/r⟩ (I − u uᵀ)] (⟨·⟩ = max(·, 0): the smoothed cut-off's
@@ -309,15 +310,34 @@ def adhesion_tangent_psd(x, tri_i, tri_j, kappa, d0, w, vals, kmap):
             sa = -1.0 / 3.0 if a < 3 else 1.0 / 3.0
             for b in range(6):
                 sb = -1.0 / 3.0 if b < 3 else 1.0 / 3.0
+                at = bmap[k, 6 * a + b]
+                if len(remap):
+                    at = remap[at]
+                B = vals[at]
                 for p in range(3):
                     for q in range(3):
-                        vals[kmap[k, (3 * a + p) * 18 + 3 * b + q]] += sa * sb * H[p, q]
+                        B[p, q] += sa * sb * H[p, q]
+
+
+@njit(cache=True)
+def within_cutoff(x, tri_i, tri_j, d0):
+    """The pairs whose centres are closer than δ₀ (those with a tangent)."""
+    out = np.empty(len(tri_i), dtype=np.int64)
+    m = 0
+    for k in range(len(tri_i)):
+        if not _beyond_cutoff(x, tri_i[k], tri_j[k], d0):
+            out[m] = k
+            m += 1
+    return out[:m]
 
 
 class Adhesion(Term):
-    """Adhesion over fixed candidate triangle pairs (store-local node ids)."""
+    """Adhesion over fixed candidate triangle pairs (store-local node ids). Dynamic: at a
+    Jacobian its elements are the pairs within δ₀ (:meth:`active_elements`, which the
+    tangent methods then take)."""
 
     name = "adhesion"
+    dynamic = True
 
     def __init__(self, tri_i: np.ndarray, tri_j: np.ndarray, kappa: float, delta0: float, smoothing: float = 0.0):
         if kappa < 0 or delta0 <= 0 or not 0 <= smoothing <= (1.0 - CORE) * delta0:
@@ -325,16 +345,15 @@ class Adhesion(Term):
         self.tri_i = np.ascontiguousarray(tri_i, dtype=np.int64).reshape(-1, 3)
         self.tri_j = np.ascontiguousarray(tri_j, dtype=np.int64).reshape(-1, 3)
         self.kappa, self.d0, self.w = float(kappa), float(delta0), float(smoothing)
-        self.kmap = None
+        self._act = np.arange(len(self.tri_i))
 
-    def node_pairs(self):
-        nodes = np.hstack([self.tri_i, self.tri_j])  # (k, 6)
-        i, j = np.triu_indices(6, 1)
-        return np.column_stack([nodes[:, i].ravel(), nodes[:, j].ravel()])
+    def elements(self):
+        return np.hstack([self.tri_i, self.tri_j])
 
-    def bind(self, pattern):
-        self.pattern = pattern
-        self.kmap = pattern.element_map(np.hstack([self.tri_i, self.tri_j]))
+    def active_elements(self, x):
+        """The pairs within δ₀ at x (kept: the tangent methods take these)."""
+        self._act = within_cutoff(x, self.tri_i, self.tri_j, self.d0)
+        return np.hstack([self.tri_i[self._act], self.tri_j[self._act]])
 
     def energy(self, x):
         return adhesion_energy(x, self.tri_i, self.tri_j, self.kappa, self.d0, self.w)
@@ -343,11 +362,14 @@ class Adhesion(Term):
         adhesion_residual(x, self.tri_i, self.tri_j, self.kappa, self.d0, self.w, r)
         return True
 
-    def add_tangent(self, x, vals):
-        adhesion_tangent(x, self.tri_i, self.tri_j, self.kappa, self.d0, self.w, vals, self.kmap)
+    def add_tangent(self, x, vals, maps: Maps):
+        a = self._act
+        adhesion_tangent(x, self.tri_i[a], self.tri_j[a], self.kappa, self.d0, self.w, vals, maps.bmap, maps.remap)
 
-    def add_tangent_psd(self, x, vals):
-        adhesion_tangent_psd(x, self.tri_i, self.tri_j, self.kappa, self.d0, self.w, vals, self.kmap)
+    def add_tangent_psd(self, x, vals, maps: Maps):
+        a = self._act
+        adhesion_tangent_psd(x, self.tri_i[a], self.tri_j[a], self.kappa, self.d0, self.w, vals, maps.bmap,
+                             maps.remap)
 
     def pair_forces(self, x) -> np.ndarray:
         """(k, 6, 3) force on each node of each pair (−gradient), for checks and output."""

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from hpccell.physics.base import Term
+from hpccell.physics.base import Maps, Term
 
 FACE, EDGE01, EDGE12, EDGE20, VERT0, VERT1, VERT2 = range(7)
 
@@ -435,10 +435,11 @@ def _entry_points(x, pts, wts, tris, s, t, p):
 
 
 @njit(cache=True, inline="always")
-def _scatter_weighted(vals, kmap, m, we, blk, h):
-    """Add entry m's (12 × 12) block h over (slave point, t0, t1, t2) into vals, expanded
-    onto the element (a0, a1, t0, t1, t2) with the slave point's weights ``we`` (kmap:
-    (m, 15 * 15); blk maps the element's five nodes to h's four)."""
+def _scatter_weighted(vals, bmap, remap, m, we, blk, h):
+    """Add entry m's (12 × 12) block h over (slave point, t0, t1, t2) into the blocks
+    ``vals``, expanded onto the element (a0, a1, t0, t1, t2) with the slave point's
+    weights ``we`` (bmap: (m, 25) block positions, through ``remap`` where it is not
+    empty; blk maps the element's five nodes to h's four)."""
     for p in range(5):
         if we[p] == 0.0:
             continue
@@ -446,9 +447,13 @@ def _scatter_weighted(vals, kmap, m, we, blk, h):
             if we[q] == 0.0:
                 continue
             wpq = we[p] * we[q]
+            at = bmap[m, 5 * p + q]
+            if len(remap):
+                at = remap[at]
+            B = vals[at]
             for i in range(3):
                 for j in range(3):
-                    vals[kmap[m, (3 * p + i) * 15 + 3 * q + j]] += wpq * h[3 * blk[p] + i, 3 * blk[q] + j]
+                    B[i, j] += wpq * h[3 * blk[p] + i, 3 * blk[q] + j]
 
 
 @njit(cache=True, inline="always")
@@ -664,12 +669,12 @@ def _edge_hessian(d, e, tau, h, psd):
 
 
 @njit(cache=True)
-def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, pvals, kmap,
-                    want_exact, want_psd):
+def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_nrm, act_t, kappa, vals, pvals, bmap,
+                    remap, want_exact, want_psd):
     """The Hessian of :func:`smooth_energy_grad`'s energy into ``vals`` (``want_exact``)
     and its positive semi-definite part into ``pvals`` (``want_psd``), each entry's
     (12 × 12) block over (slave point, t0, t1, t2) expanded onto the element (a0, a1, t0,
-    t1, t2) with the slave point's weights (kmap: (m, 15 * 15)). A face: κ A (∇Δ∇Δᵀ +
+    t1, t2) with the slave point's weights (bmap: (m, 25) block positions). A face: κ A (∇Δ∇Δᵀ +
     Δ ∇²Δ) exactly, κ A ∇Δ∇Δᵀ as its part; an edge: :func:`_edge_hessian`; a vertex:
     κ A [I −I; −I I] (exact and semi-definite)."""
     pr = np.empty((4, 3))
@@ -729,9 +734,9 @@ def smooth_tangents(x, pts, wts, areas, tris, act_node, act_tri, act_feat, act_n
                                 for q in range(3):
                                     out[3 * loc[bi] + k, 3 * loc[bj] + q] = kA * h9[3 * bi + k, 3 * bj + q]
         if want_exact:
-            _scatter_weighted(vals, kmap, m, we, blk, h)
+            _scatter_weighted(vals, bmap, remap, m, we, blk, h)
         if want_psd:
-            _scatter_weighted(pvals, kmap, m, we, blk, hp)
+            _scatter_weighted(pvals, bmap, remap, m, we, blk, hp)
 
 
 class SmoothContact(Term):
@@ -747,6 +752,7 @@ class SmoothContact(Term):
     each point (any numbering; for measurements per cell)."""
 
     name = "contact"
+    dynamic = True
 
     def __init__(self, pts, wts, areas, cand_ptr, cand_tri, tris, topology, penalty: float, slave_cell=None):
         if penalty <= 0:
@@ -766,15 +772,17 @@ class SmoothContact(Term):
         self.slave_cell = None if slave_cell is None else np.asarray(slave_cell)
         self._dep = np.unique(np.concatenate([self.pts.ravel(), self.tris.ravel()]))
         self._found = (None, None)
-        self._kmap_cache = (None, None)
 
-    def node_pairs(self):
+    def elements(self):
+        """Every candidate (slave point, triangle) as the element (a0, a1, t0, t1, t2)."""
         k = np.repeat(np.arange(len(self.pts)), np.diff(self.cand_ptr))
-        return _candidate_couplings(self.pts, k, self.tris[self.cand_tri])
+        return np.column_stack([self.pts[k], self.tris[self.cand_tri]])
 
-    def bind(self, pattern):
-        self.pattern = pattern
-        self._kmap_cache = (None, None)
+    def active_elements(self, x):
+        """The penetrating points' elements (a0, a1, t0, t1, t2) with their closest
+        triangles at x, in the order of :meth:`active`."""
+        act = self.active(x)
+        return np.column_stack([self.pts[act[0]], self.tris[act[1]]])
 
     def active(self, x):
         """The penetrating points at x with their closest features (cached for the last
@@ -797,15 +805,6 @@ class SmoothContact(Term):
         self._found = (xd, found)
         return found
 
-    def _kmap(self, act):
-        key, kmap = self._kmap_cache
-        ent = np.column_stack([act[0], act[1]])
-        if key is not None and np.array_equal(key, ent):
-            return kmap
-        kmap = self.pattern.element_map(np.column_stack([self.pts[act[0]], self.tris[act[1]]]))
-        self._kmap_cache = (ent, kmap)
-        return kmap
-
     def energy(self, x):
         if not len(self.pts):
             return 0.0
@@ -817,23 +816,23 @@ class SmoothContact(Term):
             smooth_energy_grad(x, self.pts, self.wts, self.areas, self.tris, *self.active(x), self.kappa, r, True)
         return True
 
-    def _tangents(self, x, vals, pvals, exact, psd):
+    def _tangents(self, x, vals, pvals, maps: Maps, exact, psd):
         if not len(self.pts):
             return
         act = self.active(x)
         if not len(act[0]):
             return
-        smooth_tangents(x, self.pts, self.wts, self.areas, self.tris, *act, self.kappa, vals, pvals, self._kmap(act),
-                        exact, psd)
+        smooth_tangents(x, self.pts, self.wts, self.areas, self.tris, *act, self.kappa, vals, pvals, maps.bmap,
+                        maps.remap, exact, psd)
 
-    def add_tangent(self, x, vals):
-        self._tangents(x, vals, vals, True, False)
+    def add_tangent(self, x, vals, maps: Maps):
+        self._tangents(x, vals, vals, maps, True, False)
 
-    def add_tangent_psd(self, x, vals):
-        self._tangents(x, vals, vals, False, True)
+    def add_tangent_psd(self, x, vals, maps: Maps):
+        self._tangents(x, vals, vals, maps, False, True)
 
-    def add_tangents(self, x, vals, pvals):
-        self._tangents(x, vals, pvals, True, True)
+    def add_tangents(self, x, vals, pvals, maps: Maps):
+        self._tangents(x, vals, pvals, maps, True, True)
 
     def penetration(self, x) -> np.ndarray:
         """Penetration d of every slave point (µm; 0 where not in contact)."""

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hpccell.physics.base import Term
-from hpccell.sparsity import scatter_add
+from hpccell.physics.base import Maps, Term
+from hpccell.assembly import add_node_blocks
 
 
 class Drag(Term):
@@ -24,7 +24,6 @@ class Drag(Term):
         self.eta = float(eta)
         self.dt = 1.0
         self.x_prev = None
-        self.diag = None
         self._set_c()
 
     def update(self, ctx):
@@ -32,13 +31,12 @@ class Drag(Term):
         self.x_prev = None if ctx.x_prev is None else np.array(ctx.x_prev, copy=True)
         self._set_c()
 
-    def bind(self, pattern):
-        self.pattern = pattern
-        self.diag = pattern.dof_diagonal().reshape(-1, 3)[:len(self.w)]  # own nodes come first
+    def elements(self):
+        return np.arange(len(self.w), dtype=np.int64)[:, None]  # own nodes come first
 
     def _set_c(self):
         self.c = self.eta / self.dt * self.w  # per node
-        self.c3 = np.repeat(self.c, 3).reshape(-1, 3)  # per DOF, for the tangent
+        self.blocks = self.c[:, None, None] * np.eye(3)  # per node, for the tangent
 
     def energy(self, x):
         d = x[:len(self.w)] - self.x_prev
@@ -49,5 +47,5 @@ class Drag(Term):
         r[:n] += self.c[:, None] * (x[:n] - self.x_prev)
         return True
 
-    def add_tangent(self, x, vals):
-        scatter_add(vals, self.diag, self.c3)
+    def add_tangent(self, x, vals, maps: Maps):
+        add_node_blocks(vals, maps.bmap, maps.remap, self.blocks)

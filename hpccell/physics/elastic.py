@@ -18,7 +18,8 @@ import math
 import numpy as np
 from numba import njit
 
-from hpccell.physics.base import Term
+from hpccell.assembly import add_element
+from hpccell.physics.base import Maps, Term
 
 
 def reference_gradients(X: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -89,9 +90,10 @@ def energy_kernel(x, tet, G, vol, g, lam, mu):
 
 
 @njit(cache=True)
-def residual_tangent_kernel(x, tet, G, vol, g, lam, mu, r, vals, kmap, want_tangent, want_residual=True):
+def residual_tangent_kernel(x, tet, G, vol, g, lam, mu, r, vals, bmap, remap, want_tangent, want_residual=True):
     """Add residual into r (n, 3) (if want_residual) and, if want_tangent, the tangent
-    into vals[kmap].
+    into the blocks ``vals`` through the block map ``bmap`` and ``remap``
+    (:func:`hpccell.assembly.add_element`).
 
     Returns the number of tets with J <= 0 (0 = inside the domain); on a domain error
     r and vals are left partly filled and must not be used.
@@ -133,9 +135,7 @@ def residual_tangent_kernel(x, tet, G, vol, g, lam, mu, r, vals, kmap, want_tang
                 B[a, i] = b
         if want_tangent:
             _element_stiffness(Gd, B, Vg * m, Vg * (m - l * lnJ), Vg * l, Ke)
-            for row in range(12):
-                for col in range(12):
-                    vals[kmap[e, row * 12 + col]] += Ke[row, col]
+            add_element(vals, bmap, e, remap, Ke, 4)
     return bad
 
 
@@ -191,7 +191,7 @@ def _sym_eig3(A, w, V):
 
 
 @njit(cache=True)
-def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, kmap, vals_exact):
+def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, bmap, remap, vals_exact):
     """The tangent with each element's stress derivative 𝔸 = ∂P/∂F_d projected onto
     positive semi-definite (negative eigenvalues clamped to zero): K⁺ = V_g Dᵀ 𝔸⁺ D, the
     projected Hessian of projected-Newton methods (Teran et al. 2005). The eigensystem of
@@ -241,9 +241,7 @@ def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, kmap, vals_exact):
                 B[a, i] = b
         _element_stiffness(Gd, B, Vg * m, Vg * (m - l * lnJ), Vg * l, K)
         if exact:
-            for r in range(12):
-                for c in range(12):
-                    vals_exact[kmap[e, r * 12 + c]] += K[r, c]
+            add_element(vals_exact, bmap, e, remap, K, 4)
         # singular values and vectors of F_d from C = FᵀF
         for i in range(3):
             for j in range(3):
@@ -287,9 +285,7 @@ def tangent_psd_kernel(x, tet, G, vol, g, lam, mu, vals, kmap, vals_exact):
             changed = True
         if changed:
             clamped += 1
-        for r in range(12):
-            for c in range(12):
-                vals[kmap[e, r * 12 + c]] += K[r, c]
+        add_element(vals, bmap, e, remap, K, 4)
     return clamped
 
 
@@ -338,55 +334,51 @@ class NeoHookeanGrowth(Term):
         if (self.lam <= 0).any() or (self.mu <= 0).any():
             raise ValueError("neo-Hookean constants must be positive")
         self.g = np.ones(m)
-        self.kmap = None
-        self._no_map = np.empty((0, 144), dtype=np.int64)
+        self._no_map = np.empty((0, 16), dtype=np.int32)
+        self._no_remap = np.empty(0, dtype=np.int64)
+        self._no_vals = np.empty((0, 3, 3))
 
     def set_growth(self, g_per_tet: np.ndarray) -> None:
         self.g[:] = g_per_tet
 
-    def node_pairs(self):
-        t = self.tets
-        i, j = np.triu_indices(4, 1)
-        return np.column_stack([t[:, i].ravel(), t[:, j].ravel()])
-
-    def bind(self, pattern):
-        self.pattern = pattern
-        self.kmap = pattern.element_map(self.tets)
+    def elements(self):
+        return self.tets
 
     def energy(self, x):
         return energy_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu)
 
     def add_residual(self, x, r):
         return residual_tangent_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu,
-                                       r, np.empty(0), self._no_map, False) == 0
+                                       r, self._no_vals, self._no_map, self._no_remap, False) == 0
 
-    def add_tangent(self, x, vals):
+    def add_tangent(self, x, vals, maps: Maps):
         bad = residual_tangent_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu,
-                                      np.empty((0, 3)), vals, self.kmap, True, False)
+                                      np.empty((0, 3)), vals, maps.bmap, maps.remap, True, False)
         if bad:
             raise FloatingPointError("tangent requested outside the domain (J <= 0)")
 
-    def add_tangent_psd(self, x, vals):
+    def add_tangent_psd(self, x, vals, maps: Maps):
         """The tangent projected onto positive semi-definite element by element (for the
         preconditioner, or projected Newton); ``self.clamped`` counts the elements."""
-        n = tangent_psd_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu, vals, self.kmap,
-                               np.empty(0))
+        n = tangent_psd_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu, vals, maps.bmap,
+                               maps.remap, self._no_vals)
         if n < 0:
             raise FloatingPointError("tangent requested outside the domain (J <= 0)")
         self.clamped = n
 
-    def add_tangents(self, x, vals, pvals):
+    def add_tangents(self, x, vals, pvals, maps: Maps):
         """The exact tangent into ``vals`` and the projected one into ``pvals`` in one
         pass over the tets (the projection starts from the exact element matrix)."""
-        n = tangent_psd_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu, pvals, self.kmap, vals)
+        n = tangent_psd_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu, pvals, maps.bmap,
+                               maps.remap, vals)
         if n < 0:
             raise FloatingPointError("tangent requested outside the domain (J <= 0)")
         self.clamped = n
 
-    def add_residual_tangent(self, x, r, vals) -> bool:
+    def add_residual_tangent(self, x, r, vals, maps: Maps) -> bool:
         """Both at once (one pass over the tets); False on a domain error."""
         return residual_tangent_kernel(x, self.tets, self.G, self.vol, self.g, self.lam, self.mu,
-                                       r, vals, self.kmap, True) == 0
+                                       r, vals, maps.bmap, maps.remap, True) == 0
 
     def cauchy_stress(self, x) -> np.ndarray:
         """(m, 3, 3) Cauchy stress σ = J⁻¹ P Fᵀ of the elastic part F_d (kPa), per tet."""

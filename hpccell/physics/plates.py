@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hpccell.physics.base import Term
-from hpccell.sparsity import scatter_add
+from hpccell.physics.base import Maps, Term
+from hpccell.assembly import add_node_blocks
 
 
 class Plates(Term):
@@ -29,15 +29,13 @@ class Plates(Term):
         if penalty <= 0:
             raise ValueError("plate penalty must be > 0")
         self.kappa = float(penalty)
-        self.diag = None
         self._nn = np.einsum("pi,pj->pij", self.normals, self.normals).reshape(-1, 9)
 
     def set_points(self, points) -> None:
         self.points[:] = np.asarray(points, dtype=float).reshape(-1, 3)
 
-    def bind(self, pattern):
-        self.pattern = pattern
-        self.diag = pattern.diagonal_map(self.nodes)
+    def elements(self):
+        return self.nodes[:, None]
 
     def penetration(self, x) -> np.ndarray:
         """(n_plates, n_nodes) penetration ⟨−d⟩ (µm)."""
@@ -59,7 +57,7 @@ class Plates(Term):
         np.add.at(r, self.nodes, f)
         return True
 
-    def add_tangent(self, x, vals):
+    def add_tangent(self, x, vals, maps: Maps):
         active = (self.penetration(x) > 0).astype(float)  # (p, n)
         blocks = self.kappa * (active * self.areas).T @ self._nn  # (n, 9)
-        scatter_add(vals, self.diag, blocks)
+        add_node_blocks(vals, maps.bmap, maps.remap, blocks.reshape(-1, 3, 3))

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hpccell.physics.base import Term
-from hpccell.sparsity import scatter_add
+from hpccell.physics.base import Maps, Term
+from hpccell.assembly import add_node_blocks
 
 
 class Shell(Term):
@@ -26,11 +26,9 @@ class Shell(Term):
         self.centre = np.asarray(centre, dtype=float).reshape(3)
         self.radius = float(radius)
         self.kappa = float(penalty)
-        self.diag = None
 
-    def bind(self, pattern):
-        self.pattern = pattern
-        self.diag = pattern.diagonal_map(self.nodes)
+    def elements(self):
+        return self.nodes[:, None]
 
     def _geometry(self, x):
         d = x[self.nodes] - self.centre
@@ -67,11 +65,11 @@ class Shell(Term):
         np.add.at(r, self.nodes, (self.kappa * self.areas * pen)[:, None] * e)
         return True
 
-    def add_tangent(self, x, vals):
+    def add_tangent(self, x, vals, maps: Maps):
         pen, e, dist = self._geometry(x)
         on = pen > 0
         ee = np.einsum("ni,nj->nij", e, e)
         frac = np.where(on, pen / np.maximum(dist, 1e-300), 0.0)
         blocks = (self.kappa * self.areas * on)[:, None, None] * ee \
             + (self.kappa * self.areas * frac)[:, None, None] * (np.eye(3)[None] - ee)
-        scatter_add(vals, self.diag, blocks.reshape(-1, 9))
+        add_node_blocks(vals, maps.bmap, maps.remap, np.ascontiguousarray(blocks))
